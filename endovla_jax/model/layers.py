@@ -1,0 +1,107 @@
+"""Building blocks shared by the vision tower and the decoder.
+
+`Linear` stores its kernel as (in, out) like Flax, and carries an optional LoRA adapter (`Linear.lora`) that
+`endovla_jax.model.lora` attaches. Keeping the adapter inside the layer means the model code never changes when
+LoRA is switched on, and base weights stay `nnx.Param` while adapters are `nnx.LoRAParam`, so
+`nnx.split(model, nnx.LoRAParam, ...)` separates trainable from frozen state.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+Array = jax.Array
+
+
+class LoRA(nnx.Module):
+  """Low-rank update `x @ A @ B * (alpha / r)`, A ~ kaiming-uniform (as PEFT), B = 0."""
+
+  def __init__(self, in_features: int, out_features: int, *, rank: int, alpha: float, dropout: float = 0.0,
+               param_dtype=jnp.float32, rngs: nnx.Rngs):
+    bound = 1.0 / (in_features ** 0.5)  # PEFT: kaiming_uniform_(a=sqrt(5)) == U(-1/sqrt(fan_in), 1/sqrt(fan_in))
+    self.lora_a = nnx.LoRAParam(
+        jax.random.uniform(rngs.params(), (in_features, rank), param_dtype, -bound, bound))
+    self.lora_b = nnx.LoRAParam(jnp.zeros((rank, out_features), param_dtype))
+    self.rank = rank
+    self.alpha = float(alpha)
+    self.scale = float(alpha) / rank
+    # `enabled` is static (part of the graph definition): the adapters-off reference policy of GRPO is the same
+    # state under another graphdef, compiled separately, with no copy of the weights.
+    self.enabled = True
+    self.dropout = nnx.Dropout(dropout, rngs=rngs) if dropout > 0 else None
+
+  def __call__(self, x: Array) -> Array:
+    if self.dropout is not None:
+      x = self.dropout(x)
+    a = self.lora_a[...].astype(x.dtype)
+    b = self.lora_b[...].astype(x.dtype)
+    return (x @ a) @ b * jnp.asarray(self.scale, x.dtype)
+
+
+class Linear(nnx.Module):
+  """y = x W + b with kernel (in, out); compute in `dtype`, store in `param_dtype`; optional LoRA adapter."""
+
+  def __init__(self, in_features: int, out_features: int, *, use_bias: bool = True, dtype=jnp.float32,
+               param_dtype=jnp.float32, rngs: nnx.Rngs, init_std: float = 0.02):
+    self.in_features = in_features
+    self.out_features = out_features
+    self.dtype = dtype
+    self.kernel = nnx.Param(init_std * jax.random.normal(rngs.params(), (in_features, out_features), param_dtype))
+    self.bias = nnx.Param(jnp.zeros((out_features,), param_dtype)) if use_bias else None
+    self.lora: LoRA | None = None
+
+  def __call__(self, x: Array) -> Array:
+    x = x.astype(self.dtype)
+    y = x @ self.kernel[...].astype(self.dtype)
+    if self.bias is not None:
+      y = y + self.bias[...].astype(self.dtype)
+    if self.lora is not None and self.lora.enabled:
+      y = y + self.lora(x)
+    return y
+
+
+class RMSNorm(nnx.Module):
+  """Qwen2 RMSNorm: normalise in fp32, scale by weight, cast back to the input dtype."""
+
+  def __init__(self, dim: int, *, eps: float = 1e-6, param_dtype=jnp.float32):
+    self.weight = nnx.Param(jnp.ones((dim,), param_dtype))
+    self.eps = eps
+
+  def __call__(self, x: Array) -> Array:
+    dtype = x.dtype
+    x32 = x.astype(jnp.float32)
+    x32 = x32 * jax.lax.rsqrt(jnp.mean(x32 * x32, axis=-1, keepdims=True) + self.eps)
+    return self.weight[...].astype(dtype) * x32.astype(dtype)
+
+
+class LayerNorm(nnx.Module):
+  """LayerNorm with weight/bias named as torch (the vision tower's norm1/norm2/ln_q)."""
+
+  def __init__(self, dim: int, *, eps: float = 1e-6, param_dtype=jnp.float32):
+    self.weight = nnx.Param(jnp.ones((dim,), param_dtype))
+    self.bias = nnx.Param(jnp.zeros((dim,), param_dtype))
+    self.eps = eps
+
+  def __call__(self, x: Array) -> Array:
+    dtype = x.dtype
+    x32 = x.astype(jnp.float32)
+    mean = jnp.mean(x32, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x32 - mean), axis=-1, keepdims=True)
+    y = (x32 - mean) * jax.lax.rsqrt(var + self.eps)
+    return (y * self.weight[...].astype(jnp.float32) + self.bias[...].astype(jnp.float32)).astype(dtype)
+
+
+class Embed(nnx.Module):
+  """Token embedding table (vocab, dim); `attend` gives tied-LM-head logits."""
+
+  def __init__(self, vocab_size: int, dim: int, *, dtype=jnp.float32, param_dtype=jnp.float32, rngs: nnx.Rngs):
+    self.embedding = nnx.Param(0.02 * jax.random.normal(rngs.params(), (vocab_size, dim), param_dtype))
+    self.dtype = dtype
+
+  def __call__(self, ids: Array) -> Array:
+    return jnp.take(self.embedding[...], ids, axis=0).astype(self.dtype)
+
+  def attend(self, x: Array) -> Array:
+    return x.astype(self.dtype) @ self.embedding[...].astype(self.dtype).T
