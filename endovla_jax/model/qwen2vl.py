@@ -1,0 +1,128 @@
+"""Qwen2-VL (`Qwen2VLForConditionalGeneration`) in Flax NNX.
+
+Module tree (names mirror transformers, so `hf_io` maps checkpoints one to one):
+  visual           VisionTower: patch_embed, blocks[i].{norm1, attn.{qkv, proj}, norm2, mlp.{fc1, fc2}},
+                   merger.{ln_q, mlp_0, mlp_2}
+  language_model   TextModel: embed_tokens, layers[i].{input_layernorm, self_attn.{q,k,v,o}_proj,
+                   post_attention_layernorm, mlp.{gate,up,down}_proj}, norm
+  lm_head          Linear (absent when tie_word_embeddings: logits use embed_tokens)
+
+A batch, as the processor builds it on the host (everything shape-dependent precomputed, so the jitted model
+takes arrays only and retraces only when shapes change):
+  input_ids_bt        int32 (B, T)   text with `<|image_pad|>` (image_token_id) runs, one token per merged patch
+  attention_mask_bt   int32 (B, T)   1 = real token, 0 = padding (left or right)
+  position_ids_3bt    int32 (3, B, T) M-RoPE ids from `rope.get_rope_index` (also gives rope_deltas (B,))
+  pixel_values_np     float (N, 1176) patches of every image in the batch, in image order (row-major over the
+                                      flattened batch, as the image tokens appear)
+  image_pos_hw_n2     int32 (N, 2)   per-patch 2D rotary ids     } from `rope.vision_patch_inputs(grid_thw)`;
+  image_segment_n     int32 (N,)     per-patch image id, -1 = pad } padding patches allow bucketing N
+Padding patches must come in whole 2x2 merge windows after the real ones: their merged tokens are simply never
+gathered. The image features are scattered into the token embeddings by a cumulative-sum index over the
+image-token mask (no boolean indexing), so the number of image tokens in `input_ids_bt` must equal the number of
+real merged patches (checked when called eagerly).
+
+Entry points:
+  model(input_ids_bt, attention_mask_bt, pixel_values_np=None, image_pos_hw_n2=None, image_segment_n=None,
+        position_ids_3bt=None, kv_cache=None, cache_index=None)
+      -> logits_btv, or (logits_btv, kv_cache) when a cache is given
+  model.encode_images(pixel_values_np, image_pos_hw_n2, image_segment_n) -> image_embeds_md  (M = N / 4)
+  model.embed(input_ids_bt, image_embeds_md=None)                          -> inputs_embeds_btd
+  model.decode(inputs_embeds_btd, attention_mask_bt, position_ids_3bt, kv_cache=None, cache_index=None)
+      -> (hidden_btd after the final norm, kv_cache or None)
+  model.hidden_states(...same arguments as __call__...) -> (hidden_btd, kv_cache or None)
+  model.logits(hidden_btd) -> logits_btv  (apply to a slice of hidden states for a memory-light loss)
+KV cache: `text.init_cache(cfg.text, B, S_max, dtype=..., rope_delta_b=rope_deltas)`; prefill at cache_index 0
+with the prompt's position ids, then decode steps with `position_ids_3bt=None`: positions are computed on
+device as (valid tokens so far in the row) + rope_delta, as transformers does during generation. Without
+images and without a cache, `position_ids_3bt=None` gives the running index over unpadded tokens.
+Compute dtype `cfg.dtype` (e.g. bfloat16) with parameters stored in `cfg.param_dtype` (e.g. float32); softmax
+and norms run in fp32.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from endovla_jax.model.config import Qwen2VLConfig
+from endovla_jax.model.layers import Linear
+from endovla_jax.model.rope import text_position_ids, vision_patch_inputs
+from endovla_jax.model.text import KVCache, TextModel
+from endovla_jax.model.vision import VisionTower
+
+Array = jax.Array
+
+
+class Qwen2VL(nnx.Module):
+
+  def __init__(self, cfg: Qwen2VLConfig, *, rngs: nnx.Rngs):
+    self.cfg = cfg
+    dtype, param_dtype = cfg.compute_dtype, cfg.weight_dtype
+    self.visual = VisionTower(cfg.vision, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+    self.language_model = TextModel(cfg.text, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+    self.lm_head = None if cfg.tie_word_embeddings else Linear(
+        cfg.text.hidden_size, cfg.text.vocab_size, use_bias=False, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+
+  def encode_images(self, pixel_values_np: Array, image_pos_hw_n2: Array, image_segment_n: Array) -> Array:
+    """Patches (N, 1176) -> merged visual tokens (N / merge^2, D) in the compute dtype."""
+    return self.visual(pixel_values_np, image_pos_hw_n2, image_segment_n).astype(self.cfg.compute_dtype)
+
+  def embed(self, input_ids_bt: Array, image_embeds_md: Array | None = None) -> Array:
+    """Token embeddings with the k-th image token (flattened batch order) replaced by image_embeds_md[k]."""
+    x_btd = self.language_model.embed_tokens(input_ids_bt)
+    if image_embeds_md is None:
+      return x_btd
+    is_image_bt = input_ids_bt == self.cfg.image_token_id
+    if not isinstance(is_image_bt, jax.core.Tracer):
+      n_tokens = int(is_image_bt.sum())
+      n_real = image_embeds_md.shape[0]
+      if n_tokens > n_real:
+        raise ValueError(f"input_ids hold {n_tokens} image tokens but only {n_real} image features were given")
+    index_bt = jnp.cumsum(is_image_bt.reshape(-1)).reshape(is_image_bt.shape) - 1
+    gathered_btd = jnp.take(image_embeds_md, jnp.clip(index_bt, 0, image_embeds_md.shape[0] - 1), axis=0)
+    return jnp.where(is_image_bt[..., None], gathered_btd.astype(x_btd.dtype), x_btd)
+
+  def decode(self, inputs_embeds_btd: Array, attention_mask_bt: Array, position_ids_3bt: Array | None = None,
+             kv_cache: KVCache | None = None, cache_index: Array | int | None = None
+             ) -> tuple[Array, KVCache | None]:
+    """The decoder on input embeddings -> (hidden states after the final norm, updated cache or None)."""
+    if position_ids_3bt is None:
+      offset_b = None if kv_cache is None else kv_cache.valid_bs.sum(axis=1) + kv_cache.rope_delta_b
+      position_ids_3bt = text_position_ids(attention_mask_bt, offset_b)
+    return self.language_model(inputs_embeds_btd, position_ids_3bt, attention_mask_bt, kv_cache, cache_index)
+
+  def logits(self, hidden_btd: Array) -> Array:
+    if self.lm_head is None:
+      return self.language_model.embed_tokens.attend(hidden_btd)
+    return self.lm_head(hidden_btd)
+
+  def hidden_states(self, input_ids_bt: Array, attention_mask_bt: Array, pixel_values_np: Array | None = None,
+                    image_pos_hw_n2: Array | None = None, image_segment_n: Array | None = None,
+                    position_ids_3bt: Array | None = None, kv_cache: KVCache | None = None,
+                    cache_index: Array | int | None = None) -> tuple[Array, KVCache | None]:
+    image_embeds_md = None
+    if pixel_values_np is not None:
+      if image_pos_hw_n2 is None or image_segment_n is None or position_ids_3bt is None:
+        raise ValueError("with pixel_values, pass image_pos_hw_n2 and image_segment_n (rope.vision_patch_inputs) "
+                         "and position_ids_3bt (rope.get_rope_index)")
+      image_embeds_md = self.encode_images(pixel_values_np, image_pos_hw_n2, image_segment_n)
+    x_btd = self.embed(input_ids_bt, image_embeds_md)
+    return self.decode(x_btd, attention_mask_bt, position_ids_3bt, kv_cache, cache_index)
+
+  def __call__(self, input_ids_bt: Array, attention_mask_bt: Array, pixel_values_np: Array | None = None,
+               image_pos_hw_n2: Array | None = None, image_segment_n: Array | None = None,
+               position_ids_3bt: Array | None = None, kv_cache: KVCache | None = None,
+               cache_index: Array | int | None = None):
+    hidden_btd, cache = self.hidden_states(input_ids_bt, attention_mask_bt, pixel_values_np, image_pos_hw_n2,
+                                           image_segment_n, position_ids_3bt, kv_cache, cache_index)
+    logits_btv = self.logits(hidden_btd)
+    return logits_btv if kv_cache is None else (logits_btv, cache)
+
+
+def image_inputs(image_grid_thw: np.ndarray, spatial_merge_size: int = 2,
+                 num_patches: int | None = None) -> dict[str, np.ndarray]:
+  """Host helper: the per-patch arrays of a batch's images, keyed as `Qwen2VL.__call__` arguments."""
+  pos, seg = vision_patch_inputs(image_grid_thw, spatial_merge_size, num_patches)
+  return {"image_pos_hw_n2": pos, "image_segment_n": seg}

@@ -1,0 +1,140 @@
+"""Qwen2 decoder of Qwen2-VL: GQA attention with q/k/v bias and M-RoPE, RMSNorm, SwiGLU; functional KV cache.
+
+The cache (`KVCache`) is a pytree of preallocated arrays: keys/values (L, B, S_max, n_kv, head_dim), which slots
+hold real tokens (B, S_max), and each row's M-RoPE delta (B,). A call with `T` new tokens writes them at slots
+[cache_index, cache_index + T) with `lax.dynamic_update_slice`; a query at slot p attends to slots s <= p that
+are valid, so left padding, right padding and prefill/decode all use the same code.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from endovla_jax.model.config import TextConfig
+from endovla_jax.model.layers import Embed, Linear, RMSNorm
+from endovla_jax.model.rope import apply_rotary, mrope_cos_sin
+
+Array = jax.Array
+
+
+class KVCache(NamedTuple):
+  k_lbsnh: Array
+  v_lbsnh: Array
+  valid_bs: Array       # bool: slot holds a real (unpadded) token
+  rope_delta_b: Array   # int32: M-RoPE position of a later token = (number of valid tokens before it) + delta
+
+  @property
+  def max_len(self) -> int:
+    return self.k_lbsnh.shape[2]
+
+
+def init_cache(cfg: TextConfig, batch: int, max_len: int, *, dtype=jnp.float32,
+               rope_delta_b: Array | None = None) -> KVCache:
+  """An empty cache for `batch` rows of up to `max_len` tokens (prompt + generated)."""
+  shape = (cfg.num_layers, batch, max_len, cfg.num_kv_heads, cfg.head_dim)
+  delta = jnp.zeros((batch,), jnp.int32) if rope_delta_b is None else jnp.asarray(rope_delta_b, jnp.int32)
+  return KVCache(jnp.zeros(shape, dtype), jnp.zeros(shape, dtype), jnp.zeros((batch, max_len), bool), delta)
+
+
+def attend(q_btnk: Array, k_bsmk: Array, v_bsmk: Array, allowed_bts: Array) -> Array:
+  """Grouped-query softmax attention in fp32 logits; q has n = m * groups heads. Returns (B, T, n, k)."""
+  b, t, n, hd = q_btnk.shape
+  m = k_bsmk.shape[2]
+  q_btmgk = q_btnk.reshape(b, t, m, n // m, hd)
+  scores = jnp.einsum("btmgk,bsmk->bmgts", q_btmgk, k_bsmk).astype(jnp.float32) * hd ** -0.5
+  scores = jnp.where(allowed_bts[:, None, None], scores, jnp.finfo(jnp.float32).min)
+  probs = jax.nn.softmax(scores, axis=-1).astype(v_bsmk.dtype)
+  return jnp.einsum("bmgts,bsmk->btmgk", probs, v_bsmk).reshape(b, t, n, hd)
+
+
+class Attention(nnx.Module):
+
+  def __init__(self, cfg: TextConfig, *, dtype, param_dtype, rngs: nnx.Rngs):
+    d, hd = cfg.hidden_size, cfg.head_dim
+    self.num_heads, self.num_kv_heads, self.head_dim = cfg.num_heads, cfg.num_kv_heads, hd
+    kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+    self.q_proj = Linear(d, cfg.num_heads * hd, **kw)
+    self.k_proj = Linear(d, cfg.num_kv_heads * hd, **kw)
+    self.v_proj = Linear(d, cfg.num_kv_heads * hd, **kw)
+    self.o_proj = Linear(cfg.num_heads * hd, d, use_bias=False, **kw)
+
+  def project_kv(self, x_btd: Array, cos_btk: Array, sin_btk: Array) -> tuple[Array, Array, Array]:
+    b, t, _ = x_btd.shape
+    q = self.q_proj(x_btd).reshape(b, t, self.num_heads, self.head_dim)
+    k = self.k_proj(x_btd).reshape(b, t, self.num_kv_heads, self.head_dim)
+    v = self.v_proj(x_btd).reshape(b, t, self.num_kv_heads, self.head_dim)
+    return apply_rotary(q, cos_btk, sin_btk), apply_rotary(k, cos_btk, sin_btk), v
+
+  def __call__(self, q_btnk: Array, k_bsmk: Array, v_bsmk: Array, allowed_bts: Array) -> Array:
+    b, t = q_btnk.shape[:2]
+    return self.o_proj(attend(q_btnk, k_bsmk, v_bsmk, allowed_bts).reshape(b, t, -1))
+
+
+class Mlp(nnx.Module):
+
+  def __init__(self, cfg: TextConfig, *, dtype, param_dtype, rngs: nnx.Rngs):
+    kw = dict(use_bias=False, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+    self.gate_proj = Linear(cfg.hidden_size, cfg.intermediate_size, **kw)
+    self.up_proj = Linear(cfg.hidden_size, cfg.intermediate_size, **kw)
+    self.down_proj = Linear(cfg.intermediate_size, cfg.hidden_size, **kw)
+
+  def __call__(self, x: Array) -> Array:
+    return self.down_proj(jax.nn.silu(self.gate_proj(x)) * self.up_proj(x))
+
+
+class DecoderLayer(nnx.Module):
+
+  def __init__(self, cfg: TextConfig, *, dtype, param_dtype, rngs: nnx.Rngs):
+    self.input_layernorm = RMSNorm(cfg.hidden_size, eps=cfg.rms_norm_eps, param_dtype=param_dtype)
+    self.post_attention_layernorm = RMSNorm(cfg.hidden_size, eps=cfg.rms_norm_eps, param_dtype=param_dtype)
+    self.self_attn = Attention(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+    self.mlp = Mlp(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+
+
+class TextModel(nnx.Module):
+  """Token embedding, decoder layers and final norm (transformers' `Qwen2VLTextModel`)."""
+
+  def __init__(self, cfg: TextConfig, *, dtype=jnp.float32, param_dtype=jnp.float32, rngs: nnx.Rngs):
+    self.cfg = cfg
+    self.dtype = dtype
+    self.embed_tokens = Embed(cfg.vocab_size, cfg.hidden_size, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+    self.layers = nnx.List([DecoderLayer(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+                            for _ in range(cfg.num_layers)])
+    self.norm = RMSNorm(cfg.hidden_size, eps=cfg.rms_norm_eps, param_dtype=param_dtype)
+
+  def __call__(self, x_btd: Array, position_ids_3bt: Array, attention_mask_bt: Array,
+               kv_cache: KVCache | None = None, cache_index: Array | int | None = None
+               ) -> tuple[Array, KVCache | None]:
+    """Decoder on input embeddings -> (final-normed hidden states (B, T, D), updated cache or None)."""
+    cfg = self.cfg
+    b, t, _ = x_btd.shape
+    x_btd = x_btd.astype(self.dtype)
+    cos, sin = mrope_cos_sin(position_ids_3bt, cfg.head_dim, cfg.rope_theta, cfg.mrope_section)
+    cos, sin = cos.astype(self.dtype), sin.astype(self.dtype)  # as transformers: rotary in the compute dtype
+    mask_bt = attention_mask_bt.astype(bool)
+    if kv_cache is None:
+      causal_ts = jnp.tril(jnp.ones((t, t), bool))
+      allowed_bts = causal_ts[None] & mask_bt[:, None, :]
+    else:
+      cache_index = jnp.asarray(cache_index, jnp.int32)
+      valid_bs = jax.lax.dynamic_update_slice(kv_cache.valid_bs, mask_bt, (0, cache_index))
+      slot_s = jnp.arange(kv_cache.max_len)
+      query_t = cache_index + jnp.arange(t)
+      allowed_bts = (slot_s[None, :] <= query_t[:, None])[None] & valid_bs[:, None, :]
+      new_k, new_v = kv_cache.k_lbsnh, kv_cache.v_lbsnh
+    for i, layer in enumerate(self.layers):
+      h = layer.input_layernorm(x_btd)
+      q, k, v = layer.self_attn.project_kv(h, cos, sin)
+      if kv_cache is not None:
+        zero = jnp.zeros((), jnp.int32)
+        new_k = jax.lax.dynamic_update_slice(new_k, k.astype(new_k.dtype)[None], (i, zero, cache_index, zero, zero))
+        new_v = jax.lax.dynamic_update_slice(new_v, v.astype(new_v.dtype)[None], (i, zero, cache_index, zero, zero))
+        k, v = new_k[i].astype(self.dtype), new_v[i].astype(self.dtype)
+      x_btd = x_btd + layer.self_attn(q, k, v, allowed_bts)
+      x_btd = x_btd + layer.mlp(layer.post_attention_layernorm(x_btd))
+    out_cache = None if kv_cache is None else KVCache(new_k, new_v, valid_bs, kv_cache.rope_delta_b)
+    return self.norm(x_btd), out_cache

@@ -1,0 +1,110 @@
+"""Qwen2-VL vision tower: patch embed (Conv3d as a matmul), ViT blocks with 2D RoPE, PatchMerger.
+
+All images of a batch are packed along one patch axis N (the order the image processor emits). Attention is full
+within an image and block-diagonal across images through a per-patch image id (`segment_n`, -1 = padding patch),
+so the tower is jittable for any mix of image sizes with a fixed N. The host-side inputs (`pos_hw_n2`,
+`segment_n`) come from `rope.vision_patch_inputs(image_grid_thw)`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from endovla_jax.model.config import VisionConfig
+from endovla_jax.model.layers import LayerNorm, Linear
+from endovla_jax.model.rope import apply_rotary, vision_cos_sin
+
+Array = jax.Array
+
+
+def quick_gelu(x: Array) -> Array:
+  return x * jax.nn.sigmoid(1.702 * x)
+
+
+class VisionAttention(nnx.Module):
+
+  def __init__(self, cfg: VisionConfig, *, dtype, param_dtype, rngs: nnx.Rngs):
+    d = cfg.embed_dim
+    self.num_heads = cfg.num_heads
+    self.qkv = Linear(d, 3 * d, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+    self.proj = Linear(d, d, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+
+  def __call__(self, x_nd: Array, cos_nk: Array, sin_nk: Array, allowed_nn: Array) -> Array:
+    n, d = x_nd.shape
+    qkv = self.qkv(x_nd).reshape(n, 3, self.num_heads, d // self.num_heads)
+    q_nhk, k_nhk, v_nhk = qkv[:, 0], qkv[:, 1], qkv[:, 2]
+    # Rotary in fp32 as transformers' apply_rotary_pos_emb_vision, then back to the compute dtype.
+    q_nhk = apply_rotary(q_nhk.astype(jnp.float32), cos_nk, sin_nk).astype(x_nd.dtype)
+    k_nhk = apply_rotary(k_nhk.astype(jnp.float32), cos_nk, sin_nk).astype(x_nd.dtype)
+    scores_hnm = jnp.einsum("nhk,mhk->hnm", q_nhk, k_nhk).astype(jnp.float32) * (d // self.num_heads) ** -0.5
+    scores_hnm = jnp.where(allowed_nn[None], scores_hnm, jnp.finfo(jnp.float32).min)
+    probs_hnm = jax.nn.softmax(scores_hnm, axis=-1).astype(x_nd.dtype)
+    out_nhk = jnp.einsum("hnm,mhk->nhk", probs_hnm, v_nhk)
+    return self.proj(out_nhk.reshape(n, d))
+
+
+class VisionMlp(nnx.Module):
+
+  def __init__(self, cfg: VisionConfig, *, dtype, param_dtype, rngs: nnx.Rngs):
+    self.fc1 = Linear(cfg.embed_dim, cfg.mlp_dim, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+    self.fc2 = Linear(cfg.mlp_dim, cfg.embed_dim, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+
+  def __call__(self, x: Array) -> Array:
+    return self.fc2(quick_gelu(self.fc1(x)))
+
+
+class VisionBlock(nnx.Module):
+
+  def __init__(self, cfg: VisionConfig, *, dtype, param_dtype, rngs: nnx.Rngs):
+    self.norm1 = LayerNorm(cfg.embed_dim, eps=cfg.layer_norm_eps, param_dtype=param_dtype)
+    self.norm2 = LayerNorm(cfg.embed_dim, eps=cfg.layer_norm_eps, param_dtype=param_dtype)
+    self.attn = VisionAttention(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+    self.mlp = VisionMlp(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+
+  def __call__(self, x_nd: Array, cos_nk: Array, sin_nk: Array, allowed_nn: Array) -> Array:
+    x_nd = x_nd + self.attn(self.norm1(x_nd), cos_nk, sin_nk, allowed_nn)
+    return x_nd + self.mlp(self.norm2(x_nd))
+
+
+class PatchMerger(nnx.Module):
+  """ln_q, then each 2x2 window of consecutive patches (merge-window order) -> Linear, GELU (exact), Linear."""
+
+  def __init__(self, cfg: VisionConfig, *, dtype, param_dtype, rngs: nnx.Rngs):
+    self.window = cfg.spatial_merge_size ** 2
+    wide = cfg.embed_dim * self.window
+    self.ln_q = LayerNorm(cfg.embed_dim, eps=cfg.layer_norm_eps, param_dtype=param_dtype)
+    self.mlp_0 = Linear(wide, wide, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+    self.mlp_2 = Linear(wide, cfg.out_hidden_size, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+
+  def __call__(self, x_nd: Array) -> Array:
+    x = self.ln_q(x_nd).reshape(x_nd.shape[0] // self.window, -1)
+    return self.mlp_2(jax.nn.gelu(self.mlp_0(x), approximate=False))
+
+
+class VisionTower(nnx.Module):
+  """pixel patches (N, 1176) -> merged visual tokens (N / 4, out_hidden_size)."""
+
+  def __init__(self, cfg: VisionConfig, *, dtype=jnp.float32, param_dtype=jnp.float32, rngs: nnx.Rngs):
+    self.cfg = cfg
+    self.dtype = dtype
+    # Conv3d with stride == kernel over one patch is a matmul with the (embed, C*T*P*P) reshaped weight.
+    self.patch_embed = Linear(cfg.patch_dim, cfg.embed_dim, use_bias=False, dtype=dtype, param_dtype=param_dtype,
+                              rngs=rngs)
+    self.blocks = nnx.List([VisionBlock(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+                            for _ in range(cfg.depth)])
+    self.merger = PatchMerger(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+
+  def features(self, pixel_values_np: Array, pos_hw_n2: Array, segment_n: Array) -> Array:
+    """The last block's output (N, embed_dim), before the merger."""
+    x_nd = self.patch_embed(pixel_values_np)
+    cos_nk, sin_nk = vision_cos_sin(pos_hw_n2, self.cfg.head_dim, self.cfg.rope_theta)
+    # Block-diagonal: padding patches (id -1) only see each other, so no real patch sees them.
+    allowed_nn = segment_n[:, None] == segment_n[None, :]
+    for block in self.blocks:
+      x_nd = block(x_nd, cos_nk, sin_nk, allowed_nn)
+    return x_nd
+
+  def __call__(self, pixel_values_np: Array, pos_hw_n2: Array, segment_n: Array) -> Array:
+    return self.merger(self.features(pixel_values_np, pos_hw_n2, segment_n))

@@ -1,0 +1,98 @@
+"""Collect the run directories of a sweep into a table in the paper's layout (markdown + CSV).
+
+  python -m endovla_jax.train.collect multirun/<date>/<time> --table table2 [--out <dir>]
+
+table2: rows = phase (SFT, RFT, SFT+RFT), columns = task x {IoU (I_b), PR (I_b), PR (I_a)} (paper Table 2).
+table1: rows = Img_raw / Img_gt (data.draw_box), columns = task x {I_a, I_d} PR (paper Table 1).
+Values are percentages. A run contributes the cells of its own task and prompt; a missing run leaves "-".
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+import yaml
+
+PHASE_ROWS = {"sft": "SFT", "rft": "RFT", "dft": "SFT + RFT"}
+TASKS = ("pp", "ar", "cc")
+
+
+def find_runs(sweep_dir: Path) -> list[Path]:
+  """Every directory below `sweep_dir` holding a finished run (config.yaml and eval.json)."""
+  return sorted(p.parent for p in sweep_dir.rglob("eval.json") if (p.parent / "config.yaml").exists())
+
+
+def _load(run: Path) -> tuple[dict, dict]:
+  cfg = yaml.safe_load((run / "config.yaml").read_text())
+  ev = json.loads((run / "eval.json").read_text())
+  if "metrics" not in ev:
+    raise ValueError(f"{run / 'eval.json'}: no 'metrics' field")
+  return cfg, ev["metrics"]
+
+
+def table2(runs: list[Path]) -> tuple[list[str], list[list[str]]]:
+  header = ["Model"] + [f"{t.upper()} ({m})" for t in TASKS for m in ("IoU, I_b", "I_b", "I_a")]
+  cells: dict[str, dict[str, float]] = {name: {} for name in PHASE_ROWS.values()}
+  for run in runs:
+    cfg, m = _load(run)
+    row = PHASE_ROWS.get(cfg["phase"])
+    if row is None:
+      continue
+    for t in TASKS:
+      for col, key in ((f"{t.upper()} (IoU, I_b)", f"{t}/ib/iou"), (f"{t.upper()} (I_b)", f"{t}/ib/pr"),
+                       (f"{t.upper()} (I_a)", f"{t}/ia/pr")):
+        if key in m:
+          cells[row][col] = 100.0 * float(m[key])
+  return header, [[name] + [_fmt(cells[name].get(c)) for c in header[1:]] for name in PHASE_ROWS.values()]
+
+
+def table1(runs: list[Path]) -> tuple[list[str], list[list[str]]]:
+  header = ["Tasks"] + [f"{t.upper()}/{p}" for t in TASKS for p in ("I_a", "I_d")]
+  rows = {"Img_raw": {}, "Img_gt": {}}
+  for run in runs:
+    cfg, m = _load(run)
+    row = "Img_gt" if cfg["data"].get("draw_box") else "Img_raw"
+    for t in TASKS:
+      for p, key in (("I_a", f"{t}/ia/pr"), ("I_d", f"{t}/id/pr")):
+        if key in m:
+          rows[row][f"{t.upper()}/{p}"] = 100.0 * float(m[key])
+  return header, [[name] + [_fmt(rows[name].get(c)) for c in header[1:]] for name in rows]
+
+
+def _fmt(v: float | None) -> str:
+  return "-" if v is None else f"{v:.1f}"
+
+
+def to_markdown(header: list[str], rows: list[list[str]]) -> str:
+  lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+  lines += ["| " + " | ".join(r) + " |" for r in rows]
+  return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  ap.add_argument("sweep_dir", type=Path)
+  ap.add_argument("--table", choices=("table1", "table2"), default="table2")
+  ap.add_argument("--out", type=Path, default=None, help="where to write <table>.md/.csv (default: sweep_dir)")
+  args = ap.parse_args(argv)
+  runs = find_runs(args.sweep_dir)
+  if not runs:
+    print(f"no finished runs (config.yaml + eval.json) under {args.sweep_dir}", file=sys.stderr)
+    return 1
+  header, rows = (table1 if args.table == "table1" else table2)(runs)
+  out = args.out or args.sweep_dir
+  out.mkdir(parents=True, exist_ok=True)
+  md = to_markdown(header, rows)
+  (out / f"{args.table}.md").write_text(md)
+  with open(out / f"{args.table}.csv", "w", newline="") as f:
+    csv.writer(f).writerows([header] + rows)
+  print(f"{len(runs)} runs\n\n{md}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
