@@ -1,0 +1,61 @@
+"""The `tiny` preset as a real checkpoint directory: random weights, the small project tokenizer and a
+preprocessor config, written once and loaded back exactly like a downloaded Qwen2-VL (config.json +
+model.safetensors + tokenizer files + preprocessor_config.json), so every code path is the real one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from flax import nnx
+
+from endovla_jax.model import config as C
+from endovla_jax.model.hf_io import save_pretrained
+from endovla_jax.model.qwen2vl import Qwen2VL
+from endovla_jax.model.tokenizer import save_tiny_preprocessor_config, save_tiny_tokenizer
+
+# Bump when the tiny architecture, tokenizer or initialisation changes: cached checkpoints are keyed by it.
+TINY_VERSION = 1
+
+
+def build_tiny_checkpoint(path: str | os.PathLike, *, seed: int = 0, num_layers: int = 2,
+                          max_pixels: int | None = None) -> Path:
+  """Writes a random-initialised tiny Qwen2-VL checkpoint directory at `path` and returns it."""
+  path = Path(path)
+  path.mkdir(parents=True, exist_ok=True)
+  tokenizer = save_tiny_tokenizer(path)
+  kwargs = {} if max_pixels is None else {"max_pixels": max_pixels}
+  save_tiny_preprocessor_config(path, **kwargs)
+  vocab = tokenizer.get_vocab()
+  eos = tuple(vocab[t] for t in ("<|im_end|>", "<|endoftext|>"))
+  cfg = C.tiny(len(tokenizer), image_token_id=vocab["<|image_pad|>"], video_token_id=vocab["<|video_pad|>"],
+               vision_start_token_id=vocab["<|vision_start|>"], vision_end_token_id=vocab["<|vision_end|>"],
+               eos_token_ids=eos, pad_token_id=vocab["<|endoftext|>"], bos_token_id=None, num_layers=num_layers)
+  save_pretrained(Qwen2VL(cfg, rngs=nnx.Rngs(seed)), str(path))
+  return path
+
+
+def ensure_tiny_checkpoint(cache_dir: str | os.PathLike, *, seed: int = 0, num_layers: int = 2,
+                           max_pixels: int | None = None) -> Path:
+  """The cached tiny checkpoint for these settings, built atomically on first use."""
+  key = json.dumps({"v": TINY_VERSION, "seed": seed, "layers": num_layers, "max_pixels": max_pixels},
+                   sort_keys=True)
+  target = Path(cache_dir) / f"tiny-{hashlib.sha1(key.encode()).hexdigest()[:10]}"
+  if (target / "config.json").exists():
+    return target
+  target.parent.mkdir(parents=True, exist_ok=True)
+  tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=".tmp-tiny-"))
+  try:
+    build_tiny_checkpoint(tmp, seed=seed, num_layers=num_layers, max_pixels=max_pixels)
+    os.replace(tmp, target)  # atomic: a concurrent builder either wins or finds the finished directory
+  except OSError:
+    if not (target / "config.json").exists():
+      raise
+  finally:
+    shutil.rmtree(tmp, ignore_errors=True)
+  return target

@@ -1,0 +1,29 @@
+"""`python -m endovla_jax.train +phase=sft|rft|dft|base [overrides]` (Hydra; see conf/ and train/config.py)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from endovla_jax.train import config as C
+
+C.register()
+
+
+@hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
+def main(cfg: DictConfig) -> None:
+  from endovla_jax.train import pipeline, run_dir as R  # deferred: jax import after Hydra parsed the CLI
+  logging.getLogger("endovla_jax").setLevel(logging.INFO)
+  if OmegaConf.is_missing(cfg, "phase"):
+    raise SystemExit("no phase chosen: add +phase=sft (or rft, dft, base) to the command line")
+  out = Path(HydraConfig.get().runtime.output_dir)
+  R.write_provenance(out, OmegaConf.to_yaml(cfg, resolve=True))
+  pipeline.run(C.to_dataclass(cfg), out)
+
+
+if __name__ == "__main__":
+  main()

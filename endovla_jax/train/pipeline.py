@@ -1,0 +1,552 @@
+"""The training pipeline behind `python -m endovla_jax.train`: model and data set-up, the SFT and GRPO loops,
+checkpoint/resume, exports and the end-of-run evaluation.
+
+Phases:
+  sft   cross-entropy on answer tokens; LoRA adapters (paper) or every weight (`sft.trainable=full`, the tiny
+        preset, which has no pretrained weights to adapt)
+  rft   GRPO from `init_from=<sft run dir>` (or from the base model): G samples per prompt at temperature 1,
+        on-device rewards, group-normalised advantages, clipped surrogate + k3 KL to the adapters-off reference
+  dft   sft, then rft from its result, in one run directory
+  base  no training: evaluate the model as loaded (paper Table 1)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from endovla_jax.data import dataset as D
+from endovla_jax.data import prompts as P
+from endovla_jax.eval.offline import Prediction, offline_metrics
+from endovla_jax.model import lora as L
+from endovla_jax.model.hf_io import load_pretrained, save_pretrained
+from endovla_jax.model.processor import Processor
+from endovla_jax.model.sampling import SamplingConfig, generate
+from endovla_jax.rl import grpo
+from endovla_jax.rl.rewards import RewardWeights, build_parser_tables, compute_rewards, parse_tokens
+from endovla_jax.train import steps as S
+from endovla_jax.train.checkpoint import Checkpointer, key_from_json, key_to_json
+from endovla_jax.train.config import OptimConfig, TrainConfig
+from endovla_jax.train.data import (Batcher, EpochIterator, IteratorState, TrainExample, make_examples, prefetch,
+                                    prompt_types)
+from endovla_jax.train.run_dir import MetricsWriter
+
+log = logging.getLogger("endovla_jax.train")
+TASK_SETS = {"pp": ("pp",), "ar": ("ar",), "cc": ("cc",), "all": ("pp", "ar", "cc")}
+DEVICE_KEYS = ("input_ids_bt", "attention_mask_bt", "position_ids_3bt", "pixel_values_np", "image_pos_hw_n2",
+               "image_segment_n", "loss_mask_bt")
+
+
+@dataclasses.dataclass
+class Context:
+  cfg: TrainConfig
+  run_dir: Path
+  model_dir: Path
+  processor: Processor
+  train: D.Split
+  eval: D.Split
+  metrics: MetricsWriter
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Set-up
+# ----------------------------------------------------------------------------------------------------------------
+
+def resolve_model_dir(cfg: TrainConfig) -> Path:
+  if cfg.model.name == "tiny" and not cfg.model.path:
+    from endovla_jax.model.tiny import ensure_tiny_checkpoint
+    cache = Path(os.path.expanduser("~/.cache/endovla_jax/models"))
+    return ensure_tiny_checkpoint(cache, seed=cfg.model.tiny_seed)
+  if not cfg.model.path:
+    raise ValueError(f"model={cfg.model.name} needs model.path=<local HF checkpoint directory>")
+  path = Path(cfg.model.path).expanduser()
+  if not (path / "config.json").exists():
+    raise FileNotFoundError(f"model.path={path}: no config.json (expected a local Hugging Face checkpoint dir)")
+  return path
+
+
+def resolve_dataset_dir(cfg: TrainConfig) -> Path:
+  """The JSONL dataset directory; for `data.source=sim` generate it once (cached by its generator settings)."""
+  d = cfg.data
+  if d.source == "jsonl":
+    if not d.path:
+      raise ValueError("data=jsonl needs data.path=<dataset directory>")
+    return Path(d.path).expanduser()
+  if d.source != "sim":
+    raise ValueError(f"data.source={d.source!r}: expected 'sim' or 'jsonl'")
+  out = Path(d.path).expanduser() if d.path else Path(d.cache_dir) / f"sim-{d.size}-s{d.seed}-{d.frame_size}px"
+  if not (out / "train.jsonl").exists():
+    # A subprocess: the generator sets the XLA CPU flags MJX needs before jax is imported, without slowing
+    # the training computations of this process.
+    cmd = [sys.executable, "-m", "endovla_jax.data.generate", f"size={d.size}", f"seed={d.seed}",
+           f"frame_size={d.frame_size}", f"out_dir={out}"]
+    log.info("generating the simulator dataset: %s", " ".join(cmd))
+    subprocess.run(cmd, check=True)
+  return out
+
+
+def build(cfg: TrainConfig, run_dir: Path) -> Context:
+  model_dir = resolve_model_dir(cfg)
+  processor = Processor.from_dir(model_dir, max_pixels=cfg.model.max_pixels)
+  data_dir = resolve_dataset_dir(cfg)
+  tasks = TASK_SETS[cfg.task] if cfg.task in TASK_SETS else _bad("task", cfg.task, TASK_SETS)
+  splits = {}
+  for split in D.SPLITS:
+    s = D.load_split(str(data_dir), split, tasks=tasks, skip_invalid=cfg.data.skip_invalid)
+    if s.skipped:
+      log.warning("%s/%s.jsonl: skipped %d invalid rows (data.skip_invalid=true), e.g. %s", data_dir, split,
+                  len(s.skipped), s.skipped[0])
+    limit = cfg.data.max_train_examples if split == "train" else cfg.data.max_eval_examples
+    if limit is not None:
+      s = dataclasses.replace(s, samples=s.samples[:limit])
+    splits[split] = s
+  log.info("dataset %s: %d train / %d eval frames for task=%s", data_dir, len(splits["train"]),
+           len(splits["eval"]), cfg.task)
+  return Context(cfg, run_dir, model_dir, processor, splits["train"], splits["eval"], MetricsWriter(run_dir))
+
+
+def _bad(field: str, value: Any, allowed) -> Any:
+  raise ValueError(f"{field}={value!r}: expected one of {sorted(allowed)}")
+
+
+def load_model(ctx: Context):
+  model, _ = load_pretrained(str(ctx.model_dir), dtype=ctx.cfg.model.dtype, param_dtype=ctx.cfg.model.param_dtype)
+  return model
+
+
+def lora_config(cfg: TrainConfig) -> L.LoRAConfig:
+  return L.LoRAConfig(rank=cfg.lora.rank, alpha=cfg.lora.alpha, dropout=cfg.lora.dropout,
+                      target_regex=cfg.lora.targets or L.LLM_LINEARS, train_merger=cfg.lora.train_merger)
+
+
+def has_lora(model) -> bool:
+  return bool(jax.tree.leaves(nnx.state(model, nnx.LoRAParam)))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Shared loop machinery
+# ----------------------------------------------------------------------------------------------------------------
+
+def total_steps(opt: OptimConfig, n_examples: int) -> int:
+  if opt.max_steps is not None:
+    return int(opt.max_steps)
+  return max(1, math.ceil(opt.epochs * (n_examples // opt.batch_size)))
+
+
+def to_device(batch: dict[str, np.ndarray], keys=DEVICE_KEYS) -> dict[str, jax.Array]:
+  # Committed device arrays: uncommitted leaves in a jit argument recompile on the second call.
+  return {k: jax.device_put(batch[k]) for k in keys if k in batch}
+
+
+class Progress:
+  """A tqdm bar (rate and ETA) when interactive, else a periodic log line with the same numbers."""
+
+  def __init__(self, total: int, initial: int, desc: str, enabled: bool):
+    self.total, self.n, self.desc, self.t0, self.n0 = total, initial, desc, time.time(), initial
+    self.bar = None
+    if enabled and sys.stderr.isatty():
+      from tqdm import tqdm
+      self.bar = tqdm(total=total, initial=initial, desc=desc, dynamic_ncols=True)
+    self.last_log = 0.0
+
+  def update(self, postfix: dict[str, float]) -> None:
+    self.n += 1
+    if self.bar is not None:
+      self.bar.update(1)
+      self.bar.set_postfix({k: f"{v:.3g}" for k, v in postfix.items()}, refresh=False)
+      return
+    now = time.time()
+    if now - self.last_log > 10 or self.n == self.total:
+      rate = (self.n - self.n0) / max(now - self.t0, 1e-9)
+      eta = (self.total - self.n) / max(rate, 1e-9)
+      extra = " ".join(f"{k}={v:.4g}" for k, v in postfix.items())
+      log.info("%s %d/%d (%.2f it/s, ETA %.0fs) %s", self.desc, self.n, self.total, rate, eta, extra)
+      self.last_log = now
+
+  def close(self) -> None:
+    if self.bar is not None:
+      self.bar.close()
+
+
+def _rng_to_json(rng_state) -> list:
+  return [key_to_json(k) for k in jax.tree.leaves(rng_state)]
+
+
+def _rng_from_json(rng_state, data: list):
+  leaves, treedef = jax.tree.flatten(rng_state)
+  if len(leaves) != len(data):
+    raise ValueError(f"checkpoint holds {len(data)} RNG streams, the model has {len(leaves)}")
+  return jax.tree.unflatten(treedef, [key_from_json(d) for d in data])
+
+
+def _restore(ckpt: Checkpointer, trainable, opt_state, rng):
+  (trainable, opt_state), meta = ckpt.restore((trainable, opt_state))
+  return trainable, opt_state, _rng_from_json(rng, meta["model_rng"]), meta
+
+
+def _save(ckpt: Checkpointer, step: int, trainable, opt_state, rng, it_state: IteratorState, key, *, force=False):
+  meta = {"step": step, "iterator": dataclasses.asdict(it_state), "key": key_to_json(key),
+          "model_rng": _rng_to_json(rng)}
+  ckpt.save(step, (trainable, opt_state), meta, force=force)
+
+
+def _host_metrics(metrics: dict[str, jax.Array]) -> dict[str, float]:
+  return {k: float(v) for k, v in jax.device_get(metrics).items()}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# SFT
+# ----------------------------------------------------------------------------------------------------------------
+
+def run_sft(ctx: Context, model) -> Any:
+  cfg, opt = ctx.cfg, ctx.cfg.sft
+  examples = make_examples(ctx.train.samples, cfg.prompt, draw_box=cfg.data.draw_box,
+                           target_names=cfg.target_names, paper_wording=cfg.paper_wording)
+  batcher = Batcher(ctx.processor, model.cfg, examples)
+  n_steps = total_steps(opt, len(examples))
+  if opt.trainable == "lora":
+    lcfg = lora_config(cfg)
+    if not has_lora(model):
+      L.apply_lora(model, lcfg, nnx.Rngs(cfg.seed))
+    filt = L.trainable_filter(lcfg)
+  elif opt.trainable == "full":
+    filt = nnx.Param
+  else:
+    raise ValueError(f"sft.trainable={opt.trainable!r}: expected 'lora' or 'full'")
+  graphdef, trainable, rng, frozen = nnx.split(model, filt, nnx.RngState, ...)
+  tx, sched = S.make_optimizer(opt.lr, opt.schedule, n_steps, warmup_steps=opt.warmup_steps,
+                               weight_decay=opt.weight_decay, b1=opt.b1, b2=opt.b2, grad_clip=opt.grad_clip)
+  opt_state = tx.init(trainable)
+  ckpt = Checkpointer(ctx.run_dir / "checkpoints" / "sft", keep=cfg.keep_checkpoints)
+  step, it_state = 0, IteratorState()
+  if cfg.resume and ckpt.latest_step() is not None:
+    trainable, opt_state, rng, meta = _restore(ckpt, trainable, opt_state, rng)
+    step, it_state = int(meta["step"]), IteratorState(**meta["iterator"])
+    log.info("sft: resumed from step %d (epoch %d, example %d)", step, it_state.epoch, it_state.cursor)
+  n_params = sum(x.size for x in jax.tree.leaves(trainable))
+  log.info("sft: %d examples, %d steps of batch %d, sequence length %d, %d trainable parameters (%s)",
+           len(examples), n_steps, opt.batch_size, batcher.seq_len, n_params, opt.trainable)
+  update = S.make_update_step(graphdef, tx, S.sft_loss)
+  frozen = jax.device_put(frozen)
+  it = EpochIterator(len(examples), opt.batch_size, cfg.seed, it_state)
+
+  def indices():
+    while True:
+      idx = next(it)
+      yield idx, dataclasses.replace(it.state)
+
+  progress = Progress(n_steps, step, "sft", cfg.progress)
+  window: list[dict[str, float]] = []
+  t_last, skipped_total = time.time(), 0
+  stream = prefetch(lambda x: to_device(batcher.batch(x[0])), indices())
+  for (idx, state_after), batch in stream:
+    if step >= n_steps:
+      break
+    trainable, opt_state, rng, m = update(trainable, opt_state, rng, frozen, batch)
+    step += 1
+    m = _host_metrics(m)
+    if m["skipped"]:
+      skipped_total += 1
+      log.warning("sft step %d: non-finite loss/gradient (loss=%s, grad_norm=%s): update skipped, "
+                  "examples %s", step, m["loss"], m["grad_norm"], idx.tolist())
+    window.append(m)
+    if step % cfg.log_every == 0 or step == n_steps:
+      dt = time.time() - t_last
+      t_last = time.time()
+      mean = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
+      row = {"loss": mean["loss"], "grad_norm": mean["grad_norm"], "lr": float(sched(step - 1)),
+             "skipped": skipped_total, "samples_per_s": len(window) * opt.batch_size / dt,
+             "tokens_per_s": len(window) * opt.batch_size * batcher.seq_len / dt, "epoch": state_after.epoch}
+      ctx.metrics.write("sft", step, row)
+      window = []
+    progress.update({"loss": m["loss"]})
+    if cfg.checkpoint_every and step % cfg.checkpoint_every == 0:
+      _save(ckpt, step, trainable, opt_state, rng, state_after, jax.random.key(cfg.seed))
+  progress.close()
+  _save(ckpt, step, trainable, opt_state, rng, it.state, jax.random.key(cfg.seed), force=True)
+  ckpt.close()
+  model = nnx.merge(graphdef, trainable, rng, frozen)
+  export(ctx, model, "sft", opt.trainable)
+  return model
+
+
+def export(ctx: Context, model, phase: str, trainable: str) -> None:
+  """PEFT adapters for LoRA phases; a full HF checkpoint (weights + tokenizer + preprocessor) otherwise."""
+  if trainable == "lora":
+    L.export_peft(model, lora_config(ctx.cfg), str(ctx.run_dir / "adapters" / phase),
+                  base_model_name_or_path=str(ctx.model_dir))
+  else:
+    out = ctx.run_dir / "model" / phase
+    save_pretrained(model, str(out))
+    ctx.processor.tokenizer.save_pretrained(str(out))
+    ctx.processor.image_config.save(out)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# GRPO
+# ----------------------------------------------------------------------------------------------------------------
+
+def repeat_groups(batch: dict[str, np.ndarray], g: int) -> dict[str, np.ndarray]:
+  """Each prompt row repeated g times (rows b*g .. b*g+g-1); per-patch arrays repeated per image block."""
+  b = batch["input_ids_bt"].shape[0]
+  out = {}
+  for k, v in batch.items():
+    if k == "position_ids_3bt":
+      out[k] = np.repeat(v, g, axis=1)
+    elif k in ("pixel_values_np", "image_pos_hw_n2", "image_segment_n"):
+      per = v.reshape((b, -1) + v.shape[1:])  # one image per prompt, same size: (B, N, ...)
+      rep = np.repeat(per, g, axis=0)
+      if k == "image_segment_n":  # image ids must stay distinct per row (block-diagonal attention)
+        rep = np.broadcast_to(np.arange(b * g)[:, None], rep.shape).astype(np.int32)
+      out[k] = rep.reshape((-1,) + v.shape[1:])
+    else:
+      out[k] = np.repeat(v, g, axis=0)
+  return out
+
+
+def assemble_sequences(prompt: dict[str, np.ndarray], tokens_bn: np.ndarray, mask_bn: np.ndarray
+                       ) -> dict[str, np.ndarray]:
+  """Left-padded prompts + sampled completions -> full sequences for the policy/reference forward passes.
+
+  The completion's j-th token takes M-RoPE position (prompt max + 1 + j) on all three axes, as in generation;
+  `completion_mask_bt` is aligned with next-token log-probs (index t scores token t + 1).
+  """
+  ids = np.concatenate([prompt["input_ids_bt"], tokens_bn.astype(np.int32)], axis=1)
+  attn = np.concatenate([prompt["attention_mask_bt"], mask_bn.astype(np.int32)], axis=1)
+  pos = prompt["position_ids_3bt"]
+  start_b = pos.max(axis=(0, 2)) + 1
+  n = tokens_bn.shape[1]
+  comp_pos = np.broadcast_to((start_b[:, None] + np.arange(n)[None])[None], (3,) + tokens_bn.shape)
+  t = prompt["input_ids_bt"].shape[1]
+  out = {k: v for k, v in prompt.items() if k in ("pixel_values_np", "image_pos_hw_n2", "image_segment_n")}
+  out.update(input_ids_bt=ids, attention_mask_bt=attn,
+             position_ids_3bt=np.concatenate([pos, comp_pos.astype(np.int32)], axis=2),
+             completion_mask_bt=np.concatenate([np.zeros((ids.shape[0], t - 1), np.int32),
+                                                mask_bn.astype(np.int32)], axis=1))
+  return out
+
+
+def run_rft(ctx: Context, model) -> Any:
+  cfg, opt, rl = ctx.cfg, ctx.cfg.rft, ctx.cfg.rl
+  examples = make_examples(ctx.train.samples, cfg.prompt, draw_box=cfg.data.draw_box,
+                           target_names=cfg.target_names, paper_wording=cfg.paper_wording)
+  batcher = Batcher(ctx.processor, model.cfg, examples, with_answer=False)
+  n_steps = total_steps(opt, len(examples))
+  lcfg = lora_config(cfg)
+  if not has_lora(model):
+    L.apply_lora(model, lcfg, nnx.Rngs(cfg.seed + 1))
+  filt = L.trainable_filter(lcfg)
+  # The reference policy: the same state under a graphdef with adapters off (no second copy of the weights).
+  L.set_lora_enabled(model, False)
+  graphdef_ref = nnx.split(model, filt, nnx.RngState, ...)[0]
+  L.set_lora_enabled(model, True)
+  graphdef, trainable, rng, frozen = nnx.split(model, filt, nnx.RngState, ...)
+  tx, sched = S.make_optimizer(opt.lr, opt.schedule, n_steps, warmup_steps=opt.warmup_steps,
+                               weight_decay=opt.weight_decay, b1=opt.b1, b2=opt.b2, grad_clip=opt.grad_clip)
+  opt_state = tx.init(trainable)
+  ckpt = Checkpointer(ctx.run_dir / "checkpoints" / "rft", keep=cfg.keep_checkpoints)
+  step, it_state, key = 0, IteratorState(), jax.random.key(cfg.seed)
+  if cfg.resume and ckpt.latest_step() is not None:
+    trainable, opt_state, rng, meta = _restore(ckpt, trainable, opt_state, rng)
+    step, it_state, key = int(meta["step"]), IteratorState(**meta["iterator"]), key_from_json(meta["key"])
+    log.info("rft: resumed from step %d", step)
+  tables = build_parser_tables(ctx.processor.tokenizer, vocab_size=model.cfg.text.vocab_size,
+                               stop_ids=model.cfg.eos_token_ids)
+  weights = RewardWeights(iou=rl.weights.iou, ma=rl.weights.ma, format=rl.weights.format)
+  sampling = SamplingConfig(max_new_tokens=rl.max_new_tokens, temperature=rl.temperature, top_k=rl.top_k,
+                            top_p=rl.top_p)
+  constraint = _constraint(ctx, model, cfg.prompt) if rl.constrained else None
+  loss_fn = lambda m, b: S.grpo_loss(m, b, beta=rl.beta, eps_low=rl.eps_low, eps_high=rl.eps_high,
+                                     aggregation=rl.aggregation, max_completion_length=rl.max_new_tokens)
+  update = S.make_update_step(graphdef, tx, loss_fn)
+  reward_fn = jax.jit(lambda toks, mask, bb, act, pt: compute_rewards(toks, mask, bb, act, pt, tables, weights))
+  frozen = jax.device_put(frozen)
+  it = EpochIterator(len(examples), opt.batch_size, cfg.seed, it_state)
+  log.info("rft: %d prompts, %d steps of %d prompts x G=%d, beta=%g, eps=%g, mu=%d, aggregation=%s", len(examples),
+           n_steps, opt.batch_size, rl.group_size, rl.beta, rl.eps_low, rl.mu, rl.aggregation)
+  progress = Progress(n_steps, step, "rft", cfg.progress)
+  while step < n_steps:
+    t0 = time.time()
+    idx = next(it)
+    prompts = repeat_groups(batcher.batch(idx, padding_side="left"), rl.group_size)
+    key_step = jax.random.fold_in(key, step)
+    out = generate((graphdef, nnx.State.merge(trainable, rng, frozen)), prompts, key_step, sampling,
+                   constraint=constraint)
+    total, terms = reward_fn(out.tokens_bn, out.mask_bn, prompts["gt_bbox_b4"], prompts["gt_action_b2"],
+                             prompts["prompt_type_b"])
+    adv = grpo.group_advantages(total, rl.group_size, scale=rl.advantage_scale)
+    seq = to_device(assemble_sequences(prompts, np.asarray(out.tokens_bn), np.asarray(out.mask_bn)),
+                    keys=DEVICE_KEYS + ("completion_mask_bt",))
+    seq["advantages_b"] = adv
+    t_roll = time.time() - t0
+    if rl.beta != 0.0:
+      seq["ref_logp_bt"] = S.sequence_logprobs(graphdef_ref, (trainable, rng, frozen), seq)
+    if rl.mu > 1:
+      seq["old_logp_bt"] = S.sequence_logprobs(graphdef, (trainable, rng, frozen), seq)
+    for _ in range(rl.mu):
+      trainable, opt_state, rng, m = update(trainable, opt_state, rng, frozen, seq)
+    step += 1
+    m = _host_metrics(m)
+    if m["skipped"]:
+      log.warning("rft step %d: non-finite loss/gradient: update skipped (prompts %s)", step, idx.tolist())
+    comp_len = np.asarray(out.mask_bn).sum(axis=1)
+    total_np, terms_np = np.asarray(total), {k: np.asarray(v) for k, v in terms.items()}
+    dt = time.time() - t0
+    row = {"loss": m["loss"], "grad_norm": m["grad_norm"], "lr": float(sched(step - 1)), "kl": m["kl"],
+           "clip_region": m["clip_region"], "skipped": m["skipped"],
+           "reward/total": float(total_np.mean()), "reward/total_std": float(total_np.std()),
+           **{f"reward/{k}": float(v.mean()) for k, v in terms_np.items()},
+           **{f"reward/{k}_std": float(v.std()) for k, v in terms_np.items()},
+           "completion_length": float(comp_len.mean()), "rollout_s": t_roll, "step_s": dt,
+           "samples_per_s": len(comp_len) / dt, "tokens_per_s": float(comp_len.sum()) / dt}
+    ctx.metrics.write("rft", step, row)
+    progress.update({"reward": row["reward/total"], "kl": row["kl"]})
+    if cfg.checkpoint_every and step % cfg.checkpoint_every == 0:
+      _save(ckpt, step, trainable, opt_state, rng, it.state, key)
+  progress.close()
+  _save(ckpt, step, trainable, opt_state, rng, it.state, key, force=True)
+  ckpt.close()
+  model = nnx.merge(graphdef, trainable, rng, frozen)
+  export(ctx, model, "rft", "lora")
+  return model
+
+
+def _constraint(ctx: Context, model, prompt: str):
+  from endovla_jax.model.sampling import grammar_constraint
+  types = prompt_types(prompt)
+  if len(types) != 1:
+    raise ValueError(f"rl.constrained=true needs a single prompt type, got prompt={prompt}")
+  return grammar_constraint(ctx.processor.tokenizer, types[0], vocab_size=model.cfg.text.vocab_size,
+                            stop_ids=model.cfg.eos_token_ids)
+
+
+def init_rft_model(ctx: Context):
+  """The starting point of a stand-alone rft run: `init_from=<sft run dir>` or the base model."""
+  src = ctx.cfg.init_from
+  if not src:
+    return load_model(ctx)
+  src = Path(src).expanduser()
+  full = src / "model" / "sft"
+  if (full / "config.json").exists():  # a full fine-tune: its weights become the base (and the reference)
+    model, _ = load_pretrained(str(full), dtype=ctx.cfg.model.dtype, param_dtype=ctx.cfg.model.param_dtype)
+    return model
+  adapters = src / "adapters" / "sft"
+  if (adapters / "adapter_model.safetensors").exists():
+    model = load_model(ctx)
+    L.load_peft(model, str(adapters), rngs=nnx.Rngs(ctx.cfg.seed))
+    if ctx.cfg.rl.init_mode == "merge":
+      model = L.merge_lora(model)
+    return model
+  raise FileNotFoundError(f"init_from={src}: neither model/sft/config.json nor adapters/sft/adapter_model"
+                          f".safetensors found (is it a finished sft run directory?)")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Evaluation on the held-out split
+# ----------------------------------------------------------------------------------------------------------------
+
+def evaluate_split(ctx: Context, model, *, max_new_tokens: int = 24) -> dict[str, Any]:
+  """Greedy answers on every eval example of the run's prompt types -> offline metrics (eval.json) and
+  predictions.jsonl (prompt type, GT, parsed prediction, text per example)."""
+  cfg = ctx.cfg
+  types = prompt_types(cfg.prompt)
+  examples: list[TrainExample] = make_examples(ctx.eval.samples, cfg.prompt, draw_box=cfg.data.draw_box,
+                                               target_names=cfg.target_names, paper_wording=cfg.paper_wording)
+  if not examples:
+    raise ValueError("the eval split is empty: nothing to evaluate")
+  batcher = Batcher(ctx.processor, model.cfg, examples, with_answer=False)
+  tables = build_parser_tables(ctx.processor.tokenizer, vocab_size=model.cfg.text.vocab_size,
+                               stop_ids=model.cfg.eos_token_ids)
+  parse = jax.jit(lambda t, m, p: parse_tokens(t, m, p, tables))
+  split_model = nnx.split(model)
+  bs = min(cfg.eval_batch_size, len(examples))
+  preds, records = [], []
+  progress = Progress(-(-len(examples) // bs), 0, "eval", cfg.progress)
+  for start in range(0, len(examples), bs):
+    idx = np.arange(start, start + bs) % len(examples)  # the last batch wraps around: one static shape
+    n_real = min(bs, len(examples) - start)
+    batch = batcher.batch(idx, padding_side="left")
+    out = generate(split_model, batch, jax.random.key(0), SamplingConfig(max_new_tokens=max_new_tokens,
+                                                                         temperature=0.0))
+    parsed = jax.device_get(parse(out.tokens_bn, out.mask_bn, batch["prompt_type_b"]))
+    tokens, mask = np.asarray(out.tokens_bn), np.asarray(out.mask_bn)
+    for r in range(n_real):
+      e = examples[int(idx[r])]
+      valid = bool(parsed.valid_b[r])
+      bbox = tuple(float(v) for v in parsed.bbox_b4[r]) if valid and e.prompt_type == "ib" else None
+      action = tuple(int(v) for v in parsed.action_b2[r])
+      preds.append(Prediction(e.sample.task, e.prompt_type, tuple(e.sample.action), tuple(e.sample.bbox), valid,
+                              action, bbox))
+      text = ctx.processor.decode(tokens[r][mask[r] > 0])
+      records.append({"image": e.image_path, "task": e.sample.task, "prompt_type": e.prompt_type,
+                      "gt_action": list(e.sample.action), "gt_bbox": list(e.sample.bbox), "valid": valid,
+                      "action": list(action), "bbox": list(bbox) if bbox else None, "text": text})
+    progress.update({})
+  progress.close()
+  result = offline_metrics(preds)
+  result["prompt_types"] = list(types)
+  result["n_examples"] = len(examples)
+  with open(ctx.run_dir / "predictions.jsonl", "w") as f:
+    for r in records:
+      f.write(json.dumps(r) + "\n")
+  return result
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Entry
+# ----------------------------------------------------------------------------------------------------------------
+
+def run(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
+  """Runs the configured phase(s) in `run_dir`; returns the eval result (also written to eval.json)."""
+  if cfg.phase not in ("sft", "rft", "dft", "base"):
+    raise ValueError(f"phase={cfg.phase!r}: expected sft, rft, dft or base (use +phase=...)")
+  ctx = build(cfg, run_dir)
+  try:
+    if cfg.phase == "sft":
+      model = run_sft(ctx, load_model(ctx))
+    elif cfg.phase == "rft":
+      model = run_rft(ctx, init_rft_model(ctx))
+    elif cfg.phase == "dft":
+      model = run_sft(ctx, load_model(ctx))
+      if cfg.rl.init_mode == "merge" and has_lora(model):
+        model = L.merge_lora(model)
+      model = run_rft(ctx, model)
+    else:
+      model = load_model(ctx)
+    result: dict[str, Any] = {}
+    if cfg.eval_at_end:
+      result = evaluate_split(ctx, model)
+      result["phase"] = cfg.phase
+      (run_dir / "eval.json").write_text(json.dumps(result, indent=2))
+      summary = {k: round(v, 4) for k, v in result["metrics"].items() if k.startswith("all/") or "/n" not in k}
+      log.info("eval: %s", json.dumps(summary))
+    save_plots(ctx, result)
+    return result
+  finally:
+    ctx.metrics.close()
+
+
+def save_plots(ctx: Context, result: dict[str, Any]) -> None:
+  """Curves of the run as PNGs next to its metrics (reward curves for rft, loss for sft)."""
+  from endovla_jax.analysis import RL_CURVES, SFT_CURVES, load_runs, plot_curves
+  import matplotlib.pyplot as plt
+  runs = load_runs([ctx.run_dir])
+  phases = {r["phase"] for rows in runs.values() for r in rows}
+  for phase, keys in (("sft", SFT_CURVES), ("rft", RL_CURVES)):
+    if phase in phases:
+      fig = plot_curves(runs, keys, phase=phase, window=5)
+      fig.savefig(ctx.run_dir / f"curves_{phase}.png", dpi=100)
+      plt.close(fig)

@@ -1,0 +1,104 @@
+"""Pure loss functions and the jitted update steps of SFT and GRPO.
+
+State is split once (`nnx.split(model, trainable_filter, nnx.RngState, ...)`) into the trainable part (adapters,
+or every weight under full fine-tuning), the RNG streams (LoRA dropout) and the frozen rest. The steps are jitted
+over (trainable, opt_state, rng, frozen, batch) with the trainable state and optimizer state donated; frozen base
+weights are inputs only, so they can never receive an update, and the optimizer never sees them.
+A step whose loss or gradient is not finite leaves the state untouched and reports `skipped = 1`.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import nnx
+
+from endovla_jax.rl import grpo
+
+Array = jax.Array
+MODEL_KEYS = ("input_ids_bt", "attention_mask_bt", "pixel_values_np", "image_pos_hw_n2", "image_segment_n",
+              "position_ids_3bt")
+
+
+def next_token_logprobs(model, batch: dict[str, Array]) -> Array:
+  """log p(x_{t+1} | x_<=t) for every position t of the batch (B, T-1), in fp32."""
+  logits_btv = model(**{k: batch[k] for k in MODEL_KEYS if k in batch})
+  logp_btv = jax.nn.log_softmax(logits_btv[:, :-1].astype(jnp.float32), axis=-1)
+  return jnp.take_along_axis(logp_btv, batch["input_ids_bt"][:, 1:, None], axis=-1)[..., 0]
+
+
+def sft_loss(model, batch: dict[str, Array]) -> tuple[Array, dict[str, Array]]:
+  """Cross-entropy on answer tokens only (the processor's loss mask), averaged over answer tokens."""
+  logp_bt = next_token_logprobs(model, batch)
+  mask_bt = batch["loss_mask_bt"][:, 1:].astype(jnp.float32)
+  n_tokens = jnp.maximum(mask_bt.sum(), 1.0)
+  loss = -(logp_bt * mask_bt).sum() / n_tokens
+  return loss, {"answer_tokens": mask_bt.sum()}
+
+
+def grpo_loss(model, batch: dict[str, Array], *, beta: float, eps_low: float, eps_high: float | None,
+              aggregation: str, max_completion_length: int) -> tuple[Array, dict[str, Array]]:
+  """GRPO loss over the completion tokens of `batch` (prompt + completion sequences, right after rollout).
+
+  batch: model arrays over the full sequences, `completion_mask_bt` (1 at completion tokens, aligned with the
+  next-token log-probs, i.e. shape (B, T-1)), `advantages_b`, `ref_logp_bt` and optionally `old_logp_bt`.
+  """
+  logp_bt = next_token_logprobs(model, batch)
+  return grpo.grpo_token_loss(logp_bt, batch.get("old_logp_bt"), batch.get("ref_logp_bt"), batch["advantages_b"],
+                              batch["completion_mask_bt"], eps_low=eps_low, eps_high=eps_high, beta=beta,
+                              aggregation=aggregation, max_completion_length=max_completion_length)
+
+
+def make_update_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation,
+                     loss_fn: Callable[..., tuple[Array, dict[str, Array]]]):
+  """step(trainable, opt_state, rng, frozen, batch) -> (trainable, opt_state, rng, metrics), jitted, donating
+  the trainable and optimizer state."""
+
+  def step(trainable, opt_state, rng, frozen, batch):
+    def f(tr):
+      model = nnx.merge(graphdef, tr, rng, frozen)
+      loss, aux = loss_fn(model, batch)
+      return loss, (aux, nnx.state(model, nnx.RngState))
+
+    (loss, (aux, new_rng)), grads = jax.value_and_grad(f, has_aux=True)(trainable)
+    grad_norm = optax.global_norm(grads)
+    ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+    grads = jax.tree.map(lambda g: jnp.where(ok, g, 0.0), grads)
+    updates, new_opt = tx.update(grads, opt_state, trainable)
+    new_tr = optax.apply_updates(trainable, updates)
+    keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
+    metrics = {"loss": loss, "grad_norm": grad_norm, "skipped": 1 - ok.astype(jnp.int32), **aux}
+    return keep(new_tr, trainable), keep(new_opt, opt_state), new_rng, metrics
+
+  return jax.jit(step, donate_argnums=(0, 1))
+
+
+@functools.partial(jax.jit, static_argnums=(0,))
+def sequence_logprobs(graphdef: nnx.GraphDef, state: tuple, batch: dict[str, Array]) -> Array:
+  """Next-token log-probs (B, T-1) under `nnx.merge(graphdef, *state)` (no gradient): the GRPO reference
+  policy (the adapters-off graphdef over the same state) and the old policy for mu > 1."""
+  return jax.lax.stop_gradient(next_token_logprobs(nnx.merge(graphdef, *state), batch))
+
+
+def make_optimizer(lr: float, schedule: str, total_steps: int, *, warmup_steps: int = 0, weight_decay: float = 0.0,
+                   b1: float = 0.9, b2: float = 0.999, grad_clip: float = 0.0
+                   ) -> tuple[optax.GradientTransformation, Callable[[Any], Array]]:
+  """AdamW with the phase's schedule (linear decay to 0 as the paper, cosine, or constant) and optional clipping."""
+  decay_steps = max(total_steps - warmup_steps, 1)
+  if schedule == "linear":
+    main = optax.linear_schedule(lr, 0.0, decay_steps)
+  elif schedule == "cosine":
+    main = optax.cosine_decay_schedule(lr, decay_steps)
+  elif schedule == "constant":
+    main = optax.constant_schedule(lr)
+  else:
+    raise ValueError(f"unknown schedule {schedule!r}; expected linear, cosine or constant")
+  sched = optax.join_schedules([optax.linear_schedule(0.0, lr, warmup_steps), main], [warmup_steps]) \
+      if warmup_steps > 0 else main
+  parts = [optax.clip_by_global_norm(grad_clip)] if grad_clip and grad_clip > 0 else []
+  parts.append(optax.adamw(sched, b1=b1, b2=b2, weight_decay=weight_decay))
+  return optax.chain(*parts), sched
