@@ -65,7 +65,7 @@ def make_update_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation,
       return loss, (aux, nnx.state(model, nnx.RngState))
 
     (loss, (aux, new_rng)), grads = jax.value_and_grad(f, has_aux=True)(trainable)
-    grad_norm = optax.global_norm(grads)
+    grad_norm = optax.tree_utils.tree_norm(grads)
     ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
     grads = jax.tree.map(lambda g: jnp.where(ok, g, 0.0), grads)
     updates, new_opt = tx.update(grads, opt_state, trainable)
