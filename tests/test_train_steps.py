@@ -130,7 +130,6 @@ def test_repeat_groups_keeps_images_separate():
   rep = pipeline.repeat_groups(prompt, 3)
   assert rep["input_ids_bt"].shape[0] == 6
   np.testing.assert_array_equal(rep["gt_action_b2"][:3], np.tile([[1, 1]], (3, 1)))
-  np.testing.assert_array_equal(rep["pixel_values_np"][16:32], prompt["pixel_values_np"][:16])
-  np.testing.assert_array_equal(rep["pixel_values_np"][48:64], prompt["pixel_values_np"][16:32])
-  np.testing.assert_array_equal(np.unique(rep["image_segment_n"]), np.arange(6))
+  np.testing.assert_array_equal(rep["pixel_values_np"][1], prompt["pixel_values_np"][0])
+  np.testing.assert_array_equal(rep["pixel_values_np"][4], prompt["pixel_values_np"][1])
   assert rep["position_ids_3bt"].shape == (3, 6, prompt["input_ids_bt"].shape[1])

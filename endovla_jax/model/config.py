@@ -29,7 +29,7 @@ class VisionConfig:
   depth: int = 32
   embed_dim: int = 1280
   num_heads: int = 16
-  mlp_ratio: float = 4.0
+  mlp_ratio: int = 4
   in_channels: int = 3
   patch_size: int = 14
   temporal_patch_size: int = 2
@@ -49,7 +49,7 @@ class VisionConfig:
 
   @property
   def mlp_dim(self) -> int:
-    return int(self.embed_dim * self.mlp_ratio)
+    return self.embed_dim * self.mlp_ratio
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,10 +125,13 @@ class Qwen2VLConfig:
     eos = tc.get("eos_token_id", d.get("eos_token_id"))
     eos = tuple(eos) if isinstance(eos, (list, tuple)) else ((eos,) if eos is not None else ())
     pad = tc.get("pad_token_id", d.get("pad_token_id"))
+    bos = tc.get("bos_token_id", d.get("bos_token_id"))
+    if pad is None:  # Qwen checkpoints leave pad unset and pad with <|endoftext|>, which is their bos id
+      pad = bos if bos is not None else (eos[-1] if eos else 0)
     return cls(
         vision=VisionConfig(
             depth=vc["depth"], embed_dim=vc["embed_dim"], num_heads=vc["num_heads"],
-            mlp_ratio=float(vc["mlp_ratio"]), in_channels=vc["in_channels"], patch_size=vc["patch_size"],
+            mlp_ratio=int(vc["mlp_ratio"]), in_channels=vc["in_channels"], patch_size=vc["patch_size"],
             temporal_patch_size=vc["temporal_patch_size"], spatial_merge_size=vc["spatial_merge_size"],
             out_hidden_size=vc["hidden_size"],
             rope_theta=float((vc.get("rope_parameters") or {}).get("rope_theta", 10000.0))),
@@ -142,8 +145,7 @@ class Qwen2VLConfig:
             max_position_embeddings=tc.get("max_position_embeddings", 32768)),
         image_token_id=d["image_token_id"], video_token_id=d["video_token_id"],
         vision_start_token_id=d["vision_start_token_id"], vision_end_token_id=d["vision_end_token_id"],
-        eos_token_ids=eos, pad_token_id=pad if pad is not None else (eos[-1] if eos else 0),
-        bos_token_id=tc.get("bos_token_id", d.get("bos_token_id")),
+        eos_token_ids=eos, pad_token_id=pad, bos_token_id=bos,
         tie_word_embeddings=bool(d.get("tie_word_embeddings", tc.get("tie_word_embeddings", False))),
         dtype=dtype, param_dtype=param_dtype)
 
@@ -180,8 +182,19 @@ class Qwen2VLConfig:
     _check_architecture(d, cfg_path)
     # Normalise through transformers so defaults omitted from the file (and old `rope_scaling`) resolve as in HF.
     from transformers import Qwen2VLConfig as HFQwen2VLConfig
-    return cls.from_hf(HFQwen2VLConfig(**{k: v for k, v in d.items() if k != "model_type"}),
-                       dtype=dtype, param_dtype=param_dtype)
+    cfg = cls.from_hf(HFQwen2VLConfig(**{k: v for k, v in d.items() if k != "model_type"}),
+                      dtype=dtype, param_dtype=param_dtype)
+    # Hub checkpoints keep the full stop list ([<|im_end|>, <|endoftext|>]) and the pad id in generation_config.json.
+    gen_path = os.path.join(path, "generation_config.json")
+    if os.path.isfile(gen_path):
+      with open(gen_path) as f:
+        gen = json.load(f)
+      eos = gen.get("eos_token_id")
+      if eos is not None:
+        cfg = cfg.replace(eos_token_ids=tuple(eos) if isinstance(eos, list) else (eos,))
+      if gen.get("pad_token_id") is not None:
+        cfg = cfg.replace(pad_token_id=gen["pad_token_id"])
+    return cfg
 
 
 def _check_architecture(d: dict, where: str) -> None:
@@ -212,7 +225,7 @@ def qwen2vl_7b(**kwargs) -> Qwen2VLConfig:
 
 def tiny(vocab_size: int, *, image_token_id: int, video_token_id: int, vision_start_token_id: int,
          vision_end_token_id: int, eos_token_ids: tuple[int, ...], pad_token_id: int, bos_token_id: int | None = None,
-         num_layers: int = 2, **kwargs) -> Qwen2VLConfig:
+         num_layers: int = 2, tie_word_embeddings: bool = True, **kwargs) -> Qwen2VLConfig:
   """Same architecture at CPU-trainable size: ViT depth 2 x 64 wide, decoder hidden 128 (4 heads of 32, 2 KV)."""
   return Qwen2VLConfig(
       vision=VisionConfig(depth=2, embed_dim=64, num_heads=4, out_hidden_size=128),
@@ -221,4 +234,4 @@ def tiny(vocab_size: int, *, image_token_id: int, video_token_id: int, vision_st
                       max_position_embeddings=4096),
       image_token_id=image_token_id, video_token_id=video_token_id, vision_start_token_id=vision_start_token_id,
       vision_end_token_id=vision_end_token_id, eos_token_ids=tuple(eos_token_ids), pad_token_id=pad_token_id,
-      bos_token_id=bos_token_id, tie_word_embeddings=True, **kwargs)
+      bos_token_id=bos_token_id, tie_word_embeddings=tie_word_embeddings, **kwargs)

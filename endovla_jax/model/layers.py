@@ -50,7 +50,8 @@ class Linear(nnx.Module):
     self.dtype = dtype
     self.kernel = nnx.Param(init_std * jax.random.normal(rngs.params(), (in_features, out_features), param_dtype))
     self.bias = nnx.Param(jnp.zeros((out_features,), param_dtype)) if use_bias else None
-    self.lora: LoRA | None = None
+    # Declared data (not static) so `endovla_jax.model.lora.apply_lora` can attach a LoRA module later.
+    self.lora: LoRA | None = nnx.data(None)
 
   def __call__(self, x: Array) -> Array:
     x = x.astype(self.dtype)

@@ -16,6 +16,8 @@ takes arrays only and retraces only when shapes change):
                                       flattened batch, as the image tokens appear)
   image_pos_hw_n2     int32 (N, 2)   per-patch 2D rotary ids     } from `rope.vision_patch_inputs(grid_thw)`;
   image_segment_n     int32 (N,)     per-patch image id, -1 = pad } padding patches allow bucketing N
+  (or, for I images of one size, the stacked layout (I, P, 1176) / (I, P, 2) / (I, P): per-image attention,
+  no N x N mask; `image_inputs(grid_thw, stacked=True)`; the usual case of 400x400 endoscope frames)
 Padding patches must come in whole 2x2 merge windows after the real ones: their merged tokens are simply never
 gathered. The image features are scattered into the token embeddings by a cumulative-sum index over the
 image-token mask (no boolean indexing), so the number of image tokens in `input_ids_bt` must equal the number of
@@ -48,7 +50,7 @@ from flax import nnx
 
 from endovla_jax.model.config import Qwen2VLConfig
 from endovla_jax.model.layers import Linear
-from endovla_jax.model.rope import text_position_ids, vision_patch_inputs
+from endovla_jax.model.rope import stacked_vision_patch_inputs, text_position_ids, vision_patch_inputs
 from endovla_jax.model.text import KVCache, TextModel
 from endovla_jax.model.vision import VisionTower
 
@@ -66,7 +68,7 @@ class Qwen2VL(nnx.Module):
         cfg.text.hidden_size, cfg.text.vocab_size, use_bias=False, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
 
   def encode_images(self, pixel_values_np: Array, image_pos_hw_n2: Array, image_segment_n: Array) -> Array:
-    """Patches (N, 1176) -> merged visual tokens (N / merge^2, D) in the compute dtype."""
+    """Patches (N, 1176) or (I, P, 1176) -> merged visual tokens (N / merge^2, D) in the compute dtype."""
     return self.visual(pixel_values_np, image_pos_hw_n2, image_segment_n).astype(self.cfg.compute_dtype)
 
   def embed(self, input_ids_bt: Array, image_embeds_md: Array | None = None) -> Array:
@@ -121,8 +123,12 @@ class Qwen2VL(nnx.Module):
     return logits_btv if kv_cache is None else (logits_btv, cache)
 
 
-def image_inputs(image_grid_thw: np.ndarray, spatial_merge_size: int = 2,
-                 num_patches: int | None = None) -> dict[str, np.ndarray]:
-  """Host helper: the per-patch arrays of a batch's images, keyed as `Qwen2VL.__call__` arguments."""
-  pos, seg = vision_patch_inputs(image_grid_thw, spatial_merge_size, num_patches)
+def image_inputs(image_grid_thw: np.ndarray, spatial_merge_size: int = 2, num_patches: int | None = None,
+                 stacked: bool = False) -> dict[str, np.ndarray]:
+  """Host helper: the per-patch arrays of a batch's images, keyed as `Qwen2VL.__call__` arguments (packed
+  layout, optionally padded to `num_patches`; or `stacked` for equal-size images, see `vision`)."""
+  if stacked:
+    pos, seg = stacked_vision_patch_inputs(image_grid_thw, spatial_merge_size)
+  else:
+    pos, seg = vision_patch_inputs(image_grid_thw, spatial_merge_size, num_patches)
   return {"image_pos_hw_n2": pos, "image_segment_n": seg}

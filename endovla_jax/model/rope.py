@@ -2,7 +2,8 @@
 
 Host side (numpy, shape-dependent, run by the processor / data pipeline):
   `get_rope_index`      -> decoder position ids (3, B, T) and rope deltas (B,), as transformers' `get_rope_index`.
-  `vision_patch_inputs` -> per-patch (h, w) rotary ids in 2x2 merge-window order and per-patch image ids.
+  `vision_patch_inputs` -> per-patch (h, w) rotary ids in 2x2 merge-window order and per-patch image ids
+                           (packed layout; `stacked_vision_patch_inputs` for equal-size images).
 Device side (jnp, jittable):
   `text_position_ids`, `mrope_cos_sin`, `vision_cos_sin`, `apply_rotary`.
 """
@@ -72,6 +73,17 @@ def get_rope_index(input_ids_bt: np.ndarray, image_grid_thw: np.ndarray | None, 
   return position_ids, deltas
 
 
+def stacked_vision_patch_inputs(image_grid_thw: np.ndarray,
+                                spatial_merge_size: int = 2) -> tuple[np.ndarray, np.ndarray]:
+  """For I images of one grid: rotary ids (I, P, 2) and image ids (I, P) of zeros (the per-image layout; pixels
+  reshape from (I * P, 1176) to (I, P, 1176))."""
+  grids = np.asarray(image_grid_thw).reshape(-1, 3)
+  if len(grids) == 0 or (grids != grids[0]).any():
+    raise ValueError(f"stacked layout needs at least one image and all grids equal, got {grids.tolist()}")
+  pos_p2, _ = vision_patch_inputs(grids[:1], spatial_merge_size)
+  return np.broadcast_to(pos_p2, (len(grids),) + pos_p2.shape).copy(), np.zeros((len(grids), len(pos_p2)), np.int32)
+
+
 def vision_patch_inputs(image_grid_thw: np.ndarray, spatial_merge_size: int = 2,
                         num_patches: int | None = None) -> tuple[np.ndarray, np.ndarray]:
   """Per-patch 2D rotary ids (N, 2) = (row, col) in merge-window order and image ids (N,) for block attention.
@@ -128,9 +140,9 @@ def mrope_cos_sin(position_ids_3bt: Array, head_dim: int, theta: float,
 
 
 def vision_cos_sin(pos_hw_n2: Array, head_dim: int, theta: float) -> tuple[Array, Array]:
-  """2D axial RoPE cos/sin (N, head_dim) in fp32: a quarter of the frequencies each for rows, then columns."""
+  """2D axial RoPE cos/sin (..., N, head_dim) in fp32: rows' frequencies, then columns', then both again."""
   freqs_n2f = pos_hw_n2.astype(jnp.float32)[..., None] * _inv_freq(head_dim // 2, theta)
-  freqs_nf = freqs_n2f.reshape(freqs_n2f.shape[0], -1)
+  freqs_nf = freqs_n2f.reshape(*freqs_n2f.shape[:-2], -1)
   emb = jnp.concatenate([freqs_nf, freqs_nf], axis=-1)
   return jnp.cos(emb), jnp.sin(emb)
 

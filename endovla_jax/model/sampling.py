@@ -29,12 +29,17 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx, struct
+
+from endovla_jax.data.prompts import PROMPT_TYPES
+from endovla_jax.model.rope import text_position_ids
+from endovla_jax.model.text import init_cache
+from endovla_jax.rl import grammar
 
 Array = jax.Array
 # step_fn(cache, tokens_b, step) -> (logits_bv, cache): feed token `step - 1` of every row, get logits of `step`.
@@ -46,9 +51,11 @@ class SamplingConfig:
   """Static sampling settings (part of the compile key).
 
   temperature 0 means greedy (argmax). top_k 0 and top_p 1.0 switch those filters off. Filters apply in
-  transformers' order: grammar mask, temperature, top-k, top-p.
+  transformers' order: grammar mask, EOS ban before `min_new_tokens`, temperature, top-k, top-p.
   """
   max_new_tokens: int = 20
+  min_new_tokens: int = 0
+  exit_check_interval: int = 4  # decode steps between tests for "all rows finished" (see `decode`)
   temperature: float = 1.0
   top_k: int = 0
   top_p: float = 1.0
@@ -56,6 +63,10 @@ class SamplingConfig:
   def __post_init__(self):
     if self.max_new_tokens < 1:
       raise ValueError(f"SamplingConfig.max_new_tokens must be >= 1, got {self.max_new_tokens}")
+    if self.exit_check_interval < 1:
+      raise ValueError(f"SamplingConfig.exit_check_interval must be >= 1, got {self.exit_check_interval}")
+    if not 0 <= self.min_new_tokens <= self.max_new_tokens:
+      raise ValueError(f"SamplingConfig.min_new_tokens must be in [0, max_new_tokens], got {self.min_new_tokens}")
     if self.temperature < 0:
       raise ValueError(f"SamplingConfig.temperature must be >= 0 (0 = greedy), got {self.temperature}")
     if self.top_k < 0:
@@ -73,14 +84,22 @@ class Constraint:
   """A token-level DFA that every row must follow (grammar-constrained decoding).
 
   `allowed_fn(table, state) -> bool[vocab]` and `advance_fn(table, state, token) -> state` act on one row's
-  int32 state (vmapped here); `table` is a pytree of arrays (a jit argument, not a baked-in constant), `start`
-  the initial state. The grammar must allow an EOS token once the answer is complete, or rows stop only at
-  max_new_tokens. `endovla_jax.rl.grammar` builds these for the answer formats.
+  int32 state (vmapped here); `table` is a pytree of arrays (a jit argument, not a baked-in constant) and
+  `start_b` the initial state of each row (rows may follow different formats). The grammar must allow an EOS
+  token once the answer is complete, or rows stop only at max_new_tokens. `grammar_constraint` builds one from
+  `endovla_jax.rl.grammar`.
   """
   table: Any
-  start: int = struct.field(pytree_node=False)
+  start_b: Array
   allowed_fn: Callable[[Any, Array], Array] = struct.field(pytree_node=False)
   advance_fn: Callable[[Any, Array, Array], Array] = struct.field(pytree_node=False)
+
+
+def grammar_constraint(answer_grammar: grammar.Grammar, prompt_types: Sequence[str | int]) -> Constraint:
+  """The answer-format constraint for rows of the given prompt types (names in PROMPT_TYPES or their indices)."""
+  index_b = [PROMPT_TYPES.index(p) if isinstance(p, str) else int(p) for p in prompt_types]
+  start_b = grammar.start_state(answer_grammar, jnp.asarray(index_b, jnp.int32))
+  return Constraint(answer_grammar.table_sv, start_b, grammar.allowed_mask, grammar.advance)
 
 
 class SampleOutput(NamedTuple):
@@ -137,7 +156,8 @@ def decode(step_fn: StepFn, logits0_bv: Array, cache: Any, key: Array, config: S
   """Samples up to `config.max_new_tokens` tokens per row, given the logits after the prompt (traceable).
 
   `logits0_bv` are the logits at the last prompt position. Token i is drawn with `fold_in(key, i)`. The loop
-  calls `step_fn` at most max_new_tokens - 1 times and exits once every row is finished.
+  calls `step_fn` at most `decode_steps(config)` times and exits at the first chunk boundary after every row
+  is finished.
   """
   b = logits0_bv.shape[0]
   n = config.max_new_tokens
@@ -149,6 +169,9 @@ def decode(step_fn: StepFn, logits0_bv: Array, cache: Any, key: Array, config: S
     if constraint is not None:
       allowed_bv = jax.vmap(constraint.allowed_fn, in_axes=(None, 0))(constraint.table, state_b)
       masked_bv = jnp.where(allowed_bv, logits_bv, -jnp.inf)
+    if config.min_new_tokens > 0:
+      is_eos_v = jnp.isin(jnp.arange(logits_bv.shape[-1]), eos_e)
+      masked_bv = jnp.where(is_eos_v & (i < config.min_new_tokens), -jnp.inf, masked_bv)
     processed_bv = process_logits(masked_bv, config)
     if config.greedy:
       tokens_b = jnp.argmax(processed_bv, axis=-1).astype(jnp.int32)
@@ -169,22 +192,159 @@ def decode(step_fn: StepFn, logits0_bv: Array, cache: Any, key: Array, config: S
     return (tok_bn.at[:, i].set(tokens_b), logp_bn.at[:, i].set(logp_b), slogp_bn.at[:, i].set(slogp_b),
             mask_bn.at[:, i].set(live_b.astype(jnp.int32)))
 
-  bufs = (jnp.full((b, n), pad_id, jnp.int32), jnp.zeros((b, n), jnp.float32), jnp.zeros((b, n), jnp.float32),
-          jnp.zeros((b, n), jnp.int32))
-  state0_b = jnp.full((b,), constraint.start if constraint is not None else 0, jnp.int32)
+  # Steps run in chunks of `exit_check_interval` with a static trip count; only between chunks does the loop test
+  # whether every row is done. On GPU each dynamic loop test is a device-to-host sync that stalls kernel launches.
+  k = config.exit_check_interval
+  slots = 1 + decode_steps(config)
+  bufs = (jnp.full((b, slots), pad_id, jnp.int32), jnp.zeros((b, slots), jnp.float32),
+          jnp.zeros((b, slots), jnp.float32), jnp.zeros((b, slots), jnp.int32))
+  state0_b = (jnp.zeros((b,), jnp.int32) if constraint is None
+              else jnp.broadcast_to(jnp.asarray(constraint.start_b, jnp.int32), (b,)))
   tokens_b, logp_b, slogp_b, live_b, done_b, state_b = choose(0, logits0_bv, jnp.zeros((b,), bool), state0_b)
   bufs = record(bufs, 0, tokens_b, logp_b, slogp_b, live_b)
 
-  def cond(carry):
-    i, _, done_b, *_ = carry
-    return (i < n) & ~jnp.all(done_b)
-
-  def body(carry):
-    i, tokens_b, done_b, state_b, cache, bufs = carry
+  def step(i, carry):
+    tokens_b, done_b, state_b, cache, bufs = carry
     logits_bv, cache = step_fn(cache, tokens_b, i)
-    tokens_b, logp_b, slogp_b, live_b, done_b, state_b = choose(i, logits_bv, done_b, state_b)
-    return i + 1, tokens_b, done_b, state_b, cache, record(bufs, i, tokens_b, logp_b, slogp_b, live_b)
+    # Steps past max_new_tokens (the tail of the last chunk) count as finished: masked out, sliced off below.
+    tokens_b, logp_b, slogp_b, live_b, done_b, state_b = choose(i, logits_bv, done_b | (i >= n), state_b)
+    return tokens_b, done_b, state_b, cache, record(bufs, i, tokens_b, logp_b, slogp_b, live_b)
 
-  carry = (jnp.asarray(1, jnp.int32), tokens_b, done_b, state_b, cache, bufs)
-  _, _, done_b, _, _, (tok_bn, logp_bn, slogp_bn, mask_bn) = jax.lax.while_loop(cond, body, carry)
-  return SampleOutput(tok_bn, logp_bn, slogp_bn, mask_bn, done_b)
+  def cond(carry):
+    c, (_, done_b, *_) = carry
+    return (c < decode_steps(config) // k) & ~jnp.all(done_b)
+
+  def chunk(carry):
+    c, inner = carry
+    # Static bounds: a known trip count, so XLA runs the chunk without a host round trip.
+    return c + 1, jax.lax.fori_loop(0, k, lambda j, inner: step(1 + c * k + j, inner), inner)
+
+  carry = (jnp.asarray(0, jnp.int32), (tokens_b, done_b, state_b, cache, bufs))
+  _, (_, done_b, _, _, bufs) = jax.lax.while_loop(cond, chunk, carry)
+  tok_bn, logp_bn, slogp_bn, mask_bn = (x[:, :n] for x in bufs)
+  finished_b = jnp.any(jnp.isin(tok_bn, eos_e) & (mask_bn > 0), axis=1)
+  return SampleOutput(tok_bn, logp_bn, slogp_bn, mask_bn, finished_b)
+
+
+def decode_steps(config: SamplingConfig) -> int:
+  """How many times `decode` may call `step_fn` (max_new_tokens - 1, rounded up to whole chunks): a KV cache
+  needs prompt length + this many slots."""
+  k = config.exit_check_interval
+  return -(-(config.max_new_tokens - 1) // k) * k
+
+
+# --- Qwen2-VL ------------------------------------------------------------------------------------------------
+
+_BATCH_KEYS = ("input_ids_bt", "attention_mask_bt", "position_ids_3bt", "pixel_values_np", "image_pos_hw_n2",
+               "image_segment_n")
+_IMAGE_KEYS = _BATCH_KEYS[2:]
+
+
+class Sampler:
+  """A Qwen2-VL model bound to a `SamplingConfig`: `sampler(batch, key)` -> `SampleOutput`.
+
+  The model is split once; its state is kept as a flat list of arrays so a call costs one jit dispatch (an
+  `nnx.State` pytree of a few hundred variables takes milliseconds to flatten, a GraphDef tens of milliseconds
+  to hash). Pass `state=` to sample from new weights of the same structure (e.g. after a GRPO update).
+  """
+
+  def __init__(self, model: nnx.Module | tuple[nnx.GraphDef, nnx.State], config: SamplingConfig):
+    graphdef, state = model if isinstance(model, tuple) else nnx.split(model)
+    self.graphdef, self.config = graphdef, config
+    self._leaves, self._treedef = jax.tree.flatten(state)
+    self._fn = _generate_fn(graphdef, self._treedef, config)
+
+  def __call__(self, batch: dict[str, Any], key: Array, *, constraint: Constraint | None = None,
+               state: nnx.State | None = None) -> SampleOutput:
+    """Samples completions for a left-padded prompt batch.
+
+    `batch` holds `input_ids_bt`, `attention_mask_bt` and, with images, `position_ids_3bt` (from
+    `rope.get_rope_index`), `pixel_values_np`, `image_pos_hw_n2`, `image_segment_n` (see `qwen2vl`), plus
+    optionally the host `image_grid_thw`; other keys are ignored. Host (numpy) masks are checked for left padding.
+    """
+    leaves = self._leaves
+    if state is not None:
+      leaves, treedef = jax.tree.flatten(state)
+      if treedef != self._treedef:
+        raise ValueError("Sampler: `state` does not have the structure of the model the sampler was built with")
+    return self._fn(leaves, _device_arrays(batch), key, constraint, _uniform_image_count(batch))
+
+
+def generate(model: nnx.Module | tuple[nnx.GraphDef, nnx.State], batch: dict[str, Any], key: Array,
+             config: SamplingConfig, *, constraint: Constraint | None = None) -> SampleOutput:
+  """One-off `Sampler(model, config)(batch, key)`; build a `Sampler` once on hot paths."""
+  return Sampler(model, config)(batch, key, constraint=constraint)
+
+
+def _device_arrays(batch: dict[str, Any]) -> dict[str, Array]:
+  for k in _BATCH_KEYS[:2]:
+    if batch.get(k) is None:
+      raise ValueError(f"sampler: batch needs {k!r}, got keys {sorted(batch)}")
+  if batch.get("pixel_values_np") is not None and any(batch.get(k) is None for k in _IMAGE_KEYS):
+    raise ValueError(f"sampler: a batch with pixel_values_np needs {_IMAGE_KEYS}, got keys {sorted(batch)}")
+  mask = batch["attention_mask_bt"]
+  if isinstance(mask, np.ndarray) and not mask[:, -1].all():
+    bad = np.flatnonzero(mask[:, -1] == 0).tolist()
+    raise ValueError(f"sampler: prompts must be left-padded; rows {bad} have attention_mask_bt[:, -1] == 0")
+  return {k: jnp.asarray(batch[k]) for k in _BATCH_KEYS if batch.get(k) is not None}
+
+
+def _uniform_image_count(batch: dict[str, Any]) -> int:
+  """Number of images when all have the same patch count and none are padding, else 0 (static, host side).
+
+  Read from the host `image_grid_thw` when given, else from `image_segment_n` (a device array is fetched)."""
+  if batch.get("pixel_values_np") is None:
+    return 0
+  n_patches = batch["pixel_values_np"].shape[0]
+  grid = batch.get("image_grid_thw")
+  if grid is not None:
+    sizes = np.prod(np.asarray(grid).reshape(-1, 3), axis=1)
+  else:
+    segment_n = np.asarray(batch["image_segment_n"])
+    sizes = np.bincount(segment_n[segment_n >= 0])
+  if len(sizes) == 0 or (sizes != sizes[0]).any() or sizes.sum() != n_patches:
+    return 0
+  return len(sizes)
+
+
+def _encode_images(model: nnx.Module, arrays: dict[str, Array], n_images: int) -> Array:
+  """Visual tokens (M, D). Same-size images run as a batch of per-image towers (attention cost N_i^2 each)
+  rather than one block-diagonal N^2 attention over the whole batch, which is quadratic in the batch size."""
+  px_nf, pos_n2, seg_n = arrays["pixel_values_np"], arrays["image_pos_hw_n2"], arrays["image_segment_n"]
+  if not n_images:
+    return model.encode_images(px_nf, pos_n2, seg_n)
+  per = lambda x: x.reshape((n_images, x.shape[0] // n_images) + x.shape[1:])
+  embeds_imd = jax.vmap(model.encode_images)(per(px_nf), per(pos_n2), per(seg_n))
+  return embeds_imd.reshape(-1, embeds_imd.shape[-1])
+
+
+@functools.cache
+def _generate_fn(graphdef: nnx.GraphDef, treedef: Any, config: SamplingConfig):
+  """The jitted prefill + decode for one model graph and sampling config (jit specialises on shapes)."""
+
+  def run(leaves, arrays, key, constraint, n_images):
+    model = nnx.merge(graphdef, jax.tree.unflatten(treedef, leaves))
+    model.eval()  # LoRA dropout off: sampling is inference (the merged copy is local to this trace)
+    cfg = model.cfg
+    ids_bt, mask_bt = arrays["input_ids_bt"].astype(jnp.int32), arrays["attention_mask_bt"].astype(jnp.int32)
+    b, t = ids_bt.shape
+    pos_3bt = arrays.get("position_ids_3bt")
+    pos_3bt = text_position_ids(mask_bt) if pos_3bt is None else pos_3bt.astype(jnp.int32)
+    # Later tokens continue after the prompt's largest position: pos = n_valid + delta + j (transformers).
+    delta_b = jnp.max(pos_3bt, axis=(0, 2)) + 1 - jnp.sum(mask_bt, axis=1)
+    cache = init_cache(cfg.text, b, t + decode_steps(config), dtype=cfg.compute_dtype, rope_delta_b=delta_b)
+    image_embeds_md = _encode_images(model, arrays, n_images) if "pixel_values_np" in arrays else None
+    x_btd = model.embed(ids_bt, image_embeds_md)
+    hidden_btd, cache = model.decode(x_btd, mask_bt, pos_3bt, kv_cache=cache, cache_index=0)
+    logits0_bv = model.logits(hidden_btd[:, -1])
+    ones_b1 = jnp.ones((b, 1), jnp.int32)
+
+    def step_fn(cache, tokens_b, i):
+      x_b1d = model.embed(tokens_b[:, None])
+      hidden_b1d, cache = model.decode(x_b1d, ones_b1, kv_cache=cache, cache_index=t + i - 1)
+      return model.logits(hidden_b1d[:, 0]), cache
+
+    return decode(step_fn, logits0_bv, cache, key, config, eos_ids=tuple(cfg.eos_token_ids),
+                  pad_id=cfg.pad_token_id, constraint=constraint)
+
+  return jax.jit(run, static_argnums=4)

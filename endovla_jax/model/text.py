@@ -62,7 +62,7 @@ class Attention(nnx.Module):
     self.v_proj = Linear(d, cfg.num_kv_heads * hd, **kw)
     self.o_proj = Linear(cfg.num_heads * hd, d, use_bias=False, **kw)
 
-  def project_kv(self, x_btd: Array, cos_btk: Array, sin_btk: Array) -> tuple[Array, Array, Array]:
+  def project_qkv(self, x_btd: Array, cos_btk: Array, sin_btk: Array) -> tuple[Array, Array, Array]:
     b, t, _ = x_btd.shape
     q = self.q_proj(x_btd).reshape(b, t, self.num_heads, self.head_dim)
     k = self.k_proj(x_btd).reshape(b, t, self.num_kv_heads, self.head_dim)
@@ -128,7 +128,7 @@ class TextModel(nnx.Module):
       new_k, new_v = kv_cache.k_lbsnh, kv_cache.v_lbsnh
     for i, layer in enumerate(self.layers):
       h = layer.input_layernorm(x_btd)
-      q, k, v = layer.self_attn.project_kv(h, cos, sin)
+      q, k, v = layer.self_attn.project_qkv(h, cos, sin)
       if kv_cache is not None:
         zero = jnp.zeros((), jnp.int32)
         new_k = jax.lax.dynamic_update_slice(new_k, k.astype(new_k.dtype)[None], (i, zero, cache_index, zero, zero))

@@ -5,6 +5,7 @@ model.safetensors + tokenizer files + preprocessor_config.json), so every code p
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -17,7 +18,7 @@ from flax import nnx
 from endovla_jax.model import config as C
 from endovla_jax.model.hf_io import save_pretrained
 from endovla_jax.model.qwen2vl import Qwen2VL
-from endovla_jax.model.tokenizer import save_tiny_preprocessor_config, save_tiny_tokenizer
+from endovla_jax.model.tokenizer import TINY_IMAGE_CONFIG, TINY_VOCAB_SIZE, save_tiny_processor, save_tiny_tokenizer
 
 # Bump when the tiny architecture, tokenizer or initialisation changes: cached checkpoints are keyed by it.
 TINY_VERSION = 1
@@ -28,12 +29,14 @@ def build_tiny_checkpoint(path: str | os.PathLike, *, seed: int = 0, num_layers:
   """Writes a random-initialised tiny Qwen2-VL checkpoint directory at `path` and returns it."""
   path = Path(path)
   path.mkdir(parents=True, exist_ok=True)
-  tokenizer = save_tiny_tokenizer(path)
-  kwargs = {} if max_pixels is None else {"max_pixels": max_pixels}
-  save_tiny_preprocessor_config(path, **kwargs)
-  vocab = tokenizer.get_vocab()
+  save_tiny_tokenizer(path)
+  image_config = TINY_IMAGE_CONFIG if max_pixels is None else dataclasses.replace(TINY_IMAGE_CONFIG,
+                                                                                   max_pixels=max_pixels)
+  save_tiny_processor(path, image_config)
+  from transformers import AutoTokenizer
+  vocab = AutoTokenizer.from_pretrained(str(path), local_files_only=True).get_vocab()  # ids as a user sees them
   eos = tuple(vocab[t] for t in ("<|im_end|>", "<|endoftext|>"))
-  cfg = C.tiny(len(tokenizer), image_token_id=vocab["<|image_pad|>"], video_token_id=vocab["<|video_pad|>"],
+  cfg = C.tiny(TINY_VOCAB_SIZE, image_token_id=vocab["<|image_pad|>"], video_token_id=vocab["<|video_pad|>"],
                vision_start_token_id=vocab["<|vision_start|>"], vision_end_token_id=vocab["<|vision_end|>"],
                eos_token_ids=eos, pad_token_id=vocab["<|endoftext|>"], bos_token_id=None, num_layers=num_layers)
   save_pretrained(Qwen2VL(cfg, rngs=nnx.Rngs(seed)), str(path))

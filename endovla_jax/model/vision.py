@@ -1,9 +1,12 @@
 """Qwen2-VL vision tower: patch embed (Conv3d as a matmul), ViT blocks with 2D RoPE, PatchMerger.
 
-All images of a batch are packed along one patch axis N (the order the image processor emits). Attention is full
-within an image and block-diagonal across images through a per-patch image id (`segment_n`, -1 = padding patch),
-so the tower is jittable for any mix of image sizes with a fixed N. The host-side inputs (`pos_hw_n2`,
-`segment_n`) come from `rope.vision_patch_inputs(image_grid_thw)`.
+Two layouts of the same computation (the host-side inputs come from `rope.vision_patch_inputs`):
+- packed: every image of a batch along one patch axis, pixels (N, 1176), rotary ids (N, 2), image ids (N,).
+  Attention is full within an image and block-diagonal across images through the image id (-1 = padding
+  patch), so any mix of image sizes jits with a fixed N; the score matrix is N x N.
+- stacked: I images of one size, pixels (I, P, 1176), rotary ids (I, P, 2), image ids (I, P) (all 0). Attention
+  runs per image (I x P x P scores), the efficient form for batches of equal-size frames.
+Either way the output is the merged tokens of all images in order, (N / 4, D) or (I * P / 4, D).
 """
 
 from __future__ import annotations
@@ -32,17 +35,18 @@ class VisionAttention(nnx.Module):
     self.proj = Linear(d, d, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
 
   def __call__(self, x_nd: Array, cos_nk: Array, sin_nk: Array, allowed_nn: Array) -> Array:
-    n, d = x_nd.shape
-    qkv = self.qkv(x_nd).reshape(n, 3, self.num_heads, d // self.num_heads)
-    q_nhk, k_nhk, v_nhk = qkv[:, 0], qkv[:, 1], qkv[:, 2]
+    """Leading axes of x (none, or images) are batch axes; allowed_nn masks keys per query."""
+    *lead, n, d = x_nd.shape
+    qkv = self.qkv(x_nd).reshape(*lead, n, 3, self.num_heads, d // self.num_heads)
+    q_nhk, k_nhk, v_nhk = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]
     # Rotary in fp32 as transformers' apply_rotary_pos_emb_vision, then back to the compute dtype.
     q_nhk = apply_rotary(q_nhk.astype(jnp.float32), cos_nk, sin_nk).astype(x_nd.dtype)
     k_nhk = apply_rotary(k_nhk.astype(jnp.float32), cos_nk, sin_nk).astype(x_nd.dtype)
-    scores_hnm = jnp.einsum("nhk,mhk->hnm", q_nhk, k_nhk).astype(jnp.float32) * (d // self.num_heads) ** -0.5
-    scores_hnm = jnp.where(allowed_nn[None], scores_hnm, jnp.finfo(jnp.float32).min)
-    probs_hnm = jax.nn.softmax(scores_hnm, axis=-1).astype(x_nd.dtype)
-    out_nhk = jnp.einsum("hnm,mhk->nhk", probs_hnm, v_nhk)
-    return self.proj(out_nhk.reshape(n, d))
+    scores = jnp.einsum("...nhk,...mhk->...hnm", q_nhk, k_nhk).astype(jnp.float32) * (d // self.num_heads) ** -0.5
+    scores = jnp.where(allowed_nn[..., None, :, :], scores, jnp.finfo(jnp.float32).min)
+    probs = jax.nn.softmax(scores, axis=-1).astype(x_nd.dtype)
+    out_nhk = jnp.einsum("...hnm,...mhk->...nhk", probs, v_nhk)
+    return self.proj(out_nhk.reshape(*lead, n, d))
 
 
 class VisionMlp(nnx.Module):
@@ -79,12 +83,13 @@ class PatchMerger(nnx.Module):
     self.mlp_2 = Linear(wide, cfg.out_hidden_size, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
 
   def __call__(self, x_nd: Array) -> Array:
-    x = self.ln_q(x_nd).reshape(x_nd.shape[0] // self.window, -1)
+    """(..., N, E) -> (all merged tokens, D): windows never straddle images, which hold whole windows."""
+    x = self.ln_q(x_nd).reshape(-1, self.window * x_nd.shape[-1])
     return self.mlp_2(jax.nn.gelu(self.mlp_0(x), approximate=False))
 
 
 class VisionTower(nnx.Module):
-  """pixel patches (N, 1176) -> merged visual tokens (N / 4, out_hidden_size)."""
+  """pixel patches, packed (N, 1176) or stacked (I, P, 1176) -> merged visual tokens (N / 4, out_hidden_size)."""
 
   def __init__(self, cfg: VisionConfig, *, dtype=jnp.float32, param_dtype=jnp.float32, rngs: nnx.Rngs):
     self.cfg = cfg
@@ -97,11 +102,11 @@ class VisionTower(nnx.Module):
     self.merger = PatchMerger(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
 
   def features(self, pixel_values_np: Array, pos_hw_n2: Array, segment_n: Array) -> Array:
-    """The last block's output (N, embed_dim), before the merger."""
+    """The last block's output (..., N, embed_dim), before the merger."""
     x_nd = self.patch_embed(pixel_values_np)
     cos_nk, sin_nk = vision_cos_sin(pos_hw_n2, self.cfg.head_dim, self.cfg.rope_theta)
     # Block-diagonal: padding patches (id -1) only see each other, so no real patch sees them.
-    allowed_nn = segment_n[:, None] == segment_n[None, :]
+    allowed_nn = segment_n[..., :, None] == segment_n[..., None, :]
     for block in self.blocks:
       x_nd = block(x_nd, cos_nk, sin_nk, allowed_nn)
     return x_nd

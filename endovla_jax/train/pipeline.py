@@ -300,21 +300,10 @@ def export(ctx: Context, model, phase: str, trainable: str) -> None:
 # ----------------------------------------------------------------------------------------------------------------
 
 def repeat_groups(batch: dict[str, np.ndarray], g: int) -> dict[str, np.ndarray]:
-  """Each prompt row repeated g times (rows b*g .. b*g+g-1); per-patch arrays repeated per image block."""
-  b = batch["input_ids_bt"].shape[0]
-  out = {}
-  for k, v in batch.items():
-    if k == "position_ids_3bt":
-      out[k] = np.repeat(v, g, axis=1)
-    elif k in ("pixel_values_np", "image_pos_hw_n2", "image_segment_n"):
-      per = v.reshape((b, -1) + v.shape[1:])  # one image per prompt, same size: (B, N, ...)
-      rep = np.repeat(per, g, axis=0)
-      if k == "image_segment_n":  # image ids must stay distinct per row (block-diagonal attention)
-        rep = np.broadcast_to(np.arange(b * g)[:, None], rep.shape).astype(np.int32)
-      out[k] = rep.reshape((-1,) + v.shape[1:])
-    else:
-      out[k] = np.repeat(v, g, axis=0)
-  return out
+  """Each prompt row repeated g times (rows b*g .. b*g+g-1), its image too (stacked layout: one per row)."""
+  if "pixel_values_np" in batch and batch["pixel_values_np"].ndim != 3:
+    raise ValueError("repeat_groups needs the stacked image layout (one equal-size image per prompt)")
+  return {k: np.repeat(v, g, axis=1 if k == "position_ids_3bt" else 0) for k, v in batch.items()}
 
 
 def assemble_sequences(prompt: dict[str, np.ndarray], tokens_bn: np.ndarray, mask_bn: np.ndarray
