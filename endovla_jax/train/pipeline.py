@@ -78,7 +78,7 @@ def resolve_model_dir(cfg: TrainConfig) -> Path:
   return path
 
 
-def resolve_dataset_dir(cfg: TrainConfig) -> Path:
+def resolve_dataset_dir(cfg: TrainConfig, tasks: tuple[str, ...]) -> Path:
   """The JSONL dataset directory; for `data.source=sim` generate it once (cached by its generator settings)."""
   d = cfg.data
   if d.source == "jsonl":
@@ -87,12 +87,13 @@ def resolve_dataset_dir(cfg: TrainConfig) -> Path:
     return Path(d.path).expanduser()
   if d.source != "sim":
     raise ValueError(f"data.source={d.source!r}: expected 'sim' or 'jsonl'")
-  out = Path(d.path).expanduser() if d.path else Path(d.cache_dir) / f"sim-{d.size}-s{d.seed}-{d.frame_size}px"
+  name = f"sim-{d.size}-s{d.seed}-{d.frame_size}px-{'-'.join(tasks)}"
+  out = Path(d.path).expanduser() if d.path else Path(d.cache_dir).expanduser() / name
   if not (out / "train.jsonl").exists():
     # A subprocess: the generator sets the XLA CPU flags MJX needs before jax is imported, without slowing
     # the training computations of this process.
     cmd = [sys.executable, "-m", "endovla_jax.data.generate", f"size={d.size}", f"seed={d.seed}",
-           f"frame_size={d.frame_size}", f"out_dir={out}"]
+           f"frame_size={d.frame_size}", f"out_dir={out}", f"tasks=[{','.join(tasks)}]"]
     log.info("generating the simulator dataset: %s", " ".join(cmd))
     subprocess.run(cmd, check=True)
   return out
@@ -101,8 +102,8 @@ def resolve_dataset_dir(cfg: TrainConfig) -> Path:
 def build(cfg: TrainConfig, run_dir: Path) -> Context:
   model_dir = resolve_model_dir(cfg)
   processor = Processor.from_dir(model_dir, max_pixels=cfg.model.max_pixels)
-  data_dir = resolve_dataset_dir(cfg)
   tasks = TASK_SETS[cfg.task] if cfg.task in TASK_SETS else _bad("task", cfg.task, TASK_SETS)
+  data_dir = resolve_dataset_dir(cfg, tasks)
   splits = {}
   for split in D.SPLITS:
     s = D.load_split(str(data_dir), split, tasks=tasks, skip_invalid=cfg.data.skip_invalid)
