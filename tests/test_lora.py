@@ -187,3 +187,39 @@ def test_merged_weights_export_loads_in_transformers(base, trained, tmp_path):
   diff = np.abs(_logits(model, batch) - ref)[mask.astype(bool)].max()
   print(f"merged export max abs diff {diff:.3e}")
   assert diff <= 1e-4 * max(1.0, float(np.abs(ref).max()))
+
+
+def test_load_peft_round_trips_adapters_and_reports_mismatches(tmp_path):
+  from endovla_jax.model import lora
+  import json as _json
+  from safetensors.numpy import load_file, save_file
+  from endovla_jax.model import config as C
+  from endovla_jax.model.qwen2vl import Qwen2VL
+  cfg = C.tiny(64, image_token_id=60, video_token_id=58, vision_start_token_id=61, vision_end_token_id=62,
+               eos_token_ids=(63,), pad_token_id=59, num_layers=1)
+  src = Qwen2VL(cfg, rngs=nnx.Rngs(0))
+  lcfg = lora.LoRAConfig(rank=4, alpha=8.0, train_merger=True)
+  lora.apply_lora(src, lcfg, nnx.Rngs(1))
+  for path, v in nnx.iter_graph(src):
+    if isinstance(v, nnx.LoRAParam):
+      v[...] = jax.random.normal(jax.random.key(len(str(path))), v[...].shape)
+  src.visual.merger.ln_q.weight[...] = src.visual.merger.ln_q.weight[...] * 3.0
+  lora.export_peft(src, lcfg, str(tmp_path / "a"))
+  dst = Qwen2VL(cfg, rngs=nnx.Rngs(0))
+  got = lora.load_peft(dst, str(tmp_path / "a"), rngs=nnx.Rngs(2))
+  assert got.rank == 4 and got.alpha == 8.0 and got.train_merger
+  ids = jnp.arange(12, dtype=jnp.int32)[None] % 50
+  mask = jnp.ones_like(ids)
+  np.testing.assert_array_equal(np.asarray(src(ids, mask)), np.asarray(dst(ids, mask)))
+  np.testing.assert_array_equal(np.asarray(src.visual.merger.ln_q.weight[...]),
+                                np.asarray(dst.visual.merger.ln_q.weight[...]))
+  # A wrong shape and an unknown layer are both named.
+  t = load_file(str(tmp_path / "a" / "adapter_model.safetensors"))
+  key = next(k for k in t if k.endswith("q_proj.lora_A.weight"))
+  t[key] = np.zeros((3, 3), np.float32)
+  t["base_model.model.model.language_model.layers.9.mlp.up_proj.lora_A.weight"] = np.zeros((4, 128), np.float32)
+  (tmp_path / "b").mkdir()
+  save_file(t, str(tmp_path / "b" / "adapter_model.safetensors"))
+  (tmp_path / "b" / "adapter_config.json").write_text((tmp_path / "a" / "adapter_config.json").read_text())
+  with pytest.raises(ValueError, match=r"(?s)q_proj.lora_A.weight: shape \(3, 3\).*layers\.9\.mlp\.up_proj"):
+    lora.load_peft(Qwen2VL(cfg, rngs=nnx.Rngs(0)), str(tmp_path / "b"), rngs=nnx.Rngs(2))

@@ -125,3 +125,62 @@ def export_peft(model: Qwen2VL, cfg: LoRAConfig, path: str, *, base_model_name_o
   }
   with open(os.path.join(path, "adapter_config.json"), "w") as f:
     json.dump(adapter_config, f, indent=2)
+
+
+def load_peft(model: Qwen2VL, path: str, *, rngs: nnx.Rngs) -> LoRAConfig:
+  """Attaches the adapters of a PEFT directory (adapter_config.json + adapter_model.safetensors, as `export_peft`
+  or peft's `save_pretrained` write them) to `model` in place, and returns their LoRAConfig. Every tensor must
+  find its layer with the right shape, and every adapted layer needs both A and B: mismatches raise one error
+  listing them."""
+  from safetensors.numpy import load_file
+
+  from endovla_jax.model.hf_io import _entries
+  cfg_path, weights_path = os.path.join(path, "adapter_config.json"), os.path.join(path, "adapter_model.safetensors")
+  for p in (cfg_path, weights_path):
+    if not os.path.isfile(p):
+      raise FileNotFoundError(f"{p}: missing (expected a PEFT adapter directory)")
+  with open(cfg_path) as f:
+    ac = json.load(f)
+  if ac.get("peft_type") != "LORA" or ac.get("use_dora") or ac.get("use_rslora"):
+    raise ValueError(f"{cfg_path}: only plain LoRA adapters are supported (peft_type LORA, no DoRA / rsLoRA)")
+  tensors = load_file(weights_path)
+  prefix = "base_model.model."
+  linears = dict(_linears(model))
+  problems, seen = [], set()
+  for key in sorted(tensors):
+    m = re.fullmatch(rf"{re.escape(prefix)}(.+)\.lora_([AB])\.weight", key)
+    if m is None:
+      continue
+    name, which = m.groups()
+    linear = linears.get(name)
+    if linear is None:
+      problems.append(f"{key}: no Linear layer {name!r} in the model")
+      continue
+    if linear.lora is None:
+      linear.lora = LoRA(linear.in_features, linear.out_features, rank=int(ac["r"]), alpha=float(ac["lora_alpha"]),
+                         dropout=float(ac.get("lora_dropout") or 0.0), param_dtype=linear.kernel[...].dtype, rngs=rngs)
+    var = linear.lora.lora_a if which == "A" else linear.lora.lora_b
+    value = tensors[key].T
+    if value.shape != var[...].shape:
+      problems.append(f"{key}: shape {tensors[key].shape}, expected {var[...].shape[::-1]}")
+      continue
+    var[...] = jnp.asarray(value, var[...].dtype)
+    seen.add((name, which))
+  names = {n for n, _ in seen}
+  problems += [f"{n}: has lora_{w} but not lora_{'B' if w == 'A' else 'A'}" for n, w in seen
+               if (n, "B" if w == "A" else "A") not in seen]
+  merger = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix) and ".lora_" not in k}
+  if merger:
+    entries = {e.memory_name: e for e in _entries(model, nnx.All(nnx.Param, nnx.Not(nnx.LoRAParam))).values()}
+    for name, value in merger.items():
+      e = entries.get(name)
+      if e is None or tuple(value.shape) != tuple(e.hf_shape):
+        problems.append(f"{prefix}{name}: no parameter of shape {value.shape} with that name")
+        continue
+      e.var[...] = jnp.asarray(e.from_hf(value), e.var[...].dtype)
+  if problems:
+    raise ValueError(f"{weights_path}: cannot load onto the model:\n  " + "\n  ".join(problems))
+  if not names:
+    raise ValueError(f"{weights_path}: no LoRA tensors found (keys look like {next(iter(tensors), None)!r})")
+  return LoRAConfig(rank=int(ac["r"]), alpha=float(ac["lora_alpha"]), dropout=float(ac.get("lora_dropout") or 0.0),
+                    target_regex="|".join(re.escape(n) for n in sorted(names)), train_merger=bool(merger))

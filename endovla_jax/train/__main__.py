@@ -18,6 +18,8 @@ C.register()
 def main(cfg: DictConfig) -> None:
   from endovla_jax.train import pipeline, run_dir as R  # deferred: jax import after Hydra parsed the CLI
   logging.getLogger("endovla_jax").setLevel(logging.INFO)
+  for noisy in ("absl", "jax._src.xla_bridge", "matplotlib"):  # orbax logs every file it writes at INFO
+    logging.getLogger(noisy).setLevel(logging.WARNING)
   if OmegaConf.is_missing(cfg, "phase"):
     raise SystemExit("no phase chosen: add +phase=sft (or rft, dft, base) to the command line")
   out = Path(HydraConfig.get().runtime.output_dir)

@@ -19,10 +19,13 @@ import orbax.checkpoint as ocp
 class Checkpointer:
   """An orbax CheckpointManager over {state: pytree, meta: json} items, one directory per phase."""
 
-  def __init__(self, directory: str | Path, *, keep: int = 2, save_every: int = 0):
+  def __init__(self, directory: str | Path, *, keep: int = 2, save_every: int = 0, asynchronous: bool = False):
     self.directory = Path(directory).absolute()
+    # Synchronous by default: the state is small (adapters + their moments) and a kill right after `save`
+    # returns must still find the checkpoint finalized.
     options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
-                                           save_interval_steps=max(int(save_every), 1))
+                                           save_interval_steps=max(int(save_every), 1),
+                                           enable_async_checkpointing=asynchronous)
     self._mgr = ocp.CheckpointManager(self.directory, options=options, item_names=("state", "meta"))
 
   def latest_step(self) -> int | None:

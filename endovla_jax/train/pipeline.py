@@ -199,6 +199,8 @@ def _restore(ckpt: Checkpointer, trainable, opt_state, rng):
 
 
 def _save(ckpt: Checkpointer, step: int, trainable, opt_state, rng, it_state: IteratorState, key, *, force=False):
+  if ckpt.latest_step() == step:  # the periodic save already wrote this step
+    return
   meta = {"step": step, "iterator": dataclasses.asdict(it_state), "key": key_to_json(key),
           "model_rng": _rng_to_json(rng)}
   ckpt.save(step, (trainable, opt_state), meta, force=force)
@@ -373,7 +375,7 @@ def run_rft(ctx: Context, model) -> Any:
     idx = next(it)
     prompts = repeat_groups(batcher.batch(idx, padding_side="left"), rl.group_size)
     key_step = jax.random.fold_in(key, step)
-    out = generate((graphdef, nnx.State.merge(trainable, rng, frozen)), prompts, key_step, sampling,
+    out = generate((graphdef, nnx.merge_state(trainable, rng, frozen)), prompts, key_step, sampling,
                    constraint=constraint)
     total, terms = reward_fn(out.tokens_bn, out.mask_bn, prompts["gt_bbox_b4"], prompts["gt_action_b2"],
                              prompts["prompt_type_b"])

@@ -1,0 +1,166 @@
+"""The training app end to end on a tiny model and a tiny JSONL dataset: determinism, kill + resume, exports,
+eval.json, the reward-curve notebook, and a 2-run Hydra sweep collected into the paper's table."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from endovla_jax.data import dataset as D
+from endovla_jax.data.labels import action_for_box
+from endovla_jax.train import pipeline
+from endovla_jax.train import steps as S
+from endovla_jax.train.config import DataConfig, ModelConfig, OptimConfig, RLConfig, TrainConfig
+from endovla_jax.train.run_dir import read_metrics
+
+REPO = Path(__file__).resolve().parents[1]
+TIMING_KEYS = {"samples_per_s", "tokens_per_s", "rollout_s", "step_s"}
+
+
+def _write_dataset(root: Path, n_train: int = 12, n_eval: int = 4, seed: int = 0) -> Path:
+  """Pink discs on a dark-red background, labelled with the paper's rules (a stand-in for simulator frames)."""
+  rng = np.random.default_rng(seed)
+  (root / "frames").mkdir(parents=True)
+  for split, n in (("train", n_train), ("eval", n_eval)):
+    rows = []
+    for i in range(n):
+      img = np.full((400, 400, 3), (40, 20, 90), np.uint8)  # BGR
+      r = int(rng.integers(20, 40))
+      cx, cy = (int(v) for v in rng.integers(60, 340, 2))
+      cv2.circle(img, (cx, cy), r, (150, 120, 230), -1)
+      name = f"frames/{split}_{i:03d}.png"
+      cv2.imwrite(str(root / name), img)
+      box = [cx - r, cy - r, 2 * r + 1, 2 * r + 1]
+      rows.append(D.make_row(image=name, task="pp", bbox=box, action=action_for_box(box, (400, 400)), width=400,
+                             height=400, episode=f"{split}{i}"))
+    D.write_jsonl(str(root / f"{split}.jsonl"), rows)
+  return root
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory):
+  return _write_dataset(tmp_path_factory.mktemp("dataset"))
+
+
+def _cfg(dataset_dir: Path, phase: str = "sft", **kw) -> TrainConfig:
+  base = TrainConfig(
+      phase=phase, task="pp", prompt="mix", seed=0, log_every=1, checkpoint_every=2, eval_batch_size=8,
+      progress=False, model=ModelConfig(name="tiny"), data=DataConfig(source="jsonl", path=str(dataset_dir)),
+      sft=OptimConfig(lr=1e-3, schedule="cosine", batch_size=4, max_steps=4, trainable="lora"),
+      rft=OptimConfig(lr=1e-4, schedule="constant", batch_size=2, max_steps=2),
+      rl=RLConfig(max_new_tokens=8))
+  return dataclasses.replace(base, **kw)
+
+
+def _comparable(rows):
+  return [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in rows]
+
+
+def _adapter_tensors(run_dir: Path, phase: str = "sft") -> dict[str, np.ndarray]:
+  from safetensors.numpy import load_file
+  return load_file(str(run_dir / "adapters" / phase / "adapter_model.safetensors"))
+
+
+@pytest.fixture(scope="module")
+def sft_run(dataset_dir, tmp_path_factory):
+  run_dir = tmp_path_factory.mktemp("sft_run")
+  result = pipeline.run(_cfg(dataset_dir), run_dir)
+  return run_dir, result
+
+
+def test_sft_run_writes_everything(sft_run):
+  run_dir, result = sft_run
+  for name in ("metrics.jsonl", "eval.json", "predictions.jsonl", "curves_sft.png", "adapters/sft/adapter_config.json"):
+    assert (run_dir / name).exists(), name
+  metrics = json.loads((run_dir / "eval.json").read_text())["metrics"]
+  assert metrics["pp/ia/n"] == 4 and metrics["pp/ib/n"] == 4
+  assert 0.0 <= metrics["pp/ib/iou"] <= 1.0
+  rows = read_metrics(run_dir, "sft")
+  assert [r["step"] for r in rows] == [1, 2, 3, 4]
+  assert all(np.isfinite(r["loss"]) for r in rows)
+  assert result["metrics"] == metrics
+
+
+def test_same_seed_gives_identical_metrics(sft_run, dataset_dir, tmp_path):
+  run_dir, _ = sft_run
+  pipeline.run(dataclasses.replace(_cfg(dataset_dir), eval_at_end=False), tmp_path)
+  assert _comparable(read_metrics(tmp_path, "sft")) == _comparable(read_metrics(run_dir, "sft"))
+  a, b = _adapter_tensors(run_dir), _adapter_tensors(tmp_path)
+  assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_killed_run_resumes_bit_identically(sft_run, dataset_dir, tmp_path, monkeypatch):
+  run_dir, _ = sft_run
+  cfg = dataclasses.replace(_cfg(dataset_dir), eval_at_end=False)
+  real = S.make_update_step
+
+  def dying_update_step(*args, **kwargs):
+    step = real(*args, **kwargs)
+    calls = []
+
+    def wrapped(*a):
+      calls.append(1)
+      if len(calls) == 3:  # after the step-2 checkpoint, during step 3
+        raise KeyboardInterrupt("simulated kill")
+      return step(*a)
+    return wrapped
+
+  monkeypatch.setattr(S, "make_update_step", dying_update_step)
+  with pytest.raises(KeyboardInterrupt):
+    pipeline.run(cfg, tmp_path)
+  monkeypatch.setattr(S, "make_update_step", real)
+  assert (tmp_path / "checkpoints" / "sft" / "2").exists()
+  pipeline.run(dataclasses.replace(cfg, resume=True), tmp_path)
+  a, b = _adapter_tensors(run_dir), _adapter_tensors(tmp_path)
+  assert all(np.array_equal(a[k], b[k]) for k in a)
+  # The resumed run logged steps 3 and 4 once more: the curve still has each step once, equal to the original.
+  assert _comparable(read_metrics(tmp_path, "sft")) == _comparable(read_metrics(run_dir, "sft"))
+
+
+def test_rft_from_sft_run(sft_run, dataset_dir, tmp_path):
+  run_dir, _ = sft_run
+  result = pipeline.run(_cfg(dataset_dir, phase="rft", init_from=str(run_dir)), tmp_path)
+  rows = read_metrics(tmp_path, "rft")
+  assert [r["step"] for r in rows] == [1, 2]
+  for r in rows:
+    assert 0.0 <= r["reward/total"] <= 3.0 and r["kl"] >= 0.0 and 1 <= r["completion_length"] <= 8
+  assert (tmp_path / "adapters" / "rft" / "adapter_model.safetensors").exists()
+  assert "pp/ia/pr" in result["metrics"]
+
+
+def test_reward_curve_notebook_executes(sft_run, tmp_path):
+  import nbformat
+  from nbclient import NotebookClient
+  run_dir, _ = sft_run
+  nb = nbformat.read(str(REPO / "notebooks" / "reward_curves.ipynb"), as_version=4)
+  os.environ["ENDOVLA_RUN_DIRS"] = str(run_dir)
+  try:
+    NotebookClient(nb, timeout=300, kernel_name="python3",
+                   resources={"metadata": {"path": str(REPO / "notebooks")}}).execute()
+  finally:
+    del os.environ["ENDOVLA_RUN_DIRS"]
+  outputs = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
+  assert "rows" in outputs
+
+
+def test_sweep_of_two_tiny_runs_produces_the_table(dataset_dir, tmp_path):
+  env = dict(os.environ, PYTHONUNBUFFERED="1")
+  cmd = [sys.executable, "-m", "endovla_jax.train", "-m", "--config-dir", str(REPO / "sweeps"),
+         "+experiment=tiny_smoke", "data=jsonl", f"data.path={dataset_dir}", "sft.max_steps=1", "sft.batch_size=2",
+         "eval_batch_size=8", "progress=false", f"hydra.sweep.dir={tmp_path / 'sweep'}"]
+  subprocess.run(cmd, check=True, cwd=tmp_path, env=env, timeout=900)
+  subprocess.run([sys.executable, "-m", "endovla_jax.train.collect", str(tmp_path / "sweep"), "--table", "table2"],
+                 check=True, timeout=120)
+  md = (tmp_path / "sweep" / "table2.md").read_text()
+  sft_row = next(line for line in md.splitlines() if line.startswith("| SFT |"))
+  cells = [c.strip() for c in sft_row.strip("|").split("|")]
+  header = [c.strip() for c in md.splitlines()[0].strip("|").split("|")]
+  filled = {h for h, c in zip(header, cells) if c != "-"}
+  assert {"PP (IoU, I_b)", "PP (I_b)", "PP (I_a)"} <= filled
+  assert (tmp_path / "sweep" / "table2.csv").exists()
