@@ -34,8 +34,9 @@ from endovla_jax.eval.offline import Prediction, offline_metrics
 from endovla_jax.model import lora as L
 from endovla_jax.model.hf_io import load_pretrained, save_pretrained
 from endovla_jax.model.processor import Processor
-from endovla_jax.model.sampling import SamplingConfig, generate
+from endovla_jax.model.sampling import Sampler, SamplingConfig, generate, grammar_constraint
 from endovla_jax.rl import grpo
+from endovla_jax.rl.grammar import build_grammar
 from endovla_jax.rl.rewards import RewardWeights, build_parser_tables, compute_rewards, parse_tokens
 from endovla_jax.train import steps as S
 from endovla_jax.train.checkpoint import Checkpointer, key_from_json, key_to_json
@@ -360,7 +361,9 @@ def run_rft(ctx: Context, model) -> Any:
   weights = RewardWeights(iou=rl.weights.iou, ma=rl.weights.ma, format=rl.weights.format)
   sampling = SamplingConfig(max_new_tokens=rl.max_new_tokens, temperature=rl.temperature, top_k=rl.top_k,
                             top_p=rl.top_p)
-  constraint = _constraint(ctx, model, cfg.prompt) if rl.constrained else None
+  answer_grammar = build_grammar(ctx.processor.tokenizer, vocab_size=model.cfg.text.vocab_size,
+                                 stop_ids=model.cfg.eos_token_ids) if rl.constrained else None
+  sampler = Sampler((graphdef, nnx.merge_state(trainable, rng, frozen)), sampling)
   loss_fn = lambda m, b: S.grpo_loss(m, b, beta=rl.beta, eps_low=rl.eps_low, eps_high=rl.eps_high,
                                      aggregation=rl.aggregation, max_completion_length=rl.max_new_tokens)
   update = S.make_update_step(graphdef, tx, loss_fn)
@@ -375,8 +378,9 @@ def run_rft(ctx: Context, model) -> Any:
     idx = next(it)
     prompts = repeat_groups(batcher.batch(idx, padding_side="left"), rl.group_size)
     key_step = jax.random.fold_in(key, step)
-    out = generate((graphdef, nnx.merge_state(trainable, rng, frozen)), prompts, key_step, sampling,
-                   constraint=constraint)
+    constraint = None if answer_grammar is None else grammar_constraint(
+        answer_grammar, [int(p) for p in prompts["prompt_type_b"]])
+    out = sampler(prompts, key_step, constraint=constraint, state=nnx.merge_state(trainable, rng, frozen))
     total, terms = reward_fn(out.tokens_bn, out.mask_bn, prompts["gt_bbox_b4"], prompts["gt_action_b2"],
                              prompts["prompt_type_b"])
     adv = grpo.group_advantages(total, rl.group_size, scale=rl.advantage_scale)
@@ -414,15 +418,6 @@ def run_rft(ctx: Context, model) -> Any:
   model = nnx.merge(graphdef, trainable, rng, frozen)
   export(ctx, model, "rft", "lora")
   return model
-
-
-def _constraint(ctx: Context, model, prompt: str):
-  from endovla_jax.model.sampling import grammar_constraint
-  types = prompt_types(prompt)
-  if len(types) != 1:
-    raise ValueError(f"rl.constrained=true needs a single prompt type, got prompt={prompt}")
-  return grammar_constraint(ctx.processor.tokenizer, types[0], vocab_size=model.cfg.text.vocab_size,
-                            stop_ids=model.cfg.eos_token_ids)
 
 
 def init_rft_model(ctx: Context):
