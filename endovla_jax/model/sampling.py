@@ -1,9 +1,11 @@
 """Batched sampling from Qwen2-VL: prefill + KV-cache decode loop in one jitted function.
 
-`generate(model, batch, key, config)` runs, inside a single `jax.jit`:
+`Sampler(model, config)(batch, key)` (or the one-off `generate(model, batch, key, config)`) runs, inside a
+single `jax.jit`:
   1. prefill: the vision tower and the whole left-padded prompt, writing the preallocated KV cache at 0..T-1;
   2. a `lax.while_loop` over new tokens that feeds one token per row, writes the cache at T + i, and stops early
-     once every row has emitted an EOS token (or after `max_new_tokens`).
+     once every row has emitted an EOS token (or after `max_new_tokens`), testing that every
+     `exit_check_interval` steps.
 
 Positions follow transformers' `generate` for Qwen2-VL: prompt tokens take `get_rope_index`'s M-RoPE ids, and
 the j-th new token of a row sits at position `n_valid + rope_delta + j` on all three axes (= the prompt's max
@@ -13,16 +15,16 @@ left padding only shows in the attention mask.
 Log-probs. `logprobs_bn` are the *model's* log-probs of the chosen tokens: log-softmax of the raw logits at
 temperature 1, with no top-k / top-p / grammar mask. This is what a GRPO/SFT forward pass over the same tokens
 computes (the policy pi_theta of the ratio and of the KL), so old and new log-probs are comparable.
-`sample_logprobs_bn` are the log-probs under the distribution actually sampled from (grammar mask, then
-temperature, top-k, top-p; greedy counts as temperature 1 after the grammar mask): use them for importance
-weights against the behaviour policy or to score a constrained output.
+`sample_logprobs_bn` are the log-probs under the distribution actually sampled from (grammar mask, EOS ban,
+temperature, top-k, top-p; greedy counts as temperature 1 after the masks): use them for importance weights
+against the behaviour policy or to score a constrained output.
 
-Compilation. One jitted function per (model graph, `SamplingConfig`, grammar functions), kept in a module-level
-cache; inside it, jax.jit specialises on shapes, so there is one compile per (batch, prompt length bucket, number
-of patches, max_new_tokens, sampling mode). Pad prompts to length buckets (the processor does) to bound it.
-Model state travels as a pytree (`nnx.split` once by the caller or here, `nnx.merge` inside the jit).
+Compilation. One jitted function per (model graph, state structure, `SamplingConfig`), kept in a module-level
+cache; jax.jit specialises it on shapes and on the constraint's functions, so there is one compile per (batch,
+prompt length bucket, number of patches, sampling config, constrained or not). Pad prompts to length buckets
+(`processor.collate(buckets=...)`) to bound it. The model is split once (`nnx.split`) and merged inside the jit.
 
-`decode` is the model-independent loop (any `step_fn`), used by `generate` and testable on its own.
+`decode` is the model-independent loop (any `step_fn`), used by `Sampler` and testable on its own.
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ class SamplingConfig:
   """
   max_new_tokens: int = 20
   min_new_tokens: int = 0
-  exit_check_interval: int = 4  # decode steps between tests for "all rows finished" (see `decode`)
+  exit_check_interval: int = 1  # decode steps between tests for "all rows finished" (see `decode`)
   temperature: float = 1.0
   top_k: int = 0
   top_p: float = 1.0
@@ -220,7 +222,7 @@ def decode(step_fn: StepFn, logits0_bv: Array, cache: Any, key: Array, config: S
     return c + 1, jax.lax.fori_loop(0, k, lambda j, inner: step(1 + c * k + j, inner), inner)
 
   carry = (jnp.asarray(0, jnp.int32), (tokens_b, done_b, state_b, cache, bufs))
-  _, (_, done_b, _, _, bufs) = jax.lax.while_loop(cond, chunk, carry)
+  _, (*_, bufs) = jax.lax.while_loop(cond, chunk, carry)
   tok_bn, logp_bn, slogp_bn, mask_bn = (x[:, :n] for x in bufs)
   finished_b = jnp.any(jnp.isin(tok_bn, eos_e) & (mask_bn > 0), axis=1)
   return SampleOutput(tok_bn, logp_bn, slogp_bn, mask_bn, finished_b)

@@ -3,13 +3,15 @@
 The bending section is a chain of `n_segments` small capsules; each segment has a pair of hinges (about world x and
 y at rest). Two fixed tendons couple the hinges: tendon 1 sums the y-hinges (bending right/left), tendon 2 sums the
 x-hinges (bending up/down). A position servo on each tendon plays the motor-driven knob, joint stiffness plays the
-elastic backbone, so at rest the section bends by (almost) uniform curvature and the total bending angle is
-proportional to the motor angle (the paper's linear mapping alpha = k theta, k = n kp / (k_joint + n kp) ~ 1).
+elastic backbone, so at rest the section bends with uniform curvature; the servo target is the motor angle over
+the static gain n kp / (k_joint + n kp), so the total bending angle equals the motor angle (the paper's linear
+mapping alpha = k theta with k = 1). The chain is heavily damped: within 0.1% of equilibrium after one env step.
 
-Frames (shared with the scene and renderer): the endoscope base is at the origin looking along world +z; metres.
-The tip camera uses MuJoCo's convention (camera x right, y up, looking along -z): here camera x = world +x and
-camera up = world -y, so theta1 > 0 turns the view right (+x) and theta2 > 0 turns it up (-y, image up), matching
-the paper's action vectors ([1, 1] = upper right).
+Frames (shared with the scene and renderer, see `scene.py`): the endoscope base is at the origin looking along
+world +z, +y is up; metres. The tip camera uses MuJoCo's convention (camera x right, y up, looking along -z): the
+straight camera has image right = world -x and image up = world +y. Hinge axes point along -y (theta1) and -x
+(theta2) so theta1 > 0 turns the view right and theta2 > 0 turns it up, matching the paper's action vectors
+([1, 1] = upper right).
 
 Realism options the paper's limitations name, all off by default (the paper assumes a linear, immediate mapping):
 motor-to-bending non-linearity, backlash (dead-band), actuation delay in env steps. They act on the motor command
@@ -22,6 +24,8 @@ MJX compile small: see DESIGN.md, "The stack as measured here".
 from __future__ import annotations
 
 import dataclasses
+import functools
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -33,7 +37,7 @@ from mujoco import mjx
 class RobotConfig:
   """Bending section, motors and physics. Lengths in metres, angles in radians, times in seconds."""
   n_segments: int = 4
-  segment_length: float = 0.0075          # 4 x 7.5 mm = 30 mm bending section (gastroscope-like)
+  segment_length: float = 0.005           # 4 x 5 mm = 20 mm bending section; straight tip at z = 0.02
   radius: float = 0.0045                  # 9 mm outer diameter
   segment_mass: float = 0.0005
   # Stiffness/damping/gain are chosen so the chain is heavily damped and within 0.1% of its equilibrium after
@@ -47,7 +51,7 @@ class RobotConfig:
   timestep: float = 0.002
   substeps: int = 10                      # physics steps per env step (20 ms)
   integrator: str = "Euler"
-  gravity: float = 0.0                    # m/s^2 along world -y (camera down) if non-zero
+  gravity: float = 0.0                    # m/s^2 along world -y (down) if non-zero
   # Realism options (paper limitations): 0 = off.
   nonlinearity: float = 0.0               # beta in f(u) = (1 - beta) u + beta u^3, u = theta / limit
   backlash: float = 0.0                   # dead-band width (rad) between command and knob output
@@ -71,11 +75,11 @@ def to_mjcf(cfg: RobotConfig) -> str:
   def body(i: int) -> str:
     pos = "0 0 0" if i == 0 else f"0 0 {seg_len}"
     inner = body(i + 1) if i + 1 < cfg.n_segments else (
-        f'<camera name="tip" pos="0 0 {seg_len}" xyaxes="1 0 0 0 -1 0"/>'
+        f'<camera name="tip" pos="0 0 {seg_len}" xyaxes="-1 0 0 0 1 0"/>'
         f'<site name="tip" pos="0 0 {seg_len}"/>')
     return (f'<body name="seg{i}" pos="{pos}">'
-            f'<joint name="jx{i}" axis="1 0 0"/>'
-            f'<joint name="jy{i}" axis="0 1 0"/>'
+            f'<joint name="jx{i}" axis="-1 0 0"/>'
+            f'<joint name="jy{i}" axis="0 -1 0"/>'
             f'<geom type="capsule" fromto="0 0 0 0 0 {seg_len}" size="{r}" mass="{cfg.segment_mass}"/>'
             f'{inner}</body>')
 
@@ -153,15 +157,43 @@ def clamp_theta(cfg: RobotConfig, theta_2: jax.Array) -> jax.Array:
   return jnp.clip(theta_2, -limit, limit)
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def physics_step(cfg: RobotConfig, model: mjx.Model, data: mjx.Data, ctrl_2: jax.Array) -> mjx.Data:
-  """One env step of physics: `substeps` MJX steps holding the servo targets."""
-  data = data.replace(ctrl=ctrl_2)
-  return jax.lax.fori_loop(0, cfg.substeps, lambda _, d: mjx.step(model, d), data)
+  """One env step of physics: `substeps` MJX steps holding the servo targets.
+
+  Camera poses in the result come from the forward pass of the last substep (one substep, 2 ms, before the final
+  joint angles; the chain has settled by then). Jitted on its own so that reset, step and the oracle's look-ahead
+  reuse one trace of MJX (tracing it dominates the compile time on CPU).
+  """
+  return jax.lax.fori_loop(0, cfg.substeps, lambda _, d: mjx.step(model, d), data.replace(ctrl=ctrl_2))
 
 
 def camera_pose(data: mjx.Data) -> tuple[jax.Array, jax.Array]:
   """Tip camera position (3,) and rotation (3, 3) with MuJoCo's convention (columns: cam x, y, z axes)."""
   return data.cam_xpos[0], data.cam_xmat[0].reshape(3, 3)
+
+
+def _axis_rotation(axis: int, angle: jax.Array) -> jax.Array:
+  """Rotation by `angle` about world axis `axis` (0 = x, 1 = y)."""
+  c, s = jnp.cos(angle), jnp.sin(angle)
+  if axis == 0:
+    return jnp.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+  return jnp.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def equilibrium_pose(cfg: RobotConfig, theta_2: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """Tip camera pose at the static equilibrium of motor angles theta (every hinge of an axis at theta / n):
+  the chain's forward kinematics in closed form (no MJX), for resets. Same convention as `camera_pose`."""
+  n = cfg.n_segments
+  # Hinge axes are -x (theta2) and -y (theta1): rotating by q about -a is rotating by -q about a.
+  seg_rot = _axis_rotation(0, -theta_2[1] / n) @ _axis_rotation(1, -theta_2[0] / n)
+  step = jnp.array([0.0, 0.0, cfg.segment_length])
+  pos, rot = jnp.zeros(3), jnp.eye(3)
+  for _ in range(n):  # static and short
+    rot = rot @ seg_rot
+    pos = pos + rot @ step
+  straight = jnp.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]]).T  # columns: camera x, y, z
+  return pos, rot @ straight
 
 
 def tip_workspace(cfg: RobotConfig, n_grid: int = 9) -> np.ndarray:

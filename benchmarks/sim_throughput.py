@@ -1,0 +1,94 @@
+"""Simulator throughput: env steps/s with rendering (400x400, 224x224) and physics-only steps/s, batched.
+
+Timed: one jitted batched env step (eq. 1 motor update, MJX physics of `substeps` substeps, render with GT boxes,
+labels) with random actions, median of `--repeats` calls after a warm-up; the jit (trace + compile) time of each
+function is reported apart. Physics-only: the same MJX physics step without rendering. A markdown table last.
+
+  python benchmarks/sim_throughput.py                       # GPU: batches 1024, 4096; 400 and 224 px
+  python benchmarks/sim_throughput.py --cpu                 # CPU: batches 16, 64; 400, 224 and 64 px
+  python benchmarks/sim_throughput.py --batches 256 --sizes 64 --chunk 128
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+# MJX on CPU compiles pathologically slowly with XLA's fusion emitters (DESIGN.md); harmless on GPU.
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from mujoco import mjx  # noqa: E402
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from endovla_jax.sim import env as E  # noqa: E402
+from endovla_jax.sim import robot as rb  # noqa: E402
+
+
+def _time(fn, args, repeats: int) -> tuple[float, float]:
+  """(jit seconds of the first call, median seconds of the next `repeats` calls)."""
+  t0 = time.perf_counter()
+  jax.block_until_ready(fn(*args))
+  jit_s = time.perf_counter() - t0
+  times = []
+  for _ in range(repeats):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    times.append(time.perf_counter() - t0)
+  return jit_s, statistics.median(times)
+
+
+def bench_env(task: str, size: int, batch: int, repeats: int, chunk: int | None) -> dict:
+  env = E.make_env(task, render={"height": size, "width": size})
+  venv = E.VmapWrapper(env, chunk=chunk)
+  states = jax.jit(venv.reset)(jax.random.split(jax.random.key(0), batch))
+  actions = jax.random.randint(jax.random.key(1), (batch,), 0, 5)
+  jit_s, run_s = _time(jax.jit(venv.step), (states, actions), repeats)
+  return {"case": f"env step {task} {size}x{size}", "batch": batch, "jit_s": jit_s, "step_ms": 1e3 * run_s,
+          "steps_per_s": batch / run_s}
+
+
+def bench_physics(batch: int, repeats: int) -> dict:
+  cfg = rb.RobotConfig()
+  _, model = rb.build_model(cfg)
+  data = jax.vmap(lambda _: mjx.make_data(model))(jnp.arange(batch))
+  ctrl = jax.random.uniform(jax.random.key(0), (batch, 2), minval=-1.0, maxval=1.0)
+  fn = jax.jit(jax.vmap(lambda d, c: rb.physics_step(cfg, model, d, c)))
+  jit_s, run_s = _time(fn, (data, ctrl), repeats)
+  return {"case": f"physics only ({cfg.substeps} substeps)", "batch": batch, "jit_s": jit_s,
+          "step_ms": 1e3 * run_s, "steps_per_s": batch / run_s}
+
+
+def main() -> None:
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--cpu", action="store_true", help="CPU preset: small batches, adds a 64 px case")
+  p.add_argument("--batches", type=int, nargs="+", default=None)
+  p.add_argument("--sizes", type=int, nargs="+", default=None)
+  p.add_argument("--tasks", nargs="+", default=["pp"])
+  p.add_argument("--repeats", type=int, default=5)
+  p.add_argument("--chunk", type=int, default=None, help="envs rendered at a time (bounds memory)")
+  args = p.parse_args()
+  batches = args.batches or ([16, 64] if args.cpu else [1024, 4096])
+  sizes = args.sizes or ([400, 224, 64] if args.cpu else [400, 224])
+  print(f"devices: {jax.devices()}", flush=True)
+  rows = []
+  for b in batches:
+    rows.append(bench_physics(b, args.repeats))
+    print(rows[-1], flush=True)
+  for task in args.tasks:
+    for size in sizes:
+      for b in batches:
+        rows.append(bench_env(task, size, b, args.repeats, args.chunk))
+        print(rows[-1], flush=True)
+  print(f"\n| case | batch | jit (s) | step (ms) | env steps/s |  ({jax.devices()[0].device_kind})")
+  print("|---|---|---|---|---|")
+  for r in rows:
+    print(f"| {r['case']} | {r['batch']} | {r['jit_s']:.1f} | {r['step_ms']:.2f} | {r['steps_per_s']:,.0f} |")
+
+
+if __name__ == "__main__":
+  main()

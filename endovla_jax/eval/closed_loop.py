@@ -1,0 +1,208 @@
+"""Closed-loop evaluation in the simulator (paper section 5.4), batched over many envs.
+
+A rollout runs B envs for `decisions` policy decisions: frame -> policy -> action -> motor increments -> MJX step ->
+render. Policies without a model (oracle, random) run the whole episode batch in one jitted `lax.scan`; a model
+policy runs a host loop over decisions with the jitted sampler and the jitted batched env step, arrays staying on
+device except the few bytes of parsed output.
+
+Control-rate realism (`latency_steps` d > 0): the policy sees the frame of decision t, and its action is applied
+only after d env steps during which the robot holds and the scene keeps moving (tissue motion), as when a slow
+policy "thinks" while the video runs. With the env's step duration dt, a policy of f Hz has d = round(1/(f dt)) - 1.
+
+Metrics (per episode, from the trajectory arrays; `episode_metrics`):
+  PP/AR  sr_c: the target ends closer to the FR centre than it started; sr_r: the target centre entered the FR;
+         steps_to_fr (NaN when never), final_dist (px)
+  CC     cr: markers visited in anticlockwise order / K; sr: the full circle
+  all    flip_rate: fraction of consecutive bending actions that reverse an axis (oscillation)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from endovla_jax.data.prompts import ACTIONS
+from endovla_jax.sim import env as E
+from endovla_jax.sim import policies as pol
+
+ACTIONS_A2 = np.asarray(ACTIONS, np.int32)
+STOP = E.STOP
+
+
+@dataclasses.dataclass
+class Trajectory:
+  """Host arrays of a batched rollout, time-major: index 0 is the reset state; actions[t] led from t to t+1."""
+  dist: np.ndarray        # (T+1, B) target distance to the FR centre, px
+  in_fr: np.ndarray       # (T+1, B) bool
+  done: np.ndarray        # (T+1, B) bool (episode over at or before t)
+  actions: np.ndarray     # (T, B) action index
+  cc_visited: np.ndarray  # (T+1, B) markers visited (0 for PP/AR)
+  valid: np.ndarray       # (T, B) the policy's output parsed (True for oracle/random)
+  frames: np.ndarray | None = None        # (T+1, V, H, W, 3) uint8 of the first V envs, for videos
+  gt_boxes: np.ndarray | None = None      # (T+1, V, 4) tracked target's GT box
+  pred_boxes: np.ndarray | None = None    # (T, V, 4) predicted boxes (I_b), else None
+
+
+def flip_rate(actions_t: np.ndarray) -> float:
+  """Fraction of consecutive pairs of bending actions (stop excluded) whose second reverses an axis of the first."""
+  a = ACTIONS_A2[np.asarray(actions_t, np.int64)]
+  bend = np.asarray(actions_t) != STOP
+  pairs = bend[1:] & bend[:-1]
+  if not pairs.any():
+    return 0.0
+  reverse = np.any(a[1:] * a[:-1] < 0, axis=-1)
+  return float((reverse & pairs).sum() / pairs.sum())
+
+
+def episode_metrics(task: str, dist_t: np.ndarray, in_fr_t: np.ndarray, actions_t: np.ndarray,
+                    cc_visited_t: np.ndarray | None = None, num_markers: int | None = None) -> dict[str, float]:
+  """Metrics of ONE episode from its arrays, already cut at its end: dist_t, in_fr_t of length T+1 (reset state
+  first), actions_t of length T."""
+  dist_t, in_fr_t = np.asarray(dist_t, np.float64), np.asarray(in_fr_t, bool)
+  out = {"final_dist": float(dist_t[-1]), "flip_rate": flip_rate(actions_t), "steps": float(len(actions_t))}
+  hit = np.flatnonzero(in_fr_t)
+  out["steps_to_fr"] = float(hit[0]) if len(hit) else float("nan")
+  if task == "cc":
+    if cc_visited_t is None or not num_markers:
+      raise ValueError("CC metrics need cc_visited_t and num_markers")
+    visited = float(np.asarray(cc_visited_t)[-1])
+    out["cr"] = min(visited, num_markers) / num_markers
+    out["sr"] = float(visited >= num_markers)
+  else:
+    out["sr_c"] = float(dist_t[-1] < dist_t[0])
+    out["sr_r"] = float(in_fr_t.any())
+  return out
+
+
+def trajectory_metrics(task: str, traj: Trajectory, num_markers: int) -> list[dict[str, float]]:
+  """Per-episode metrics of every env of a batched rollout (each cut at its first done step)."""
+  t_max = traj.actions.shape[0]
+  rows = []
+  for b in range(traj.dist.shape[1]):
+    done = np.flatnonzero(traj.done[1:, b])
+    end = int(done[0]) + 1 if len(done) else t_max
+    m = episode_metrics(task, traj.dist[:end + 1, b], traj.in_fr[:end + 1, b], traj.actions[:end, b],
+                        traj.cc_visited[:end + 1, b], num_markers)
+    m["format_valid"] = float(np.mean(traj.valid[:end, b])) if end else 1.0
+    rows.append(m)
+  return rows
+
+
+def summarize(rows: list[dict[str, float]]) -> dict[str, float]:
+  """Means over episodes (NaN-aware for steps_to_fr), plus the episode count."""
+  keys = rows[0].keys()
+  out = {k: float(np.nanmean([r[k] for r in rows])) if not all(np.isnan(r[k]) for r in rows) else float("nan")
+         for k in keys}
+  out["episodes"] = len(rows)
+  return out
+
+
+# ------------------------------------------------------------------------------------------------- rollouts
+
+def _record(state: E.State, n_video: int):
+  info = state.info
+  target = info["target"]
+  gt = jnp.take_along_axis(info["boxes"], target[:, None, None].astype(jnp.int32), axis=1)[:, 0]
+  rec = {"dist": info["dist"], "in_fr": info["in_fr"], "done": state.done, "cc_visited": info["cc_visited"]}
+  if n_video:
+    rec["frames"] = state.obs[:n_video]
+    rec["gt_boxes"] = gt[:n_video]
+  return rec
+
+
+def _held(env, state, d: int):
+  """d env steps holding position (the policy is still thinking); done episodes stay done."""
+  hold = jnp.full(state.done.shape, STOP, jnp.int32)
+
+  def body(s, _):
+    nxt = env.step(s, hold)
+    return jax.tree.map(lambda a, b: jnp.where(_bcast(s.done, a), a, b), s, nxt), None
+
+  return jax.lax.scan(body, state, None, length=d)[0] if d > 0 else state
+
+
+def _bcast(done_b, x):
+  return done_b.reshape(done_b.shape + (1,) * (x.ndim - done_b.ndim))
+
+
+def _env_step(env, state, actions_b, latency_steps: int):
+  """One decision: (latency hold steps, then) the action; a finished episode is frozen at its final state."""
+  state = _held(env, state, latency_steps)
+  nxt = env.step(state, actions_b)
+  return jax.tree.map(lambda a, b: jnp.where(_bcast(state.done, a), a, b), state, nxt)
+
+
+def rollout_baseline(env: E.EndoscopeEnv, policy: str, keys_b: jax.Array, decisions: int, *,
+                     latency_steps: int = 0, n_video: int = 0, seed: int = 0) -> Trajectory:
+  """Oracle (paper eq. 2) or random policy over a batch of episodes, one jitted scan."""
+  venv = E.VmapWrapper(env)
+
+  @jax.jit
+  def run(keys_b, key):
+    s0 = venv.reset(keys_b)
+
+    def body(s, k):
+      if policy == "oracle":
+        a = jax.vmap(lambda st: pol.oracle_action(env, st))(s)
+      elif policy == "random":
+        a = jax.vmap(pol.random_action)(jax.random.split(k, keys_b.shape[0]))
+      else:
+        raise ValueError(f"unknown baseline policy {policy!r}; expected 'oracle' or 'random'")
+      nxt = _env_step(venv, s, a, latency_steps)
+      return nxt, (a, _record(nxt, n_video))
+
+    _, (actions, recs) = jax.lax.scan(body, s0, jax.random.split(key, decisions))
+    return actions, _record(s0, n_video), recs
+
+  actions, rec0, recs = jax.device_get(run(keys_b, jax.random.key(seed)))
+  return _trajectory(actions, rec0, recs, np.ones(actions.shape, bool), None)
+
+
+def _trajectory(actions, rec0, recs, valid, pred_boxes) -> Trajectory:
+  stack = {k: np.concatenate([np.asarray(rec0[k])[None], np.asarray(recs[k])], 0) for k in rec0}
+  return Trajectory(dist=stack["dist"], in_fr=stack["in_fr"], done=stack["done"], actions=np.asarray(actions),
+                    cc_visited=stack["cc_visited"], valid=valid, frames=stack.get("frames"),
+                    gt_boxes=stack.get("gt_boxes"), pred_boxes=pred_boxes)
+
+
+def rollout_policy(env: E.EndoscopeEnv, act: Callable[[jax.Array], dict[str, np.ndarray]], keys_b: jax.Array,
+                   decisions: int, *, latency_steps: int = 0, n_video: int = 0) -> Trajectory:
+  """A model policy in the loop: `act(frames_bhw3) -> {"action_index" (B,), "valid" (B,), "bbox" (B, 4) or None}`
+  (e.g. `ModelPolicy.act`), the env batch stepped by one jitted function per decision."""
+  venv = E.VmapWrapper(env)
+  reset = jax.jit(venv.reset)
+  step = jax.jit(lambda s, a: _env_step(venv, s, a, latency_steps))
+  record = jax.jit(lambda s: _record(s, n_video))
+  state = reset(keys_b)
+  rec0 = jax.device_get(record(state))
+  actions, recs, valids, boxes = [], [], [], []
+  for _ in range(decisions):
+    out = act(state.obs)
+    a = jnp.asarray(out["action_index"], jnp.int32)
+    state = step(state, a)
+    actions.append(np.asarray(a))
+    valids.append(np.asarray(out["valid"], bool))
+    if out.get("bbox") is not None and n_video:
+      boxes.append(np.asarray(out["bbox"])[:n_video])
+    recs.append(jax.device_get(record(state)))
+    if bool(np.all(recs[-1]["done"])):
+      break
+  recs = {k: np.stack([r[k] for r in recs]) for k in rec0}
+  return _trajectory(np.stack(actions), rec0, recs, np.stack(valids), np.stack(boxes) if boxes else None)
+
+
+class ModelPolicy:
+  """A `endovla_jax.policy.Policy` as a closed-loop actor: frames -> action indices for one prompt type."""
+
+  def __init__(self, policy, prompt_type: str, target_name: str):
+    self.policy, self.prompt_type, self.target_name = policy, prompt_type, target_name
+    self._index = {tuple(a): i for i, a in enumerate(ACTIONS)}
+
+  def act(self, frames_bhw3) -> dict[str, Any]:
+    r = self.policy.act(frames_bhw3, self.prompt_type, self.target_name)
+    idx = np.asarray([self._index.get(tuple(int(v) for v in a), STOP) for a in r.action], np.int32)
+    return {"action_index": idx, "valid": r.valid, "bbox": r.bbox, "confidence": r.confidence}

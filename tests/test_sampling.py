@@ -1,0 +1,284 @@
+"""The jitted KV-cache sampler and the Policy, against transformers' PyTorch `generate` / forward and its logits
+warpers, the regex answer parser, and a scripted decoder (tiny random models, CPU)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import torch
+from transformers import Qwen2VLConfig as HFConfig
+from transformers import Qwen2VLForConditionalGeneration
+from transformers.generation.logits_process import (TemperatureLogitsWarper, TopKLogitsWarper,
+                                                    TopPLogitsWarper)
+
+from endovla_jax.data.prompts import PROMPT_TYPES, prompt_text
+from endovla_jax.model import processor as proc
+from endovla_jax.model import sampling
+from endovla_jax.model.batch import model_batch
+from endovla_jax.model.hf_io import load_pretrained
+from endovla_jax.model.tokenizer import TINY_VOCAB_SIZE, build_tiny_tokenizer, save_tiny_tokenizer
+from endovla_jax.policy import Policy
+from endovla_jax.rl import grammar
+from endovla_jax.rl.rewards import reference_parse
+
+NEW_TOKENS = 16
+# Different lengths and image sizes per row (pixels; smart_resize keeps these multiples of 28).
+IMAGE_SIZES = ((56, 56), (84, 56), (56, 112))
+INSTRUCTIONS = ("Find the polyp.", prompt_text("ia", "sphere polyp"), "Where is the black circular marker now?")
+
+
+def _hf_config(tok) -> HFConfig:
+  vocab = tok.get_vocab()
+  eos = [vocab["<|im_end|>"], vocab["<|endoftext|>"]]
+  return HFConfig(
+      text_config=dict(vocab_size=TINY_VOCAB_SIZE, hidden_size=128, intermediate_size=256,
+                       num_hidden_layers=2, num_attention_heads=4, num_key_value_heads=2, rms_norm_eps=1e-6,
+                       pad_token_id=vocab["<|endoftext|>"], eos_token_id=eos, bos_token_id=None,
+                       rope_parameters=dict(rope_type="default", rope_theta=10000.0, mrope_section=[4, 6, 6])),
+      vision_config=dict(depth=2, embed_dim=64, hidden_size=128, num_heads=4, mlp_ratio=4),
+      image_token_id=vocab["<|image_pad|>"], video_token_id=vocab["<|video_pad|>"],
+      vision_start_token_id=vocab["<|vision_start|>"], vision_end_token_id=vocab["<|vision_end|>"],
+      tie_word_embeddings=False)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+  """A random tiny Qwen2-VL checkpoint dir (weights larger than the default init so outputs vary) + torch model."""
+  path = str(tmp_path_factory.mktemp("sampling_ckpt"))
+  tok = build_tiny_tokenizer()
+  torch.manual_seed(0)
+  hf = Qwen2VLForConditionalGeneration(_hf_config(tok))
+  g = torch.Generator().manual_seed(0)
+  with torch.no_grad():
+    for name, p in hf.named_parameters():
+      noise = torch.randn(p.shape, generator=g)
+      p.copy_(1.0 + 0.1 * noise if "norm" in name or "ln_q" in name else 0.08 * noise)
+  hf.save_pretrained(path)
+  save_tiny_tokenizer(path)
+  proc.ImageProcessorConfig().save(path)
+  hf = Qwen2VLForConditionalGeneration.from_pretrained(path, attn_implementation="eager").eval()
+  return path, hf
+
+
+@pytest.fixture(scope="module")
+def model(checkpoint):
+  return load_pretrained(checkpoint[0])[0]
+
+
+@pytest.fixture(scope="module")
+def processor(checkpoint):
+  return proc.Processor.from_dir(checkpoint[0])
+
+
+def _image_prompts(processor):
+  """Three prompts with one image each of different sizes and different text lengths, left-padded."""
+  rs = np.random.RandomState(0)
+  examples = [processor.encode([rs.randint(0, 256, (h, w, 3), dtype=np.uint8)], text)
+              for (h, w), text in zip(IMAGE_SIZES, INSTRUCTIONS)]
+  collated = processor.collate(examples, padding_side="left")
+  assert len({e.length for e in examples}) == 3
+  return collated
+
+
+def _text_prompts(processor, texts, buckets=None):
+  examples = [processor.tokenize(np.zeros((0, 3), np.int32), t) for t in texts]
+  return processor.collate(examples, padding_side="left", buckets=buckets)
+
+
+def _torch_inputs(collated, image_token_id):
+  ids = torch.tensor(collated["input_ids"], dtype=torch.long)
+  out = dict(input_ids=ids, attention_mask=torch.tensor(collated["attention_mask"], dtype=torch.long),
+             mm_token_type_ids=(ids == image_token_id).long())
+  if "pixel_values" in collated:
+    out.update(pixel_values=torch.tensor(collated["pixel_values"]),
+               image_grid_thw=torch.tensor(collated["image_grid_thw"], dtype=torch.long))
+  return out
+
+
+def test_greedy_matches_transformers_generate(checkpoint, model, processor):
+  _, hf = checkpoint
+  cfg = model.cfg
+  collated = _image_prompts(processor)
+  out = sampling.generate(model, model_batch(collated, cfg), jax.random.key(0),
+                          sampling.SamplingConfig(max_new_tokens=NEW_TOKENS, temperature=0.0))
+  with torch.no_grad():
+    ref = hf.generate(**_torch_inputs(collated, cfg.image_token_id), max_new_tokens=NEW_TOKENS, do_sample=False,
+                      eos_token_id=list(cfg.eos_token_ids), pad_token_id=cfg.pad_token_id)
+  ref = ref[:, collated["input_ids"].shape[1]:].numpy()
+  ours = np.asarray(out.tokens_bn)
+  print("ours\n", ours, "\ntransformers\n", ref)
+  assert ref.shape[1] <= NEW_TOKENS
+  np.testing.assert_array_equal(ours[:, :ref.shape[1]], ref)
+  assert (ours[:, ref.shape[1]:] == cfg.pad_token_id).all()  # transformers stops once every row is done
+  assert len(np.unique(ours)) > 5  # the random model is not degenerate
+
+
+def _reference_logits(hf, collated, tokens_bn, mask_bn, image_token_id):
+  """transformers' full forward over prompt + completion -> logits predicting each completion token."""
+  full = dict(collated)
+  full["input_ids"] = np.concatenate([collated["input_ids"], tokens_bn], axis=1)
+  full["attention_mask"] = np.concatenate([collated["attention_mask"], mask_bn], axis=1)
+  t = collated["input_ids"].shape[1]
+  with torch.no_grad():
+    logits = hf(**_torch_inputs(full, image_token_id)).logits
+  return logits[:, t - 1:-1].double()
+
+
+def test_logprobs_match_full_forward(checkpoint, model, processor):
+  _, hf = checkpoint
+  cfg = model.cfg
+  collated = _image_prompts(processor)
+  config = sampling.SamplingConfig(max_new_tokens=NEW_TOKENS, temperature=0.7, top_k=40, top_p=0.9,
+                                   exit_check_interval=4)  # 15 steps in chunks of 4: a masked tail step
+  out = jax.device_get(sampling.generate(model, model_batch(collated, cfg), jax.random.key(3), config))
+  logits = _reference_logits(hf, collated, out.tokens_bn, out.mask_bn, cfg.image_token_id)
+  tokens = torch.tensor(out.tokens_bn, dtype=torch.long)
+  mask = out.mask_bn.astype(bool)
+  assert mask.sum() > 2 * NEW_TOKENS
+  raw = torch.log_softmax(logits, -1).gather(-1, tokens[..., None])[..., 0].numpy()
+  np.testing.assert_allclose(out.logprobs_bn[mask], raw[mask], atol=1e-4)
+  # The sampling distribution: transformers' warpers (temperature, top-k, top-p) on the same logits.
+  b, n, v = logits.shape
+  flat = logits.reshape(b * n, v).float()
+  for warper in (TemperatureLogitsWarper(0.7), TopKLogitsWarper(40), TopPLogitsWarper(0.9)):
+    flat = warper(None, flat)
+  warped = torch.log_softmax(flat.double(), -1).reshape(b, n, v).gather(-1, tokens[..., None])[..., 0].numpy()
+  np.testing.assert_allclose(out.sample_logprobs_bn[mask], warped[mask], atol=1e-4)
+  assert (out.logprobs_bn[~mask] == 0).all() and (out.tokens_bn[~mask] == cfg.pad_token_id).all()
+
+
+@pytest.mark.parametrize("config", [sampling.SamplingConfig(temperature=1.3, top_k=7),
+                                    sampling.SamplingConfig(temperature=0.5, top_p=0.8),
+                                    sampling.SamplingConfig(top_k=3, top_p=0.5)])
+def test_process_logits_matches_transformers_warpers(config):
+  logits = np.random.RandomState(0).randn(16, 300).astype(np.float32) * 3
+  logits[:, :4] = logits[:, :1]  # ties at the top
+  ref = torch.tensor(logits)
+  for warper in (TemperatureLogitsWarper(config.temperature),
+                 *([TopKLogitsWarper(config.top_k)] if config.top_k else []),
+                 *([TopPLogitsWarper(config.top_p)] if config.top_p < 1 else [])):
+    ref = warper(None, ref)
+  ours = np.asarray(sampling.process_logits(jnp.asarray(logits), config))
+  np.testing.assert_array_equal(np.isinf(ours), np.isinf(ref.numpy()))
+  np.testing.assert_allclose(ours[~np.isinf(ours)], ref.numpy()[~np.isinf(ours)], rtol=1e-6)
+
+
+def test_constrained_outputs_always_parse(model, processor):
+  """1000 temperature-1 samples per answer format from the random model, every one parses."""
+  cfg = model.cfg
+  answer_grammar = grammar.build_grammar(processor.tokenizer, vocab_size=cfg.text.vocab_size,
+                                         stop_ids=cfg.eos_token_ids)
+  rows = 500
+  batch = model_batch(_text_prompts(processor, ["Answer.", "Give the answer now."] * (rows // 2)), cfg)
+  sampler = sampling.Sampler(model, sampling.SamplingConfig(max_new_tokens=40, temperature=1.0,
+                                                            exit_check_interval=4))
+  for p, prompt_type in enumerate(PROMPT_TYPES):
+    n_valid, texts = 0, set()
+    for rep in range(1000 // rows):
+      constraint = sampling.grammar_constraint(answer_grammar, [prompt_type] * rows)
+      out = jax.device_get(sampler(batch, jax.random.key(10 * p + rep), constraint=constraint))
+      assert out.finished_b.all()
+      for r in range(rows):
+        ids = out.tokens_bn[r, :out.mask_bn[r].sum()]
+        assert ids[-1] in cfg.eos_token_ids
+        text = processor.decode(ids[:-1])
+        texts.add(text)
+        n_valid += reference_parse(text, prompt_type).valid
+    print(prompt_type, n_valid, sorted(texts)[:5])
+    assert n_valid == 1000
+    # Sampling at temperature 1 explores the format (ia has only 18 strings: 9 actions x 2 separators).
+    assert len(texts) > {"ia": 9, "ib": 500, "id": 30}[prompt_type]
+  assert sampler._fn._cache_size() == 1  # one compile for all formats and repetitions
+
+
+def test_one_trace_per_shape_bucket(model, processor):
+  cfg = model.cfg
+  config = sampling.SamplingConfig(max_new_tokens=4, temperature=1.0)
+  fn = sampling.Sampler(model, config)._fn
+  before = fn._cache_size()
+  buckets = (80, 160)
+  for i, texts in enumerate((["Left.", "A longer prompt here."], ["Other words.", "x"], ["Right now, go.", "y z"])):
+    batch = model_batch(_text_prompts(processor, texts, buckets=buckets), cfg)
+    assert batch["input_ids_bt"].shape[1] == 80
+    jax.block_until_ready(sampling.Sampler(model, config)(batch, jax.random.key(i)))
+  assert fn._cache_size() == before + 1
+  batch = model_batch(_text_prompts(processor, ["word " * 30, "short"], buckets=buckets), cfg)
+  assert batch["input_ids_bt"].shape[1] == 160
+  sampling.Sampler(model, config)(batch, jax.random.key(0))
+  assert fn._cache_size() == before + 2
+
+
+def _scripted_step(script_bnv):
+  """A fake decoder: logits of step i are script[:, i]; the cache counts calls."""
+  def step_fn(cache, tokens_b, i):
+    return script_bnv[:, i], cache + 1
+  return step_fn
+
+
+@pytest.mark.parametrize("interval", [1, 4])
+def test_eos_stops_each_row(interval):
+  eos, pad, v, n = 7, 0, 10, 6
+  # Row r emits token 1 + r until step r + 1 emits EOS; the last row never does.
+  stop_at = [1, 3, 99]
+  script = np.full((3, 1 + sampling.decode_steps(sampling.SamplingConfig(n, exit_check_interval=interval)), v),
+                   -10.0, np.float32)
+  for r, s in enumerate(stop_at):
+    script[r, :, 1 + r] = 10.0
+    if s < script.shape[1]:
+      script[r, s, eos] = 20.0
+  script = jnp.asarray(script)
+  run = jax.jit(lambda key: sampling.decode(_scripted_step(script), script[:, 0], jnp.zeros(()), key,
+                                            sampling.SamplingConfig(max_new_tokens=n, temperature=0.0,
+                                                                    exit_check_interval=interval),
+                                            eos_ids=(eos, 8), pad_id=pad))
+  out = jax.device_get(run(jax.random.key(0)))
+  np.testing.assert_array_equal(out.tokens_bn, [[1, eos, pad, pad, pad, pad], [2, 2, 2, eos, pad, pad],
+                                                [3, 3, 3, 3, 3, 3]])
+  np.testing.assert_array_equal(out.mask_bn, [[1, 1, 0, 0, 0, 0], [1, 1, 1, 1, 0, 0], [1] * 6])
+  np.testing.assert_array_equal(out.finished_b, [True, True, False])
+  np.testing.assert_allclose(out.logprobs_bn[0, 2:], 0.0)
+  # min_new_tokens bans EOS until then (transformers' MinNewTokensLengthLogitsProcessor).
+  banned = jax.device_get(sampling.decode(_scripted_step(script), script[:, 0], jnp.zeros(()), jax.random.key(0),
+                                          sampling.SamplingConfig(max_new_tokens=n, min_new_tokens=n,
+                                                                  temperature=0.0),
+                                          eos_ids=(eos, 8), pad_id=pad))
+  np.testing.assert_array_equal(banned.tokens_bn, np.repeat([[1], [2], [3]], n, axis=1))
+
+
+def test_decode_with_constraint_mixed_rows():
+  """A hand-written 2-state DFA per row: row 0 must alternate 3, 4, then EOS; row 1 must emit 5 then EOS."""
+  v, eos = 8, 7
+  # table[s, token] = next state, -1 = not allowed. States: 0 -> 3 -> 1 -> 4 -> 2 -> eos -> 6; 4 -> 5 -> 5 -> ...
+  table = np.full((7, v), -1, np.int32)
+  table[0, 3], table[1, 4], table[2, eos] = 1, 2, 6
+  table[4, 5], table[5, eos] = 5, 6
+  table[6, eos] = 6
+  constraint = sampling.Constraint(jnp.asarray(table), jnp.asarray([0, 4]),
+                                   allowed_fn=lambda t, s: t[s] >= 0, advance_fn=lambda t, s, tok: t[s, tok])
+  logits = jnp.asarray(np.random.RandomState(0).randn(2, 6, v).astype(np.float32))
+  out = jax.device_get(sampling.decode(_scripted_step(logits), logits[:, 0], jnp.zeros(()), jax.random.key(1),
+                                       sampling.SamplingConfig(max_new_tokens=6, temperature=1.0),
+                                       eos_ids=(eos,), pad_id=0, constraint=constraint))
+  np.testing.assert_array_equal(out.tokens_bn, [[3, 4, eos, 0, 0, 0], [5, eos, 0, 0, 0, 0]])
+  # Each constrained step had one allowed token: the sampling log-prob is log 1.
+  np.testing.assert_allclose(out.sample_logprobs_bn, 0.0, atol=1e-6)
+
+
+def test_policy_act(checkpoint):
+  policy = Policy.from_pretrained(checkpoint[0], pad_to_multiple=256)  # one bucket: one compile for all types
+  frames = np.random.RandomState(0).randint(0, 256, (3, 56, 56, 3), dtype=np.uint8)
+  for prompt_type in PROMPT_TYPES:
+    res = policy.act(frames, prompt_type, "sphere polyp")
+    assert res.valid.all(), res.text
+    assert res.action.shape == (3, 2) and set(res.action.ravel()) <= {-1, 0, 1}
+    assert (res.bbox is not None) == (prompt_type == "ib")
+    assert ((res.confidence > 0) & (res.confidence <= 1)).all()
+    for r, text in enumerate(res.text):
+      parsed = reference_parse(text, prompt_type)
+      assert tuple(res.action[r]) == parsed.action
+      if res.bbox is not None:
+        assert tuple(res.bbox[r]) == parsed.bbox
+  with pytest.raises(ValueError, match="prompt type"):
+    policy.act(frames, "ix", "sphere polyp")
+  with pytest.raises(TypeError, match="uint8"):
+    policy.act(frames.astype(np.float32), "ia", "sphere polyp")
