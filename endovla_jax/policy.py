@@ -50,6 +50,7 @@ class Policy:
     """`pad_to_multiple`: prompts are left-padded to a multiple of this many tokens, so the three prompt
     types (and target names) share compiled samplers; 1 = no padding."""
     self.cfg = model.cfg
+    self.model = model
     self.pad_to_multiple = pad_to_multiple
     self.processor = processor
     self.sampler = Sampler(model, sampling)

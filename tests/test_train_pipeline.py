@@ -8,54 +8,22 @@ import subprocess
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
-from endovla_jax.data import dataset as D
-from endovla_jax.data.labels import action_for_box
 from endovla_jax.train import pipeline
 from endovla_jax.train import steps as S
-from endovla_jax.train.config import DataConfig, ModelConfig, OptimConfig, RLConfig, TrainConfig
+from endovla_jax.train.config import TrainConfig
 from endovla_jax.train.run_dir import read_metrics
+
+from conftest import tiny_train_config
 
 REPO = Path(__file__).resolve().parents[1]
 TIMING_KEYS = {"samples_per_s", "tokens_per_s", "rollout_s", "step_s"}
 
 
-def _write_dataset(root: Path, n_train: int = 12, n_eval: int = 4, seed: int = 0) -> Path:
-  """Pink discs on a dark-red background, labelled with the paper's rules (a stand-in for simulator frames)."""
-  rng = np.random.default_rng(seed)
-  (root / "frames").mkdir(parents=True)
-  for split, n in (("train", n_train), ("eval", n_eval)):
-    rows = []
-    for i in range(n):
-      img = np.full((400, 400, 3), (40, 20, 90), np.uint8)  # BGR
-      r = int(rng.integers(20, 40))
-      cx, cy = (int(v) for v in rng.integers(60, 340, 2))
-      cv2.circle(img, (cx, cy), r, (150, 120, 230), -1)
-      name = f"frames/{split}_{i:03d}.png"
-      cv2.imwrite(str(root / name), img)
-      box = [cx - r, cy - r, 2 * r + 1, 2 * r + 1]
-      rows.append(D.make_row(image=name, task="pp", bbox=box, action=action_for_box(box, (400, 400)), width=400,
-                             height=400, episode=f"{split}{i}"))
-    D.write_jsonl(str(root / f"{split}.jsonl"), rows)
-  return root
-
-
-@pytest.fixture(scope="module")
-def dataset_dir(tmp_path_factory):
-  return _write_dataset(tmp_path_factory.mktemp("dataset"))
-
-
 def _cfg(dataset_dir: Path, phase: str = "sft", **kw) -> TrainConfig:
-  base = TrainConfig(
-      phase=phase, task="pp", prompt="mix", seed=0, log_every=1, checkpoint_every=2, eval_batch_size=8,
-      progress=False, model=ModelConfig(name="tiny"), data=DataConfig(source="jsonl", path=str(dataset_dir)),
-      sft=OptimConfig(lr=1e-3, schedule="cosine", batch_size=4, max_steps=4, trainable="lora"),
-      rft=OptimConfig(lr=1e-4, schedule="constant", batch_size=2, max_steps=2),
-      rl=RLConfig(max_new_tokens=8))
-  return dataclasses.replace(base, **kw)
+  return tiny_train_config(dataset_dir, phase, **kw)
 
 
 def _comparable(rows):
@@ -67,11 +35,14 @@ def _adapter_tensors(run_dir: Path, phase: str = "sft") -> dict[str, np.ndarray]
   return load_file(str(run_dir / "adapters" / phase / "adapter_model.safetensors"))
 
 
-@pytest.fixture(scope="module")
-def sft_run(dataset_dir, tmp_path_factory):
-  run_dir = tmp_path_factory.mktemp("sft_run")
-  result = pipeline.run(_cfg(dataset_dir), run_dir)
-  return run_dir, result
+@pytest.fixture
+def sft_run(tiny_sft_run):
+  return tiny_sft_run
+
+
+@pytest.fixture
+def dataset_dir(disc_dataset_dir):
+  return disc_dataset_dir
 
 
 def test_sft_run_writes_everything(sft_run):

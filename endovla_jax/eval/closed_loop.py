@@ -40,7 +40,9 @@ class Trajectory:
   in_fr: np.ndarray       # (T+1, B) bool
   done: np.ndarray        # (T+1, B) bool (episode over at or before t)
   actions: np.ndarray     # (T, B) action index
-  cc_visited: np.ndarray  # (T+1, B) markers visited (0 for PP/AR)
+  cc_visited: np.ndarray  # (T+1, B) markers visited, as the env counts them (0 for PP/AR)
+  marker_in_fr: np.ndarray  # (T+1, B, K) bool: each target/marker's visible box centre is inside the FR
+  target0: np.ndarray     # (B,) the first CC target (the marker after the centre-most one, anticlockwise)
   valid: np.ndarray       # (T, B) the policy's output parsed (True for oracle/random)
   frames: np.ndarray | None = None        # (T+1, V, H, W, 3) uint8 of the first V envs, for videos
   gt_boxes: np.ndarray | None = None      # (T+1, V, 4) tracked target's GT box
@@ -58,18 +60,33 @@ def flip_rate(actions_t: np.ndarray) -> float:
   return float((reverse & pairs).sum() / pairs.sum())
 
 
+def cc_visits(marker_in_fr_tk, first_target: int, num_markers: int) -> int:
+  """Markers visited in anticlockwise order, from per-step FR membership (T+1, K): the target counts when its
+  centre is in the FR, then the next marker anticlockwise becomes the target (at most one per step); markers
+  reached in any other order (e.g. clockwise) do not count."""
+  target, visited = int(first_target), 0
+  for in_fr_k in np.asarray(marker_in_fr_tk, bool):
+    if visited >= num_markers:
+      break
+    if in_fr_k[target]:
+      visited += 1
+      target = (target + 1) % num_markers
+  return visited
+
+
 def episode_metrics(task: str, dist_t: np.ndarray, in_fr_t: np.ndarray, actions_t: np.ndarray,
-                    cc_visited_t: np.ndarray | None = None, num_markers: int | None = None) -> dict[str, float]:
-  """Metrics of ONE episode from its arrays, already cut at its end: dist_t, in_fr_t of length T+1 (reset state
-  first), actions_t of length T."""
+                    marker_in_fr_tk: np.ndarray | None = None, first_target: int = 0,
+                    num_markers: int | None = None) -> dict[str, float]:
+  """Metrics of ONE episode from its arrays, already cut at its end: dist_t, in_fr_t (and for CC marker_in_fr_tk,
+  (T+1, K)) of length T+1 (reset state first), actions_t of length T."""
   dist_t, in_fr_t = np.asarray(dist_t, np.float64), np.asarray(in_fr_t, bool)
   out = {"final_dist": float(dist_t[-1]), "flip_rate": flip_rate(actions_t), "steps": float(len(actions_t))}
   hit = np.flatnonzero(in_fr_t)
   out["steps_to_fr"] = float(hit[0]) if len(hit) else float("nan")
   if task == "cc":
-    if cc_visited_t is None or not num_markers:
-      raise ValueError("CC metrics need cc_visited_t and num_markers")
-    visited = float(np.asarray(cc_visited_t)[-1])
+    if marker_in_fr_tk is None or not num_markers:
+      raise ValueError("CC metrics need marker_in_fr_tk and num_markers")
+    visited = float(cc_visits(marker_in_fr_tk, first_target, num_markers))
     out["cr"] = min(visited, num_markers) / num_markers
     out["sr"] = float(visited >= num_markers)
   else:
@@ -86,7 +103,7 @@ def trajectory_metrics(task: str, traj: Trajectory, num_markers: int) -> list[di
     done = np.flatnonzero(traj.done[1:, b])
     end = int(done[0]) + 1 if len(done) else t_max
     m = episode_metrics(task, traj.dist[:end + 1, b], traj.in_fr[:end + 1, b], traj.actions[:end, b],
-                        traj.cc_visited[:end + 1, b], num_markers)
+                        traj.marker_in_fr[:end + 1, b], int(traj.target0[b]), num_markers)
     m["format_valid"] = float(np.mean(traj.valid[:end, b])) if end else 1.0
     rows.append(m)
   return rows
@@ -103,11 +120,17 @@ def summarize(rows: list[dict[str, float]]) -> dict[str, float]:
 
 # ------------------------------------------------------------------------------------------------- rollouts
 
-def _record(state: E.State, n_video: int):
+def _record(state: E.State, n_video: int, fr_radius_px: float, frame_hw: tuple[int, int]):
   info = state.info
   target = info["target"]
   gt = jnp.take_along_axis(info["boxes"], target[:, None, None].astype(jnp.int32), axis=1)[:, 0]
-  rec = {"dist": info["dist"], "in_fr": info["in_fr"], "done": state.done, "cc_visited": info["cc_visited"]}
+  # Which targets have their (visible) box centre inside the FR, from the GT boxes alone (independent of the
+  # env's own progress counter, so the metric can be checked against it).
+  centre = jnp.array([0.5 * frame_hw[1], 0.5 * frame_hw[0]])
+  d = jnp.linalg.norm(info["boxes"][..., :2] + 0.5 * info["boxes"][..., 2:] - centre, axis=-1)
+  marker = info["visible"] & (d < fr_radius_px)
+  rec = {"dist": info["dist"], "in_fr": info["in_fr"], "done": state.done, "cc_visited": info["cc_visited"],
+         "marker_in_fr": marker, "target": target}
   if n_video:
     rec["frames"] = state.obs[:n_video]
     rec["gt_boxes"] = gt[:n_video]
@@ -140,6 +163,7 @@ def rollout_baseline(env: E.EndoscopeEnv, policy: str, keys_b: jax.Array, decisi
                      latency_steps: int = 0, n_video: int = 0, seed: int = 0) -> Trajectory:
   """Oracle (paper eq. 2) or random policy over a batch of episodes, one jitted scan."""
   venv = E.VmapWrapper(env)
+  record = lambda s: _record(s, n_video, env.cfg.fr_radius_px, env.cfg.frame_hw)
 
   @jax.jit
   def run(keys_b, key):
@@ -153,10 +177,10 @@ def rollout_baseline(env: E.EndoscopeEnv, policy: str, keys_b: jax.Array, decisi
       else:
         raise ValueError(f"unknown baseline policy {policy!r}; expected 'oracle' or 'random'")
       nxt = _env_step(venv, s, a, latency_steps)
-      return nxt, (a, _record(nxt, n_video))
+      return nxt, (a, record(nxt))
 
     _, (actions, recs) = jax.lax.scan(body, s0, jax.random.split(key, decisions))
-    return actions, _record(s0, n_video), recs
+    return actions, record(s0), recs
 
   actions, rec0, recs = jax.device_get(run(keys_b, jax.random.key(seed)))
   return _trajectory(actions, rec0, recs, np.ones(actions.shape, bool), None)
@@ -165,7 +189,8 @@ def rollout_baseline(env: E.EndoscopeEnv, policy: str, keys_b: jax.Array, decisi
 def _trajectory(actions, rec0, recs, valid, pred_boxes) -> Trajectory:
   stack = {k: np.concatenate([np.asarray(rec0[k])[None], np.asarray(recs[k])], 0) for k in rec0}
   return Trajectory(dist=stack["dist"], in_fr=stack["in_fr"], done=stack["done"], actions=np.asarray(actions),
-                    cc_visited=stack["cc_visited"], valid=valid, frames=stack.get("frames"),
+                    cc_visited=stack["cc_visited"], marker_in_fr=stack["marker_in_fr"],
+                    target0=np.asarray(rec0["target"]), valid=valid, frames=stack.get("frames"),
                     gt_boxes=stack.get("gt_boxes"), pred_boxes=pred_boxes)
 
 
@@ -176,7 +201,7 @@ def rollout_policy(env: E.EndoscopeEnv, act: Callable[[jax.Array], dict[str, np.
   venv = E.VmapWrapper(env)
   reset = jax.jit(venv.reset)
   step = jax.jit(lambda s, a: _env_step(venv, s, a, latency_steps))
-  record = jax.jit(lambda s: _record(s, n_video))
+  record = jax.jit(lambda s: _record(s, n_video, env.cfg.fr_radius_px, env.cfg.frame_hw))
   state = reset(keys_b)
   rec0 = jax.device_get(record(state))
   actions, recs, valids, boxes = [], [], [], []

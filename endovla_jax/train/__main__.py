@@ -16,15 +16,13 @@ C.register()
 
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
 def main(cfg: DictConfig) -> None:
-  from endovla_jax.train import pipeline, run_dir as R  # deferred: jax import after Hydra parsed the CLI
+  from endovla_jax.train import pipeline  # deferred: jax import after Hydra parsed the CLI
   logging.getLogger("endovla_jax").setLevel(logging.INFO)
   for noisy in ("absl", "jax._src.xla_bridge", "matplotlib"):  # orbax logs every file it writes at INFO
     logging.getLogger(noisy).setLevel(logging.WARNING)
   if OmegaConf.is_missing(cfg, "phase"):
     raise SystemExit("no phase chosen: add +phase=sft (or rft, dft, base) to the command line")
-  out = Path(HydraConfig.get().runtime.output_dir)
-  R.write_provenance(out, OmegaConf.to_yaml(cfg, resolve=True))
-  pipeline.run(C.to_dataclass(cfg), out)
+  pipeline.run(C.to_dataclass(cfg), Path(HydraConfig.get().runtime.output_dir))
 
 
 if __name__ == "__main__":

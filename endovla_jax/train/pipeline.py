@@ -43,7 +43,7 @@ from endovla_jax.train.checkpoint import Checkpointer, key_from_json, key_to_jso
 from endovla_jax.train.config import OptimConfig, TrainConfig
 from endovla_jax.train.data import (Batcher, EpochIterator, IteratorState, TrainExample, make_examples, prefetch,
                                     prompt_types)
-from endovla_jax.train.run_dir import MetricsWriter
+from endovla_jax.train.run_dir import MetricsWriter, write_provenance
 
 log = logging.getLogger("endovla_jax.train")
 TASK_SETS = {"pp": ("pp",), "ar": ("ar",), "cc": ("cc",), "all": ("pp", "ar", "cc")}
@@ -500,6 +500,8 @@ def run(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
   """Runs the configured phase(s) in `run_dir`; returns the eval result (also written to eval.json)."""
   if cfg.phase not in ("sft", "rft", "dft", "base"):
     raise ValueError(f"phase={cfg.phase!r}: expected sft, rft, dft or base (use +phase=...)")
+  from omegaconf import OmegaConf
+  write_provenance(run_dir, OmegaConf.to_yaml(OmegaConf.structured(cfg)))
   ctx = build(cfg, run_dir)
   try:
     if cfg.phase == "sft":

@@ -1,0 +1,11 @@
+# `python -m endovla_jax.evaluate checkpoint=<run dir> | policy=oracle|random|base [task=all] [episodes=1000] ...`
+# Schema (types, defaults, docs): endovla_jax/evaluate.py (EvaluateConfig).
+defaults:
+  - evaluate_schema
+  - _self_
+
+hydra:
+  run:
+    dir: runs/eval/${now:%Y-%m-%d}/${now:%H-%M-%S}_${policy}_${task}_${prompt}
+  job:
+    chdir: false
