@@ -225,12 +225,13 @@ def qwen2vl_7b(**kwargs) -> Qwen2VLConfig:
 
 def tiny(vocab_size: int, *, image_token_id: int, video_token_id: int, vision_start_token_id: int,
          vision_end_token_id: int, eos_token_ids: tuple[int, ...], pad_token_id: int, bos_token_id: int | None = None,
-         num_layers: int = 2, tie_word_embeddings: bool = True, **kwargs) -> Qwen2VLConfig:
+         num_layers: int = 2, tie_word_embeddings: bool = True, rope_theta: float = 10000.0,
+         mrope_section: tuple[int, ...] = (4, 6, 6), **kwargs) -> Qwen2VLConfig:
   """Same architecture at CPU-trainable size: ViT depth 2 x 64 wide, decoder hidden 128 (4 heads of 32, 2 KV)."""
   return Qwen2VLConfig(
       vision=VisionConfig(depth=2, embed_dim=64, num_heads=4, out_hidden_size=128),
       text=TextConfig(vocab_size=vocab_size, hidden_size=128, intermediate_size=256, num_layers=num_layers,
-                      num_heads=4, num_kv_heads=2, rope_theta=10000.0, mrope_section=(4, 6, 6),
+                      num_heads=4, num_kv_heads=2, rope_theta=rope_theta, mrope_section=tuple(mrope_section),
                       max_position_embeddings=4096),
       image_token_id=image_token_id, video_token_id=video_token_id, vision_start_token_id=vision_start_token_id,
       vision_end_token_id=vision_end_token_id, eos_token_ids=tuple(eos_token_ids), pad_token_id=pad_token_id,
