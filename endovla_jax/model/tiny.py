@@ -21,13 +21,15 @@ from endovla_jax.model.qwen2vl import Qwen2VL
 from endovla_jax.model.tokenizer import TINY_IMAGE_CONFIG, TINY_VOCAB_SIZE, save_tiny_processor, save_tiny_tokenizer
 
 # Bump when the tiny architecture, tokenizer or initialisation changes: cached checkpoints are keyed by it.
-TINY_VERSION = 2
+TINY_VERSION = 3
 
 
 # The tiny decoder is 32-dim per head: with Qwen's default theta the h/w rotary bands turn by <0.1 rad per image
-# row/column, too little for a model trained from scratch in minutes to tell where things are. A small theta and
-# more bands for h and w give it usable spatial resolution (same architecture, other config values).
-TINY_ROPE_THETA = 100.0
+# row/column (the ViT's 16-dim heads: 1 rad, then 0.01), too little for a model trained from scratch in minutes to
+# tell where things are. Small thetas and more bands for h and w give it usable spatial resolution over an 8x8
+# (16x16 in the ViT) grid: same architecture, other config values.
+TINY_ROPE_THETA = 10.0
+TINY_VISION_ROPE_THETA = 100.0
 TINY_MROPE_SECTION = (2, 7, 7)
 
 
@@ -47,6 +49,7 @@ def build_tiny_checkpoint(path: str | os.PathLike, *, seed: int = 0, num_layers:
                vision_start_token_id=vocab["<|vision_start|>"], vision_end_token_id=vocab["<|vision_end|>"],
                eos_token_ids=eos, pad_token_id=vocab["<|endoftext|>"], bos_token_id=None, num_layers=num_layers,
                rope_theta=TINY_ROPE_THETA, mrope_section=TINY_MROPE_SECTION)
+  cfg = cfg.replace(vision=dataclasses.replace(cfg.vision, rope_theta=TINY_VISION_ROPE_THETA))
   save_pretrained(Qwen2VL(cfg, rngs=nnx.Rngs(seed)), str(path))
   return path
 
