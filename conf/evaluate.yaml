@@ -1,7 +1,10 @@
 # `python -m endovla_jax.evaluate checkpoint=<run dir> | policy=oracle|random|base [task=all] [episodes=1000] ...`
 # Schema (types, defaults, docs): endovla_jax/evaluate.py (EvaluateConfig).
+# task and prompt are the training app's config groups (conf/task, conf/prompt), shared.
 defaults:
   - evaluate_schema
+  - task: pp
+  - prompt: ia
   - _self_
 
 hydra:
