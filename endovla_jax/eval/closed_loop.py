@@ -19,6 +19,7 @@ Metrics (per episode, from the trajectory arrays; `episode_metrics`):
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable
 
 import jax
@@ -161,7 +162,17 @@ def _env_step(env, state, actions_b, latency_steps: int):
 
 def rollout_baseline(env: E.EndoscopeEnv, policy: str, keys_b: jax.Array, decisions: int, *,
                      latency_steps: int = 0, n_video: int = 0, seed: int = 0) -> Trajectory:
-  """Oracle (paper eq. 2) or random policy over a batch of episodes, one jitted scan."""
+  """Oracle (paper eq. 2) or random policy over a batch of episodes, one jitted scan (compiled once per env,
+  policy and settings; later calls with the same batch shape reuse it)."""
+  if policy not in ("oracle", "random"):
+    raise ValueError(f"unknown baseline policy {policy!r}; expected 'oracle' or 'random'")
+  run = _baseline_fn(env, policy, decisions, latency_steps, n_video)
+  actions, rec0, recs = jax.device_get(run(keys_b, jax.random.key(seed)))
+  return _trajectory(actions, rec0, recs, np.ones(actions.shape, bool), None)
+
+
+@functools.cache
+def _baseline_fn(env: E.EndoscopeEnv, policy: str, decisions: int, latency_steps: int, n_video: int):
   venv = E.VmapWrapper(env)
   record = lambda s: _record(s, n_video, env.cfg.fr_radius_px, env.cfg.frame_hw)
 
@@ -172,18 +183,15 @@ def rollout_baseline(env: E.EndoscopeEnv, policy: str, keys_b: jax.Array, decisi
     def body(s, k):
       if policy == "oracle":
         a = jax.vmap(lambda st: pol.oracle_action(env, st))(s)
-      elif policy == "random":
-        a = jax.vmap(pol.random_action)(jax.random.split(k, keys_b.shape[0]))
       else:
-        raise ValueError(f"unknown baseline policy {policy!r}; expected 'oracle' or 'random'")
+        a = jax.vmap(pol.random_action)(jax.random.split(k, keys_b.shape[0]))
       nxt = _env_step(venv, s, a, latency_steps)
       return nxt, (a, record(nxt))
 
     _, (actions, recs) = jax.lax.scan(body, s0, jax.random.split(key, decisions))
     return actions, record(s0), recs
 
-  actions, rec0, recs = jax.device_get(run(keys_b, jax.random.key(seed)))
-  return _trajectory(actions, rec0, recs, np.ones(actions.shape, bool), None)
+  return run
 
 
 def _trajectory(actions, rec0, recs, valid, pred_boxes) -> Trajectory:
@@ -198,10 +206,7 @@ def rollout_policy(env: E.EndoscopeEnv, act: Callable[[jax.Array], dict[str, np.
                    decisions: int, *, latency_steps: int = 0, n_video: int = 0) -> Trajectory:
   """A model policy in the loop: `act(frames_bhw3) -> {"action_index" (B,), "valid" (B,), "bbox" (B, 4) or None}`
   (e.g. `ModelPolicy.act`), the env batch stepped by one jitted function per decision."""
-  venv = E.VmapWrapper(env)
-  reset = jax.jit(venv.reset)
-  step = jax.jit(lambda s, a: _env_step(venv, s, a, latency_steps))
-  record = jax.jit(lambda s: _record(s, n_video, env.cfg.fr_radius_px, env.cfg.frame_hw))
+  reset, step, record = _policy_env_fns(env, latency_steps, n_video)
   state = reset(keys_b)
   rec0 = jax.device_get(record(state))
   actions, recs, valids, boxes = [], [], [], []
@@ -218,6 +223,14 @@ def rollout_policy(env: E.EndoscopeEnv, act: Callable[[jax.Array], dict[str, np.
       break
   recs = {k: np.stack([r[k] for r in recs]) for k in rec0}
   return _trajectory(np.stack(actions), rec0, recs, np.stack(valids), np.stack(boxes) if boxes else None)
+
+
+@functools.cache
+def _policy_env_fns(env: E.EndoscopeEnv, latency_steps: int, n_video: int):
+  """Jitted (reset, decision step, record) of a batched env, compiled once per env and settings."""
+  venv = E.VmapWrapper(env)
+  return (jax.jit(venv.reset), jax.jit(lambda s, a: _env_step(venv, s, a, latency_steps)),
+          jax.jit(lambda s: _record(s, n_video, env.cfg.fr_radius_px, env.cfg.frame_hw)))
 
 
 class ModelPolicy:
