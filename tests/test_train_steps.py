@@ -133,3 +133,16 @@ def test_repeat_groups_keeps_images_separate():
   np.testing.assert_array_equal(rep["pixel_values_np"][1], prompt["pixel_values_np"][0])
   np.testing.assert_array_equal(rep["pixel_values_np"][4], prompt["pixel_values_np"][1])
   assert rep["position_ids_3bt"].shape == (3, 6, prompt["input_ids_bt"].shape[1])
+
+
+def test_model_rng_streams_round_trip_through_checkpoint_json():
+  state = nnx.state(nnx.Rngs(dropout=3, params=7))
+  nnx.Rngs(dropout=3, params=7)  # unrelated instance: restoring must not depend on it
+  data = pipeline._rng_to_json(state)
+  back = pipeline._rng_from_json(state, data)
+  for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(back)):
+    if pipeline._is_key(a):
+      np.testing.assert_array_equal(jax.random.key_data(a), jax.random.key_data(b))
+    else:
+      np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  assert len(data) == len(jax.tree.leaves(state)) == 4

@@ -31,6 +31,7 @@ class ModelConfig:
   param_dtype: str = "float32"            # storage dtype of base weights
   # tiny preset only: where the random-initialised tiny checkpoint (weights + tokenizer) is built and cached
   tiny_seed: int = 0
+  tiny_layers: int = 2                    # tiny preset only: decoder layers
   max_pixels: Optional[int] = None        # override of the image processor's max_pixels (None = checkpoint's)
 
 

@@ -70,7 +70,7 @@ def resolve_model_dir(cfg: TrainConfig) -> Path:
   if cfg.model.name == "tiny" and not cfg.model.path:
     from endovla_jax.model.tiny import ensure_tiny_checkpoint
     cache = Path(os.path.expanduser("~/.cache/endovla_jax/models"))
-    return ensure_tiny_checkpoint(cache, seed=cfg.model.tiny_seed)
+    return ensure_tiny_checkpoint(cache, seed=cfg.model.tiny_seed, num_layers=cfg.model.tiny_layers)
   if not cfg.model.path:
     raise ValueError(f"model={cfg.model.name} needs model.path=<local HF checkpoint directory>")
   path = Path(cfg.model.path).expanduser()
@@ -183,15 +183,21 @@ class Progress:
       self.bar.close()
 
 
+def _is_key(x) -> bool:
+  return jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
 def _rng_to_json(rng_state) -> list:
-  return [key_to_json(k) for k in jax.tree.leaves(rng_state)]
+  """The model's RNG streams (LoRA dropout: typed keys and their uint32 counters) as JSON lists."""
+  return [key_to_json(x) if _is_key(x) else np.asarray(x).tolist() for x in jax.tree.leaves(rng_state)]
 
 
 def _rng_from_json(rng_state, data: list):
   leaves, treedef = jax.tree.flatten(rng_state)
   if len(leaves) != len(data):
-    raise ValueError(f"checkpoint holds {len(data)} RNG streams, the model has {len(leaves)}")
-  return jax.tree.unflatten(treedef, [key_from_json(d) for d in data])
+    raise ValueError(f"checkpoint holds {len(data)} RNG leaves, the model has {len(leaves)}")
+  return jax.tree.unflatten(treedef, [key_from_json(d) if _is_key(x) else jnp.asarray(d, x.dtype)
+                                      for x, d in zip(leaves, data)])
 
 
 def _restore(ckpt: Checkpointer, trainable, opt_state, rng):
