@@ -116,3 +116,22 @@ def test_evaluate_app_on_a_tiny_checkpoint(tiny_sft_run, tmp_path):
   videos = sorted((tmp_path / "videos").glob("*.mp4"))
   assert len(videos) == 3 and all(v.stat().st_size > 0 for v in videos)
   assert out["closed_loop"]["model"]["pp"]["format_valid"] == 1.0  # the policy decodes under the grammar
+
+
+def test_offline_metrics_on_hand_cases():
+  from endovla_jax.eval.offline import Prediction, offline_metrics
+  box = (100.0, 100.0, 50.0, 50.0)
+  preds = [
+      Prediction("pp", "ib", (1, 1), box, True, (1, 1), box),                         # right, IoU 1
+      Prediction("pp", "ib", (1, 1), box, True, (-1, 1), (125.0, 100.0, 50.0, 50.0)),  # wrong, IoU 1/3
+      Prediction("pp", "ib", (0, 0), box, False, (0, 0), None),                        # invalid: never correct
+      Prediction("pp", "ia", (1, -1), box, True, (1, -1), None),
+  ]
+  out = offline_metrics(preds)
+  m = out["metrics"]
+  assert m["pp/ib/n"] == 3 and m["pp/ib/pr"] == pytest.approx(1 / 3)
+  assert m["pp/ib/iou"] == pytest.approx((1 + 1 / 3 + 0) / 3)
+  assert m["pp/ib/format_valid"] == pytest.approx(2 / 3)
+  assert m["pp/ia/pr"] == 1.0 and "pp/ia/iou" not in m and m["all/ib/n"] == 3
+  cm = np.asarray(out["confusion"]["pp/ib"])  # rows GT, columns predicted, in prompts.ACTIONS order
+  assert cm[0, 0] == 1 and cm[0, 1] == 1 and cm[4, 4] == 1 and cm.sum() == 3

@@ -14,6 +14,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from endovla_jax.data.prompts import ACTION_INDEX, ACTIONS
+from endovla_jax.rl.rewards import box_iou
 
 
 @dataclasses.dataclass(frozen=True)
@@ -25,20 +26,6 @@ class Prediction:
   valid: bool                                 # the completion parsed in its prompt's format
   action: tuple[int, int]                     # parsed action ([0,0] when invalid)
   bbox: tuple[float, float, float, float] | None
-
-
-def box_iou(a: Sequence[float] | None, b: Sequence[float] | None) -> float:
-  """IoU of two [x, y, w, h] boxes; 0 for a missing or degenerate box."""
-  if a is None or b is None:
-    return 0.0
-  ax, ay, aw, ah = (float(v) for v in a)
-  bx, by, bw, bh = (float(v) for v in b)
-  if aw <= 0 or ah <= 0 or bw <= 0 or bh <= 0:
-    return 0.0
-  iw = max(0.0, min(ax + aw, bx + bw) - max(ax, bx))
-  ih = max(0.0, min(ay + ah, by + bh) - max(ay, by))
-  inter = iw * ih
-  return inter / (aw * ah + bw * bh - inter)
 
 
 def offline_metrics(preds: Iterable[Prediction]) -> dict[str, object]:
@@ -56,7 +43,8 @@ def offline_metrics(preds: Iterable[Prediction]) -> dict[str, object]:
     metrics[f"{key}/pr"] = float(np.mean(correct))
     metrics[f"{key}/format_valid"] = float(np.mean([r.valid for r in rows]))
     if prompt == "ib":
-      metrics[f"{key}/iou"] = float(np.mean([box_iou(r.bbox if r.valid else None, r.gt_bbox) for r in rows]))
+      ious = [box_iou(r.bbox, r.gt_bbox) if r.valid and r.bbox is not None else 0.0 for r in rows]
+      metrics[f"{key}/iou"] = float(np.mean(ious))
     cm = np.zeros((len(ACTIONS), len(ACTIONS)), dtype=np.int64)
     for r in rows:
       cm[ACTION_INDEX[tuple(r.gt_action)], ACTION_INDEX.get(tuple(r.action), ACTION_INDEX[(0, 0)])] += 1

@@ -93,7 +93,8 @@ def parse_text(text: str, prompt_type: str | int, *, strict: bool = True) -> Par
   return _parsed(_REGEX[prompt_type].search(text), prompt_type)
 
 
-def _iou_exact(a: Sequence[float], b: Sequence[float]) -> float:
+def box_iou(a: Sequence[float], b: Sequence[float]) -> float:
+  """Host IoU of two [x, y, w, h] boxes; 0 if either is degenerate (the plain-Python reference of iou_xywh)."""
   ax, ay, aw, ah = (float(v) for v in a)
   bx, by, bw, bh = (float(v) for v in b)
   if min(aw, ah, bw, bh) <= 0:
@@ -109,7 +110,7 @@ def reference_rewards(text: str, gt_bbox: Sequence[float], gt_action: Sequence[i
   """Plain-Python rewards of one completion text: (total, {"iou", "ma", "format"})."""
   p = reference_parse(text, prompt_type)
   terms = {
-      "iou": _iou_exact(p.bbox, gt_bbox) if p.bbox is not None else 0.0,
+      "iou": box_iou(p.bbox, gt_bbox) if p.bbox is not None else 0.0,
       "ma": float(p.valid and p.action == tuple(int(v) for v in gt_action)),
       "format": float(p.valid),
   }
