@@ -43,7 +43,6 @@ class DataConfig:
   size: str = "default"                   # sim generator size preset: default (paper-like) | small
   seed: int = 0
   frame_size: int = 400
-  num_workers: int = 0
   skip_invalid: bool = False              # jsonl: count, report and skip bad rows instead of failing
   max_train_examples: Optional[int] = None
   max_eval_examples: Optional[int] = None
@@ -114,7 +113,6 @@ class TrainConfig:
   eval_batch_size: int = 32
   progress: bool = True
   paper_wording: bool = True
-  box_convention: str = "xywh"            # xywh (paper) | qwen_xyxy_1000 (Qwen2-VL grounding convention)
   target_names: dict[str, str] = field(
       default_factory=lambda: {"pp": "sphere polyp", "ar": "abnormal region", "cc": "black circular marker"})
   model: ModelConfig = field(default_factory=ModelConfig)
