@@ -154,18 +154,24 @@ def test_disable_then_merge(base, trained):
   assert not np.allclose(with_adapters, base[3], atol=1e-3)
 
 
-def test_peft_export_loads_in_peft(base, trained, tmp_path):
-  path, _, batch, _ = base
-  model, _, names, _ = trained
-  export_peft(model, LORA, str(tmp_path), base_model_name_or_path=path)
-  hf = Qwen2VLForConditionalGeneration.from_pretrained(path, attn_implementation="eager")
-  hf = peft.PeftModel.from_pretrained(hf, str(tmp_path)).eval()
+def _hf_logits(hf, batch):
+  """transformers logits of the test batch, and its attention mask."""
   ids = np.asarray(batch["input_ids_bt"]).astype(np.int64)
   mask = np.asarray(batch["attention_mask_bt"]).astype(np.int64)
   with torch.no_grad():
     ref = hf(input_ids=torch.tensor(ids), attention_mask=torch.tensor(mask),
              pixel_values=torch.tensor(np.asarray(batch["pixel_values_np"])), image_grid_thw=torch.tensor(GRIDS),
              mm_token_type_ids=torch.tensor((ids == IMG).astype(np.int64))).logits.numpy()
+  return ref, mask
+
+
+def test_peft_export_loads_in_peft(base, trained, tmp_path):
+  path, _, batch, _ = base
+  model, _, names, _ = trained
+  export_peft(model, LORA, str(tmp_path), base_model_name_or_path=path)
+  hf = Qwen2VLForConditionalGeneration.from_pretrained(path, attn_implementation="eager")
+  hf = peft.PeftModel.from_pretrained(hf, str(tmp_path)).eval()
+  ref, mask = _hf_logits(hf, batch)
   ours = _logits(model, batch)
   diff = np.abs(ours - ref)[mask.astype(bool)].max()
   scale = max(1.0, float(np.abs(ref).max()))
@@ -178,12 +184,7 @@ def test_merged_weights_export_loads_in_transformers(base, trained, tmp_path):
   model, _, _, _ = trained
   save_pretrained(merge_lora(model), str(tmp_path))
   hf = Qwen2VLForConditionalGeneration.from_pretrained(str(tmp_path), attn_implementation="eager").eval()
-  ids = np.asarray(batch["input_ids_bt"]).astype(np.int64)
-  mask = np.asarray(batch["attention_mask_bt"]).astype(np.int64)
-  with torch.no_grad():
-    ref = hf(input_ids=torch.tensor(ids), attention_mask=torch.tensor(mask),
-             pixel_values=torch.tensor(np.asarray(batch["pixel_values_np"])), image_grid_thw=torch.tensor(GRIDS),
-             mm_token_type_ids=torch.tensor((ids == IMG).astype(np.int64))).logits.numpy()
+  ref, mask = _hf_logits(hf, batch)
   diff = np.abs(_logits(model, batch) - ref)[mask.astype(bool)].max()
   print(f"merged export max abs diff {diff:.3e}")
   assert diff <= 1e-4 * max(1.0, float(np.abs(ref).max()))

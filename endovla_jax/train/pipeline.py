@@ -34,7 +34,7 @@ from endovla_jax.eval.offline import Prediction, offline_metrics
 from endovla_jax.model import lora as L
 from endovla_jax.model.hf_io import load_pretrained, save_pretrained
 from endovla_jax.model.processor import Processor
-from endovla_jax.model.sampling import Sampler, SamplingConfig, generate, grammar_constraint
+from endovla_jax.model.sampling import Sampler, SamplingConfig, grammar_constraint
 from endovla_jax.rl import grpo
 from endovla_jax.rl.grammar import build_grammar
 from endovla_jax.rl.rewards import RewardWeights, build_parser_tables, compute_rewards, parse_tokens
@@ -464,7 +464,7 @@ def evaluate_split(ctx: Context, model, *, max_new_tokens: int = 24) -> dict[str
   tables = build_parser_tables(ctx.processor.tokenizer, vocab_size=model.cfg.text.vocab_size,
                                stop_ids=model.cfg.eos_token_ids)
   parse = jax.jit(lambda t, m, p: parse_tokens(t, m, p, tables))
-  split_model = nnx.split(model)
+  sampler = Sampler(model, SamplingConfig(max_new_tokens=max_new_tokens, temperature=0.0))  # split once
   bs = min(cfg.eval_batch_size, len(examples))
   preds, records = [], []
   progress = Progress(-(-len(examples) // bs), 0, "eval", cfg.progress)
@@ -472,8 +472,7 @@ def evaluate_split(ctx: Context, model, *, max_new_tokens: int = 24) -> dict[str
     idx = np.arange(start, start + bs) % len(examples)  # the last batch wraps around: one static shape
     n_real = min(bs, len(examples) - start)
     batch = batcher.batch(idx, padding_side="left")
-    out = generate(split_model, batch, jax.random.key(0), SamplingConfig(max_new_tokens=max_new_tokens,
-                                                                         temperature=0.0))
+    out = sampler(batch, jax.random.key(0))
     parsed = jax.device_get(parse(out.tokens_bn, out.mask_bn, batch["prompt_type_b"]))
     tokens, mask = np.asarray(out.tokens_bn), np.asarray(out.mask_bn)
     for r in range(n_real):
