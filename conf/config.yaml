@@ -9,6 +9,7 @@ defaults:
   - lora: default
   - optim: ${model}
   - rl: default
+  - mesh: default
   - _self_
 
 hydra:

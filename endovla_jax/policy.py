@@ -27,6 +27,7 @@ from endovla_jax.model.rope import get_rope_index
 from endovla_jax.model.sampling import Constraint, Sampler, SampleOutput, SamplingConfig, grammar_constraint
 from endovla_jax.rl import grammar
 from endovla_jax.rl.rewards import HAS_BBOX, parse_text
+from endovla_jax.sharding import ShardingPlan
 
 # Long enough for the longest I_b answer the grammar admits, one token per character plus the stop token.
 DEFAULT_SAMPLING = SamplingConfig(max_new_tokens=40, temperature=0.0)
@@ -46,14 +47,16 @@ class Policy:
   """Qwen2-VL + processor + sampling settings; `act` maps frames to actions."""
 
   def __init__(self, model: Qwen2VL, processor: proc.Processor, *, sampling: SamplingConfig = DEFAULT_SAMPLING,
-               constrained: bool = True, pad_to_multiple: int = 64, seed: int = 0):
+               constrained: bool = True, pad_to_multiple: int = 64, seed: int = 0,
+               plan: ShardingPlan | None = None):
     """`pad_to_multiple`: prompts are left-padded to a multiple of this many tokens, so the three prompt
-    types (and target names) share compiled samplers; 1 = no padding."""
+    types (and target names) share compiled samplers; 1 = no padding. `plan`: a device mesh over which the
+    frames' rows are split (`endovla_jax.sharding`; the weights are placed by its rules)."""
     self.cfg = model.cfg
     self.model = model
     self.pad_to_multiple = pad_to_multiple
     self.processor = processor
-    self.sampler = Sampler(model, sampling)
+    self.sampler = Sampler(model, sampling, plan=plan)
     self.grammar = (grammar.build_grammar(processor.tokenizer, vocab_size=self.cfg.text.vocab_size,
                                           stop_ids=self.cfg.eos_token_ids) if constrained else None)
     self._key = jax.random.key(seed)

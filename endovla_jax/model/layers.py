@@ -12,6 +12,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from endovla_jax.sharding import constrain
+
 Array = jax.Array
 
 
@@ -102,7 +104,11 @@ class Embed(nnx.Module):
     self.dtype = dtype
 
   def __call__(self, ids: Array) -> Array:
-    return jnp.take(self.embedding[...], ids, axis=0).astype(self.dtype)
+    # Under a sharding plan (endovla_jax.sharding) rows are gathered from the whole table, all-gathered like any
+    # FSDP weight, so the looked-up rows come out split like the ids (XLA cannot reshard a gather of a table
+    # split along the width to batch-split rows efficiently and would replicate it anyway).
+    table = constrain(self.embedding[...], (None, None))
+    return jnp.take(table, ids, axis=0).astype(self.dtype)
 
   def attend(self, x: Array) -> Array:
     return x.astype(self.dtype) @ self.embedding[...].astype(self.dtype).T

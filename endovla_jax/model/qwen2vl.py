@@ -53,6 +53,7 @@ from endovla_jax.model.layers import Linear
 from endovla_jax.model.rope import stacked_vision_patch_inputs, text_position_ids, vision_patch_inputs
 from endovla_jax.model.text import KVCache, TextModel
 from endovla_jax.model.vision import VisionTower
+from endovla_jax.sharding import constrain
 
 Array = jax.Array
 
@@ -83,6 +84,9 @@ class Qwen2VL(nnx.Module):
       if n_tokens > n_real:
         raise ValueError(f"input_ids hold {n_tokens} image tokens but only {n_real} image features were given")
     index_bt = jnp.cumsum(is_image_bt.reshape(-1)).reshape(is_image_bt.shape) - 1
+    # Under a sharding plan the (small) table of visual tokens is whole on every device, so that gathering it by
+    # batch-split token indices gives batch-split rows (XLA cannot reshard a width-split gather efficiently).
+    image_embeds_md = constrain(image_embeds_md, (None, None))
     gathered_btd = jnp.take(image_embeds_md, jnp.clip(index_bt, 0, image_embeds_md.shape[0] - 1), axis=0)
     return jnp.where(is_image_bt[..., None], gathered_btd.astype(x_btd.dtype), x_btd)
 
@@ -96,9 +100,12 @@ class Qwen2VL(nnx.Module):
     return self.language_model(inputs_embeds_btd, position_ids_3bt, attention_mask_bt, kv_cache, cache_index)
 
   def logits(self, hidden_btd: Array) -> Array:
+    """(..., D) -> (..., V); under a sharding plan split by rows (vocabulary by the `act_vocab` rule)."""
     if self.lm_head is None:
-      return self.language_model.embed_tokens.attend(hidden_btd)
-    return self.lm_head(hidden_btd)
+      logits = self.language_model.embed_tokens.attend(hidden_btd)
+    else:
+      logits = self.lm_head(hidden_btd)
+    return constrain(logits, ("batch",) + ("length",) * (logits.ndim - 2) + ("act_vocab",))
 
   def hidden_states(self, input_ids_bt: Array, attention_mask_bt: Array, pixel_values_np: Array | None = None,
                     image_pos_hw_n2: Array | None = None, image_segment_n: Array | None = None,

@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx, struct
 
+from endovla_jax import sharding
 from endovla_jax.data.prompts import PROMPT_TYPES
 from endovla_jax.model.rope import text_position_ids
 from endovla_jax.model.text import init_cache
@@ -218,8 +219,8 @@ def decode(step_fn: StepFn, logits0_bv: Array, cache: Any, key: Array, config: S
 
   def chunk(carry):
     c, inner = carry
-    # Static bounds: a known trip count, so XLA runs the chunk without a host round trip.
-    return c + 1, jax.lax.fori_loop(0, k, lambda j, inner: step(1 + c * k + j, inner), inner)
+    # Unrolled: the chunk's k steps are straight-line code, with no loop test (a host round trip on GPU) between.
+    return c + 1, jax.lax.fori_loop(0, k, lambda j, inner: step(1 + c * k + j, inner), inner, unroll=True)
 
   carry = (jnp.asarray(0, jnp.int32), (tokens_b, done_b, state_b, cache, bufs))
   _, (*_, bufs) = jax.lax.while_loop(cond, chunk, carry)
@@ -248,13 +249,20 @@ class Sampler:
   The model is split once; its state is kept as a flat list of arrays so a call costs one jit dispatch (an
   `nnx.State` pytree of a few hundred variables takes milliseconds to flatten, a GraphDef tens of milliseconds
   to hash). Pass `state=` to sample from new weights of the same structure (e.g. after a GRPO update).
+
+  With a `sharding.ShardingPlan`, the weights are placed by its parameter rules (a `state=` passed later must
+  already be placed, e.g. the training state), each batch is split by rows over the data axes, and the model's
+  activation constraints (KV cache by rows) apply: a batch whose size does not divide them runs replicated.
   """
 
-  def __init__(self, model: nnx.Module | tuple[nnx.GraphDef, nnx.State], config: SamplingConfig):
+  def __init__(self, model: nnx.Module | tuple[nnx.GraphDef, nnx.State], config: SamplingConfig,
+               plan: sharding.ShardingPlan | None = None):
     graphdef, state = model if isinstance(model, tuple) else nnx.split(model)
-    self.graphdef, self.config = graphdef, config
+    self.graphdef, self.config, self.plan = graphdef, config, plan
+    if plan is not None:
+      state = plan.put_state(state)
     self._leaves, self._treedef = jax.tree.flatten(state)
-    self._fn = _generate_fn(graphdef, self._treedef, config)
+    self._fn = _generate_fn(graphdef, self._treedef, config, plan)
 
   def __call__(self, batch: dict[str, Any], key: Array, *, constraint: Constraint | None = None,
                state: nnx.State | None = None) -> SampleOutput:
@@ -269,7 +277,7 @@ class Sampler:
       leaves, treedef = jax.tree.flatten(state)
       if treedef != self._treedef:
         raise ValueError("Sampler: `state` does not have the structure of the model the sampler was built with")
-    return self._fn(leaves, _device_arrays(batch), key, constraint, _uniform_image_count(batch))
+    return self._fn(leaves, _device_arrays(batch, self.plan), key, constraint, _uniform_image_count(batch))
 
 
 def generate(model: nnx.Module | tuple[nnx.GraphDef, nnx.State], batch: dict[str, Any], key: Array,
@@ -278,7 +286,7 @@ def generate(model: nnx.Module | tuple[nnx.GraphDef, nnx.State], batch: dict[str
   return Sampler(model, config)(batch, key, constraint=constraint)
 
 
-def _device_arrays(batch: dict[str, Any]) -> dict[str, Array]:
+def _device_arrays(batch: dict[str, Any], plan: sharding.ShardingPlan | None = None) -> dict[str, Array]:
   for k in _BATCH_KEYS[:2]:
     if batch.get(k) is None:
       raise ValueError(f"sampler: batch needs {k!r}, got keys {sorted(batch)}")
@@ -288,7 +296,8 @@ def _device_arrays(batch: dict[str, Any]) -> dict[str, Array]:
   if isinstance(mask, np.ndarray) and not mask[:, -1].all():
     bad = np.flatnonzero(mask[:, -1] == 0).tolist()
     raise ValueError(f"sampler: prompts must be left-padded; rows {bad} have attention_mask_bt[:, -1] == 0")
-  return {k: jnp.asarray(batch[k]) for k in _BATCH_KEYS if batch.get(k) is not None}
+  arrays = {k: batch[k] for k in _BATCH_KEYS if batch.get(k) is not None}
+  return plan.put_batch(arrays) if plan is not None else {k: jnp.asarray(v) for k, v in arrays.items()}
 
 
 def _uniform_image_count(batch: dict[str, Any]) -> int:
@@ -321,7 +330,8 @@ def _encode_images(model: nnx.Module, arrays: dict[str, Array], n_images: int) -
 
 
 @functools.cache
-def _generate_fn(graphdef: nnx.GraphDef, treedef: Any, config: SamplingConfig):
+def _generate_fn(graphdef: nnx.GraphDef, treedef: Any, config: SamplingConfig,
+                 plan: sharding.ShardingPlan | None = None):
   """The jitted prefill + decode for one model graph and sampling config (jit specialises on shapes)."""
 
   def run(leaves, arrays, key, constraint, n_images):
@@ -349,4 +359,4 @@ def _generate_fn(graphdef: nnx.GraphDef, treedef: Any, config: SamplingConfig):
     return decode(step_fn, logits0_bv, cache, key, config, eos_ids=tuple(cfg.eos_token_ids),
                   pad_id=cfg.pad_token_id, constraint=constraint)
 
-  return jax.jit(run, static_argnums=4)
+  return jax.jit(sharding.with_plan(run, plan), static_argnums=4)

@@ -17,6 +17,7 @@ from flax import nnx
 from endovla_jax.model.config import TextConfig
 from endovla_jax.model.layers import Embed, Linear, RMSNorm
 from endovla_jax.model.rope import apply_rotary, mrope_cos_sin
+from endovla_jax.sharding import constrain
 
 Array = jax.Array
 
@@ -37,7 +38,9 @@ def init_cache(cfg: TextConfig, batch: int, max_len: int, *, dtype=jnp.float32,
   """An empty cache for `batch` rows of up to `max_len` tokens (prompt + generated)."""
   shape = (cfg.num_layers, batch, max_len, cfg.num_kv_heads, cfg.head_dim)
   delta = jnp.zeros((batch,), jnp.int32) if rope_delta_b is None else jnp.asarray(rope_delta_b, jnp.int32)
-  return KVCache(jnp.zeros(shape, dtype), jnp.zeros(shape, dtype), jnp.zeros((batch, max_len), bool), delta)
+  # Under a sharding plan the cache lives split by rows (and KV heads), like the activations that fill it.
+  kv = lambda: constrain(jnp.zeros(shape, dtype), (None, "batch", None, "kv_heads", None))
+  return KVCache(kv(), kv(), jnp.zeros((batch, max_len), bool), delta)
 
 
 def attend(q_btnk: Array, k_bsmk: Array, v_bsmk: Array, allowed_bts: Array) -> Array:
@@ -83,7 +86,8 @@ class Mlp(nnx.Module):
     self.down_proj = Linear(cfg.intermediate_size, cfg.hidden_size, **kw)
 
   def __call__(self, x: Array) -> Array:
-    return self.down_proj(jax.nn.silu(self.gate_proj(x)) * self.up_proj(x))
+    h = jax.nn.silu(self.gate_proj(x)) * self.up_proj(x)
+    return self.down_proj(constrain(h, ("batch",) + ("length",) * (h.ndim - 2) + ("mlp",)))
 
 
 class DecoderLayer(nnx.Module):
@@ -112,7 +116,9 @@ class TextModel(nnx.Module):
     """Decoder on input embeddings -> (final-normed hidden states (B, T, D), updated cache or None)."""
     cfg = self.cfg
     b, t, _ = x_btd.shape
-    x_btd = x_btd.astype(self.dtype)
+    # Under a sharding plan the residual stream is split by rows only: with FSDP weights split along the model
+    # width, this makes XLA all-gather each layer's weights rather than shard the activations along the width.
+    x_btd = constrain(x_btd.astype(self.dtype), ("batch", "length", "act_embed"))
     cos, sin = mrope_cos_sin(position_ids_3bt, cfg.head_dim, cfg.rope_theta, cfg.mrope_section)
     cos, sin = cos.astype(self.dtype), sin.astype(self.dtype)  # as transformers: rotary in the compute dtype
     mask_bt = attention_mask_bt.astype(bool)
@@ -136,5 +142,6 @@ class TextModel(nnx.Module):
         k, v = new_k[i].astype(self.dtype), new_v[i].astype(self.dtype)
       x_btd = x_btd + layer.self_attn(q, k, v, allowed_bts)
       x_btd = x_btd + layer.mlp(layer.post_attention_layernorm(x_btd))
+      x_btd = constrain(x_btd, ("batch", "length", "act_embed"))
     out_cache = None if kv_cache is None else KVCache(new_k, new_v, valid_bs, kv_cache.rope_delta_b)
     return self.norm(x_btd), out_cache

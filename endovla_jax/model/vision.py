@@ -18,6 +18,7 @@ from flax import nnx
 from endovla_jax.model.config import VisionConfig
 from endovla_jax.model.layers import LayerNorm, Linear
 from endovla_jax.model.rope import apply_rotary, vision_cos_sin
+from endovla_jax.sharding import constrain
 
 Array = jax.Array
 
@@ -104,6 +105,8 @@ class VisionTower(nnx.Module):
   def features(self, pixel_values_np: Array, pos_hw_n2: Array, segment_n: Array) -> Array:
     """The last block's output (..., N, embed_dim), before the merger."""
     x_nd = self.patch_embed(pixel_values_np)
+    if x_nd.ndim == 3:  # stacked (I, P, E): under a sharding plan, images split over the batch axes
+      x_nd = constrain(x_nd, ("batch", None, "act_embed"))
     cos_nk, sin_nk = vision_cos_sin(pos_hw_n2, self.cfg.head_dim, self.cfg.rope_theta)
     # Block-diagonal: padding patches (id -1) only see each other, so no real patch sees them.
     allowed_nn = segment_n[..., :, None] == segment_n[..., None, :]

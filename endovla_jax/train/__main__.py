@@ -16,6 +16,8 @@ C.register()
 
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
 def main(cfg: DictConfig) -> None:
+  from endovla_jax.sharding import initialize_distributed
+  initialize_distributed(cfg.mesh.distributed)  # several hosts: before any other JAX use (README)
   from endovla_jax.train import pipeline  # deferred: jax import after Hydra parsed the CLI
   logging.getLogger("endovla_jax").setLevel(logging.INFO)
   for noisy in ("absl", "jax._src.xla_bridge", "matplotlib"):  # orbax logs every file it writes at INFO
