@@ -207,3 +207,15 @@ def test_auto_reset_starts_a_fresh_episode():
   assert dones == [False, True, False, False] and steps == [1, 2, 0, 1] and episodes == [0, 0, 1, 1]
   assert not np.allclose(polyps[1], polyps[2])  # a new scene
   np.testing.assert_allclose(np.asarray(state.info["theta"]), np.asarray(env.cfg.robot.delta_theta))
+
+
+def test_chunked_batches_equal_vmapped_batches(env, fns):
+  """VmapWrapper(chunk=...) maps chunks of vmapped envs (bounded memory): the same states as one vmap."""
+  reset, _, _ = fns
+  keys = jax.random.split(jax.random.key(7), N)
+  chunked = jax.jit(E.VmapWrapper(env, chunk=N // 4).reset)(keys)
+  raw = lambda x: jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+  for a, b in zip(jax.tree.leaves(reset(keys)), jax.tree.leaves(chunked)):
+    np.testing.assert_allclose(np.asarray(raw(a)), np.asarray(raw(b)), rtol=1e-5, atol=1e-5)
+  with pytest.raises(ValueError, match="multiple of chunk"):
+    E.VmapWrapper(env, chunk=5).reset(keys)

@@ -17,6 +17,12 @@ from typing import Sequence
 PROMPT_TYPES = ("ia", "ib", "id")
 TASKS = ("pp", "ar", "cc")
 DEFAULT_TARGET_NAMES = {"pp": "sphere polyp", "ar": "abnormal region", "cc": "black circular marker"}
+# General-scene tasks (paper Table 4, zero-shot): the prompt names the current target of the sequence, in order.
+GENERAL_TARGET_NAMES: dict[str, tuple[str, ...]] = {
+    "corl": ("letter C", "letter O", "letter R", "letter L", "star icon"),
+    "fruit": ("watermelon", "red apple", "pear", "banana"),
+    "hole": ("hole",),
+}
 
 # Action vectors (a1, a2): a1 = +1 right / -1 left, a2 = +1 up / -1 down; (0, 0) = stop / target in focus region.
 ACTIONS: tuple[tuple[int, int], ...] = ((1, 1), (-1, 1), (-1, -1), (1, -1), (0, 0))

@@ -10,6 +10,7 @@ import numpy as np
 
 from endovla_jax.data.prompts import ACTIONS
 from endovla_jax.eval.closed_loop import Trajectory
+from endovla_jax.sim.general import SEQUENCES
 
 GREEN, RED, WHITE, YELLOW = (0, 200, 0), (0, 0, 230), (255, 255, 255), (0, 220, 255)  # BGR
 
@@ -32,9 +33,31 @@ def table_markdown(results: dict[str, dict[str, dict[str, float]]], prompt: str)
   return "\n".join(lines) + "\n"
 
 
-def plot_distance_and_budget(trajs: dict[str, Trajectory], task: str, fr_radius_px: float, path: Path) -> None:
+# Paper Table 4: (task, metric key, column header) in its order: CORL full + per target, fruit full + per target, hole.
+TABLE4_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    (("corl", "sr_full", "CORL Full"),) + tuple(("corl", f"sr_{t}", f"{t}_FR") for t in SEQUENCES["corl"])
+    + (("fruit", "sr_full", "Fruit Full"),) + tuple(("fruit", f"sr_{t}", f"{t}_FR") for t in SEQUENCES["fruit"])
+    + (("hole", "sr_full", "Hole"),))
+
+
+def table4_row(per_task: dict[str, dict[str, float]]) -> list[str]:
+  """The Table 4 cells (SR in %, "-" where the task was not run) of one policy's {task: metrics}."""
+  return ["-" if per_task.get(t, {}).get(k) is None else f"{100 * per_task[t][k]:.1f}" for t, k, _ in TABLE4_COLUMNS]
+
+
+def table4_markdown(results: dict[str, dict[str, dict[str, float]]]) -> str:
+  """Paper Table 4 layout: rows = policies, columns = CORL (full, per letter/icon within the FR), fruit (full,
+  per fruit), hole; SR in %."""
+  lines = ["| Model | " + " | ".join(c[2] for c in TABLE4_COLUMNS) + " |", "|---|" + "---|" * len(TABLE4_COLUMNS)]
+  lines += [f"| {policy} | " + " | ".join(table4_row(per_task)) + " |" for policy, per_task in results.items()]
+  return "\n".join(lines) + "\n"
+
+
+def plot_distance_and_budget(trajs: dict[str, Trajectory], task: str, fr_radius_px: float, path: Path,
+                             num_targets: int | None = None) -> None:
   """Left: mean distance of the target to the FR centre over steps (band = interquartile range); right: SR(r)
-  (PP/AR: entered the FR) or CR (CC) as a function of the step budget."""
+  (PP/AR: entered the FR) or CR (CC; sequential tasks: targets completed) as a function of the step budget,
+  out of `num_targets` (default: the most any episode reached)."""
   import matplotlib
   matplotlib.use("Agg", force=False)
   import matplotlib.pyplot as plt
@@ -44,9 +67,9 @@ def plot_distance_and_budget(trajs: dict[str, Trajectory], task: str, fr_radius_
     steps = np.arange(d.shape[0])
     ax0.plot(steps, d.mean(axis=1), label=name)
     ax0.fill_between(steps, np.percentile(d, 25, axis=1), np.percentile(d, 75, axis=1), alpha=0.2)
-    if task == "cc":
-      k = max(int(tr.cc_visited.max()), 1)
-      budget = tr.cc_visited.mean(axis=1) / max(k, 1)
+    if task == "cc" or task in SEQUENCES:
+      k = num_targets or max(int(tr.cc_visited.max()), 1)
+      budget = tr.cc_visited.mean(axis=1) / k
       ax1.set_ylabel("CR within budget")
     else:
       budget = np.maximum.accumulate(tr.in_fr, axis=0).mean(axis=1)

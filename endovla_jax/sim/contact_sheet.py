@@ -52,6 +52,21 @@ def _annotate(rgb_hw3: np.ndarray, task: str, boxes_k4: np.ndarray, visible_k: n
   return img
 
 
+def grid(tiles: list[np.ndarray], cols: int, tile: int | None = None) -> np.ndarray:
+  """Equal-size images in a `cols`-wide grid (the last row padded black), each resized to `tile` px first."""
+  if tile and tile != tiles[0].shape[0]:
+    tiles = [cv2.resize(t, (tile, tile), interpolation=cv2.INTER_AREA) for t in tiles]
+  tiles = tiles + [np.zeros_like(tiles[0])] * (-len(tiles) % cols)
+  rows = [np.concatenate(tiles[r:r + cols], axis=1) for r in range(0, len(tiles), cols)]
+  return np.concatenate(rows, axis=0)
+
+
+def side_by_side(grids: list[np.ndarray]) -> np.ndarray:
+  """Grids of equal height next to each other, separated by thin white gaps."""
+  gap = np.full((grids[0].shape[0], max(4, grids[0].shape[1] // 100), 3), 255, np.uint8)
+  return np.concatenate([x for g in grids for x in (g, gap)][:-1], axis=1)
+
+
 def contact_sheet(size: int = 400, per_task: int = 16, seed: int = 0, cols: int = 4,
                   tile: int | None = None) -> np.ndarray:
   """BGR uint8 sheet: tasks side by side, each a `cols`-wide grid of `per_task` frames rendered at `size` and
@@ -65,28 +80,28 @@ def contact_sheet(size: int = 400, per_task: int = 16, seed: int = 0, cols: int 
       keys = jax.random.split(jax.random.fold_in(jax.random.key(seed), 10 * t_i + l_i), n)
       out = jax.device_get(_frames(keys, task, S.SceneConfig(lumen=lumen), rcfg))
       tiles += [_annotate(out.rgb_hw3[i], task, out.boxes_k4[i], out.visible_k[i], lumen) for i in range(n)]
-    if tile and tile != size:
-      tiles = [cv2.resize(t, (tile, tile), interpolation=cv2.INTER_AREA) for t in tiles]
-    tiles += [np.zeros_like(tiles[0])] * (-len(tiles) % cols)
-    rows = [np.concatenate(tiles[r:r + cols], axis=1) for r in range(0, len(tiles), cols)]
-    grids.append(np.concatenate(rows, axis=0))
-  gap = np.full((grids[0].shape[0], max(4, grids[0].shape[1] // 100), 3), 255, np.uint8)
-  return np.concatenate([x for g in grids for x in (g, gap)][:-1], axis=1)
+    grids.append(grid(tiles, cols, tile))
+  return side_by_side(grids)
+
+
+def sheet_cli(make_sheet, argv=None, *, description: str, out: str, per_task: int) -> None:
+  """Command line of a contact-sheet writer: `make_sheet(size, per_task, seed, tile=...)` -> BGR image."""
+  ap = argparse.ArgumentParser(description=description)
+  ap.add_argument("--out", default=out)
+  ap.add_argument("--size", type=int, default=400)
+  ap.add_argument("--tile", type=int, default=256, help="saved tile size (frames are rendered at --size)")
+  ap.add_argument("--per-task", type=int, default=per_task)
+  ap.add_argument("--seed", type=int, default=0)
+  args = ap.parse_args(argv)
+  sheet = make_sheet(args.size, args.per_task, args.seed, tile=args.tile)
+  os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+  if not cv2.imwrite(args.out, sheet):
+    raise OSError(f"could not write {args.out}")
+  print(f"wrote {args.out} ({sheet.shape[1]}x{sheet.shape[0]})")
 
 
 def main(argv=None):
-  ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  ap.add_argument("--out", default="docs/sim_frames.png")
-  ap.add_argument("--size", type=int, default=400)
-  ap.add_argument("--tile", type=int, default=256, help="saved tile size (frames are rendered at --size)")
-  ap.add_argument("--per-task", type=int, default=16)
-  ap.add_argument("--seed", type=int, default=0)
-  args = ap.parse_args(argv)
-  sheet = contact_sheet(args.size, args.per_task, args.seed, tile=args.tile)
-  os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-  if not cv2.imwrite(args.out, sheet):
-    raise OSError(f"contact_sheet: could not write {args.out}")
-  print(f"wrote {args.out} ({sheet.shape[1]}x{sheet.shape[0]})")
+  sheet_cli(contact_sheet, argv, description=__doc__.splitlines()[0], out="docs/sim_frames.png", per_task=16)
 
 
 if __name__ == "__main__":

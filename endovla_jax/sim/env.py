@@ -16,12 +16,15 @@ motion) with exact GT boxes from its target masks.
   in_fr ()             target visible with its box centre inside the focus region (FR); entered_fr: ever so far
   label (2,)           the paper's label of this frame (labeler: PP/AR quadrant or [0,0]; CC next-anticlockwise)
   label_target (), label_box (4,), label_ok ()   the labeled target, its box, and whether the frame is labelable
-  cc_visited ()        CC: markers reached in anticlockwise order (CR = cc_visited / K, SR = full circle)
+  cc_visited ()        CC: markers reached in anticlockwise order (CR = cc_visited / K, SR = full circle);
+                       sequential tasks (`sim.general`): targets completed in order
   step (), time ()     env steps taken and simulated seconds
 With `EnvConfig.render_frames=False` the renderer is skipped (fast oracle rollouts): boxes are the projected
 centres [u, v, 0, 0] and `obs` is empty; training labels must come from rendered frames.
 
-Tasks are registered by name: `make_env("pp", render={"height": 64, "width": 64})`; `register_task` adds more.
+Tasks are registered by name: `make_env("pp", render={"height": 64, "width": 64})`; `register_task` adds more
+(`sim.general` registers the general-scene tasks corl / fruit / hole as a subclass that overrides the scene,
+renderer and task-progress hooks: `sample_scene`, `target_centres`, `render_scene`, `_progress_init/_step`).
 """
 
 from __future__ import annotations
@@ -46,8 +49,24 @@ STOP = 4
 DEFAULT_MAX_STEPS = {"pp": 30, "ar": 30, "cc": 200}
 
 
+class FrameGeometry:
+  """Pixel geometry shared by env configs: needs `render`, `fr_radius` and `stop_eps` fields."""
+
+  @property
+  def frame_hw(self) -> tuple[int, int]:
+    return self.render.height, self.render.width
+
+  @property
+  def fr_radius_px(self) -> float:
+    return labels.fr_radius_px(self.frame_hw, labels.LabelConfig(fr_radius_400=self.fr_radius))
+
+  @property
+  def stop_eps_px(self) -> float:
+    return labels.fr_radius_px(self.frame_hw, labels.LabelConfig(fr_radius_400=self.stop_eps))
+
+
 @dataclasses.dataclass(frozen=True)
-class EnvConfig:
+class EnvConfig(FrameGeometry):
   task: str = "pp"
   max_steps: int | None = None          # None: 30 for PP/AR, 200 for CC (paper 5.4)
   render: R.RenderConfig = R.RenderConfig()
@@ -66,18 +85,6 @@ class EnvConfig:
   @property
   def episode_steps(self) -> int:
     return self.max_steps if self.max_steps is not None else DEFAULT_MAX_STEPS[self.task]
-
-  @property
-  def frame_hw(self) -> tuple[int, int]:
-    return self.render.height, self.render.width
-
-  @property
-  def fr_radius_px(self) -> float:
-    return labels.fr_radius_px(self.frame_hw, labels.LabelConfig(fr_radius_400=self.fr_radius))
-
-  @property
-  def stop_eps_px(self) -> float:
-    return labels.fr_radius_px(self.frame_hw, labels.LabelConfig(fr_radius_400=self.stop_eps))
 
 
 @struct.dataclass
@@ -150,10 +157,23 @@ class EndoscopeEnv:
       raise ValueError(f"action must be an index () or a vector (2,), got shape {action.shape}")
     return jnp.clip(jnp.round(action), -1, 1).astype(jnp.int32)
 
+  # ---------------------------------------------------------------------- scene hooks (overridden per scene type)
+
+  def sample_scene(self, key: jax.Array) -> S.Scene:
+    return S.sample_scene(key, self.cfg.task, self.cfg.scene)
+
+  def target_centres(self, scene: S.Scene, time: jax.Array) -> jax.Array:
+    """World-frame centres (K, 3) of the targets at `time`."""
+    return S.target_centres(S.scene_at_time(scene, time))
+
+  def render_scene(self, scene: S.Scene, pos_3: jax.Array, rot_33: jax.Array, time: jax.Array,
+                   key: jax.Array) -> R.RenderOut:
+    return R.render(S.scene_at_time(scene, time), pos_3, rot_33, self.cfg.render, key)
+
   def project_targets(self, scene: S.Scene, data: mjx.Data) -> tuple[jax.Array, jax.Array]:
     """Projected 3D target centres (K, 2) and whether each is in front of the camera (K,)."""
     pos, rot = rb.camera_pose(data)
-    u, v, front = R.project_point(S.target_centres(S.scene_at_time(scene, data.time)), pos, rot, self.cfg.render)
+    u, v, front = R.project_point(self.target_centres(scene, data.time), pos, rot, self.cfg.render)
     return jnp.stack([u, v], axis=-1), front
 
   # -------------------------------------------------------------------------------------------- observation
@@ -164,20 +184,21 @@ class EndoscopeEnv:
     proj, front = self.project_targets(scene, data)
     if self.cfg.render_frames:
       pos, rot = rb.camera_pose(data)
-      out = R.render(S.scene_at_time(scene, data.time), pos, rot, self.cfg.render, key)
+      out = self.render_scene(scene, pos, rot, data.time, key)
       return out.rgb_hw3, out.boxes_k4, out.visible_k, out.centroids_k2, proj, front
     inside = front & (proj[:, 0] >= 0) & (proj[:, 0] < w) & (proj[:, 1] >= 0) & (proj[:, 1] < h)
     boxes = jnp.concatenate([proj, jnp.zeros_like(proj)], axis=-1) * inside[:, None]
     return jnp.zeros((0, 0, 3), jnp.uint8), boxes, inside, proj * inside[:, None], proj, front
 
-  def _label(self, boxes_k4: jax.Array, visible_k: jax.Array):
-    """The paper's label of a frame: (action (2,), labeled target index, its box, labelable)."""
+  def _label(self, boxes_k4: jax.Array, visible_k: jax.Array, target: jax.Array):
+    """The paper's label of a frame: (action (2,), labeled target index, its box, labelable). CC labels the
+    next-anticlockwise marker of the frame; the other tasks the tracked target (PP/AR: the only one)."""
     hw = self.cfg.frame_hw
     if self.cfg.task == "cc":
       target, box, action, valid = labels.cc_label_jnp(boxes_k4, visible_k, hw)
       return action, target, box, valid
-    action = labels.action_for_box_jnp(boxes_k4[0], hw, self.cfg.fr_radius_px)
-    return action, jnp.asarray(0, jnp.int32), boxes_k4[0], visible_k[0]
+    action = labels.action_for_box_jnp(boxes_k4[target], hw, self.cfg.fr_radius_px)
+    return action, target, boxes_k4[target], visible_k[target]
 
   def _track(self, target: jax.Array, boxes, visible, proj, front):
     """Centre (2,), distance to the image centre and FR membership of target `target`."""
@@ -192,17 +213,31 @@ class EndoscopeEnv:
   def _info(self, info: dict[str, Any], scene: S.Scene, data: mjx.Data, target: jax.Array, boxes, visible,
             centroids, proj, front) -> dict[str, Any]:
     uv, dist, in_fr = self._track(target, boxes, visible, proj, front)
-    label, label_target, label_box, label_ok = self._label(boxes, visible)
+    label, label_target, label_box, label_ok = self._label(boxes, visible, target)
     return {**info, "scene": scene, "boxes": boxes, "visible": visible, "centroids": centroids,
             "target": target, "target_uv": uv, "dist": dist, "in_fr": in_fr, "label": label,
             "label_target": label_target, "label_box": label_box, "label_ok": label_ok, "time": data.time}
 
   # ------------------------------------------------------------------------------------------------ reset/step
 
-  def reset(self, key: jax.Array) -> State:
-    cfg = self.cfg
+  def reset(self, key: jax.Array, scene: S.Scene | None = None) -> State:
+    """A new episode; `scene` (e.g. a scripted one) replaces the scene sampled from the key."""
     k_scene, k_theta, k_render = jax.random.split(key, 3)
-    scene = S.sample_scene(k_scene, cfg.task, cfg.scene)
+    if scene is None:
+      scene = self.sample_scene(k_scene)
+    theta, act, data = self._robot_at_rest(k_theta)
+    obs, boxes, visible, centroids, proj, front = self._observe(scene, data, k_render)
+    target, progress = self._progress_init(proj, front)
+    info = {"theta": theta, "actuation": act, "step": jnp.asarray(0, jnp.int32), "key": k_render, **progress}
+    info = self._info(info, scene, data, target, boxes, visible, centroids, proj, front)
+    info["dist0"] = info["dist"]
+    info["entered_fr"] = info["in_fr"]
+    zero = jnp.asarray(0.0, jnp.float32)
+    return State(data=data, obs=obs, reward=zero, done=jnp.asarray(False), metrics=self._metrics(info), info=info)
+
+  def _robot_at_rest(self, k_theta: jax.Array):
+    """(theta, actuation, data) of a reset: motors uniform in +-init_theta * limit, chain at equilibrium."""
+    cfg = self.cfg
     limit = jnp.asarray(cfg.robot.motor_limit, jnp.float32)
     theta = cfg.init_theta * limit * jax.random.uniform(k_theta, (2,), jnp.float32, -1.0, 1.0)
     act, ctrl = rb.actuate(cfg.robot, rb.init_actuation(cfg.robot, theta), theta)
@@ -214,23 +249,32 @@ class EndoscopeEnv:
     pos, rot = rb.equilibrium_pose(cfg.robot, theta)
     data = self._data0.replace(qpos=qpos, ctrl=ctrl, cam_xpos=pos[None],
                                cam_xmat=rot.reshape(self._data0.cam_xmat.shape))
+    return theta, act, data
 
-    obs, boxes, visible, centroids, proj, front = self._observe(scene, data, k_render)
-    if cfg.task == "cc":
+  def _progress_init(self, proj: jax.Array, front: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """The first tracked target and the task-progress entries of `info` at reset."""
+    if self.cfg.task == "cc":
       # The marker nearest the image centre is the current one; the next in index order (= anticlockwise in the
       # image, see scene.sample_scene) is the target.
-      centre = jnp.array([0.5 * cfg.render.width, 0.5 * cfg.render.height])
+      centre = jnp.array([0.5 * self.cfg.render.width, 0.5 * self.cfg.render.height])
       d = jnp.where(front, jnp.linalg.norm(proj - centre, axis=-1), jnp.inf)
       target = ((jnp.argmin(d) + 1) % self.num_targets).astype(jnp.int32)
     else:
       target = jnp.asarray(0, jnp.int32)
-    info = {"theta": theta, "actuation": act, "step": jnp.asarray(0, jnp.int32), "key": k_render,
-            "cc_visited": jnp.asarray(0, jnp.int32)}
-    info = self._info(info, scene, data, target, boxes, visible, centroids, proj, front)
-    info["dist0"] = info["dist"]
-    info["entered_fr"] = info["in_fr"]
-    zero = jnp.asarray(0.0, jnp.float32)
-    return State(data=data, obs=obs, reward=zero, done=jnp.asarray(False), metrics=self._metrics(info), info=info)
+    return target, {"cc_visited": jnp.asarray(0, jnp.int32)}
+
+  def _progress_step(self, info: dict[str, Any], boxes, visible, proj, front):
+    """Task progress after a step: (target, progress entries of `info`, episode finished)."""
+    target, visited = info["target"], info["cc_visited"]
+    if self.cfg.task == "cc":
+      # Reaching the target marker (its centre inside the FR) moves the target to the next one anticlockwise.
+      reached = self._track(target, boxes, visible, proj, front)[2] & (visited < self.num_targets)
+      visited = visited + reached
+      target = jnp.where(reached, (target + 1) % self.num_targets, target)
+      finished = visited >= self.num_targets
+    else:
+      finished = jnp.asarray(False)
+    return target, {"cc_visited": visited}, finished
 
   def step(self, state: State, action: jax.Array) -> State:
     """One env step with an action index () or vector (2,)."""
@@ -242,16 +286,8 @@ class EndoscopeEnv:
     info = state.info
     key = jax.random.fold_in(info["key"], info["step"] + 1)
     obs, boxes, visible, centroids, proj, front = self._observe(info["scene"], data, key)
-    target, visited = info["target"], info["cc_visited"]
-    if self.cfg.task == "cc":
-      # Reaching the target marker (its centre inside the FR) moves the target to the next one anticlockwise.
-      reached = self._track(target, boxes, visible, proj, front)[2] & (visited < self.num_targets)
-      visited = visited + reached
-      target = jnp.where(reached, (target + 1) % self.num_targets, target)
-      finished = visited >= self.num_targets
-    else:
-      finished = jnp.asarray(False)
-    new = self._info({**info, "theta": theta, "actuation": act, "step": info["step"] + 1, "cc_visited": visited},
+    target, progress, finished = self._progress_step(info, boxes, visible, proj, front)
+    new = self._info({**info, "theta": theta, "actuation": act, "step": info["step"] + 1, **progress},
                      info["scene"], data, target, boxes, visible, centroids, proj, front)
     new["entered_fr"] = info["entered_fr"] | new["in_fr"]
     reward = (info["dist"] - new["dist"]) / self.cfg.fr_radius_px  # progress towards the FR, in FR radii
@@ -284,7 +320,14 @@ class VmapWrapper:
   def _map(self, fn, *xs):
     if self.chunk is None:
       return jax.vmap(fn)(*xs)
-    return jax.lax.map(lambda x: fn(*x), xs, batch_size=self.chunk)
+    b = jax.tree.leaves(xs)[0].shape[0]
+    if b % self.chunk:
+      raise ValueError(f"VmapWrapper: batch {b} is not a multiple of chunk {self.chunk}")
+    # Chunks of vmapped envs in a sequential map (bounds memory); reshaped by hand, since lax.map's batch_size
+    # fails on typed PRNG key arrays in jax 0.11.
+    split = lambda x: x.reshape((b // self.chunk, self.chunk) + x.shape[1:])
+    out = jax.lax.map(lambda x: jax.vmap(fn)(*x), jax.tree.map(split, xs))
+    return jax.tree.map(lambda x: x.reshape((b,) + x.shape[2:]), out)
 
   def reset(self, keys_b: jax.Array) -> State:
     return self._map(self.env.reset, keys_b)

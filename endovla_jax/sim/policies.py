@@ -10,7 +10,6 @@ import jax.numpy as jnp
 
 from endovla_jax.data.prompts import ACTIONS
 from endovla_jax.sim import robot as rb
-from endovla_jax.sim import scene as S
 from endovla_jax.sim.env import STOP, EndoscopeEnv, State
 
 
@@ -33,7 +32,7 @@ def oracle_choice(env: EndoscopeEnv, state: State, nexts, eps_px: float | None =
   def score(data):
     proj, front = env.project_targets(info["scene"], data)
     pos, rot = rb.camera_pose(data)
-    p_cam = (S.target_centres(S.scene_at_time(info["scene"], data.time))[target] - pos) @ rot
+    p_cam = (env.target_centres(info["scene"], data.time)[target] - pos) @ rot
     off_axis = jnp.arctan2(jnp.linalg.norm(p_cam[:2]), -p_cam[2])
     pixel = jnp.linalg.norm(proj[target] + offset - centre)
     return jnp.where(front[target], pixel, 1e4 * w + off_axis)

@@ -323,14 +323,25 @@ def render(scene: Scene, cam_pos_3: jax.Array, cam_rot_33: jax.Array, cfg: Rende
   geo = deformed(scene)
   cam_pos_3 = jnp.asarray(cam_pos_3, jnp.float32)
   cam_rot_33 = jnp.asarray(cam_rot_33, jnp.float32)
-  d_cam = _pixel_rays_cam(cfg)
-  dirs_n3 = sum(jnp.asarray(d_cam[:, i:i + 1]) * cam_rot_33[:, i] for i in range(3))  # R @ d, written out
   shade = jax.vmap(lambda d: _shade_pixel(scene, geo, cam_pos_3, d, cfg))
-  rgb_n3, ids_n, t_n = shade(dirs_n3)
+  rgb_n3, ids_n, t_n = shade(world_rays(cam_rot_33, cfg))
+  return finish_frame(rgb_n3, ids_n, t_n, cfg, scene.num_targets, scene.blur_px, key)
+
+
+def world_rays(cam_rot_33: jax.Array, cfg: RenderConfig) -> jax.Array:
+  """Unit ray directions in the world of every pixel centre, (H*W, 3), row-major."""
+  d_cam = _pixel_rays_cam(cfg)
+  return sum(jnp.asarray(d_cam[:, i:i + 1]) * cam_rot_33[:, i] for i in range(3))  # R @ d, written out
+
+
+def finish_frame(rgb_n3: jax.Array, ids_n: jax.Array, t_n: jax.Array, cfg: RenderConfig, num_targets: int,
+                 blur_px: jax.Array, key: jax.Array | None) -> RenderOut:
+  """Shaded linear RGB (H*W, 3), target ids and hit distances per pixel -> the camera's frame and GT boxes:
+  auto exposure, tone curve, gamma, vignette, defocus blur (`blur_px`, with `cfg.noise`), sensor noise (with a
+  key), circular field mask. Shared by every scene type's renderer."""
   hw = (cfg.height, cfg.width)
   rgb = rgb_n3.reshape(hw + (3,))
   ids = ids_n.reshape(hw)
-
   exposure = cfg.exposure
   if cfg.auto_exposure:
     lum = jnp.mean(0.3 * rgb[..., 0] + 0.6 * rgb[..., 1] + 0.1 * rgb[..., 2])  # written out: no GEMM
@@ -344,7 +355,7 @@ def render(scene: Scene, cam_pos_3: jax.Array, cam_rot_33: jax.Array, cfg: Rende
   if cfg.vignette > 0:
     img = img * jnp.asarray(1.0 - cfg.vignette * np.clip(r2 / 2.0, 0.0, 1.0) ** 1.5, jnp.float32)[..., None]
   if cfg.noise:
-    img = _blur(img, scene.blur_px)
+    img = _blur(img, blur_px)
   if key is not None and cfg.sensor_noise > 0:
     img = img + cfg.sensor_noise * jax.random.normal(key, img.shape, jnp.float32)
   if cfg.circular_field:
@@ -353,7 +364,7 @@ def render(scene: Scene, cam_pos_3: jax.Array, cam_rot_33: jax.Array, cfg: Rende
     ids = jnp.where(inside, ids, -1)
   rgb_u8 = jnp.clip(jnp.round(img * 255.0), 0, 255).astype(jnp.uint8)
 
-  boxes, visible, cent, n_k = boxes_from_ids(ids, scene.num_targets)
+  boxes, visible, cent, n_k = boxes_from_ids(ids, num_targets)
   maps = (t_n.reshape(hw), ids) if cfg.return_maps else (None, None)
   return RenderOut(rgb_u8, boxes, visible, cent, n_k, *maps)
 

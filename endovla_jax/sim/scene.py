@@ -224,7 +224,7 @@ def target_centres(scene: Scene) -> jax.Array:
   return geo.marker_centres_k3
 
 
-class _Draws:
+class Draws:
   """Uniforms from ONE PRNG call, consumed in order: far cheaper to compile than dozens of split/uniform ops."""
 
   def __init__(self, key: jax.Array, n: int):
@@ -234,7 +234,7 @@ class _Draws:
   def _take(self, shape) -> jax.Array:
     size = math.prod(shape)
     if self._i + size > self._u.shape[0]:
-      raise RuntimeError("scene.py: _Draws buffer too small; raise its size in sample_scene")
+      raise RuntimeError("scene.py: Draws buffer too small; raise the size its caller (sample_scene, ...) asks for")
     out = self._u[self._i:self._i + size].reshape(shape)
     self._i += size
     return out
@@ -266,7 +266,7 @@ def sample_scene(key: jax.Array, task: str, cfg: SceneConfig = SceneConfig()) ->
   """A random scene for `task` in {'pp', 'ar', 'cc'} (pure; vmap over keys for a batch)."""
   if task not in TASKS:
     raise ValueError(f"unknown task {task!r}; expected one of {TASKS}")
-  dr = _Draws(key, 64 + 3 * cfg.patch_harmonics + 2 * cfg.n_markers + 4 * cfg.n_bubbles)
+  dr = Draws(key, 64 + 3 * cfg.patch_harmonics + 2 * cfg.n_markers + 4 * cfg.n_bubbles)
   f32 = jnp.float32
 
   if cfg.lumen == "stomach":

@@ -4,6 +4,9 @@
 
 table2: rows = phase (SFT, RFT, SFT+RFT), columns = task x {IoU (I_b), PR (I_b), PR (I_a)} (paper Table 2).
 table1: rows = Img_raw / Img_gt (data.draw_box), columns = task x {I_a, I_d} PR (paper Table 1).
+table4: an *evaluation* sweep (`python -m endovla_jax.evaluate -m ... +experiment=table4`): rows = the phase of
+each run's checkpoint (its training config) x failsafe on/off, columns = paper Table 4 (CORL full + per target,
+fruit full + per target, hole), closed-loop SR of the model policy.
 Values are percentages. A run contributes the cells of its own task and prompt; a missing run leaves "-".
 """
 
@@ -63,6 +66,34 @@ def table1(runs: list[Path]) -> tuple[list[str], list[list[str]]]:
   return header, [[name] + [_fmt(rows[name].get(c)) for c in header[1:]] for name in rows]
 
 
+def find_eval_runs(sweep_dir: Path) -> list[Path]:
+  """Every directory below `sweep_dir` holding a finished evaluation run (config.yaml and metrics.json)."""
+  return sorted(p.parent for p in sweep_dir.rglob("metrics.json") if (p.parent / "config.yaml").exists())
+
+
+def table4(runs: list[Path]) -> tuple[list[str], list[list[str]]]:
+  from endovla_jax.eval.report import TABLE4_COLUMNS, table4_row
+  header = ["Model"] + [c[2] for c in TABLE4_COLUMNS]
+  cells: dict[str, dict[str, dict[str, float]]] = {}
+  for run in runs:
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    m = json.loads((run / "metrics.json").read_text())
+    if not cfg.get("checkpoint"):
+      raise ValueError(f"{run / 'config.yaml'}: no checkpoint (table4 collects model-policy evaluations)")
+    ckpt_cfg = Path(cfg["checkpoint"]).expanduser() / "config.yaml"
+    if not ckpt_cfg.exists():
+      raise FileNotFoundError(f"{run}: its checkpoint's {ckpt_cfg} is missing (needed for the row's phase)")
+    phase = PHASE_ROWS.get(yaml.safe_load(ckpt_cfg.read_text()).get("phase"), "?")
+    for name, per_task in m["closed_loop"].items():
+      if name not in ("model", "model (no failsafe)"):
+        continue
+      on = name == "model" and m.get("failsafe", {}).get("model", {}).get("enabled", False)
+      cells.setdefault(f"{phase}{' (failsafe)' if on else ''}", {}).update(per_task)
+  order = [f"{p}{f}" for p in PHASE_ROWS.values() for f in ("", " (failsafe)")]
+  names = [n for n in order if n in cells] + sorted(n for n in cells if n not in order)
+  return header, [[n] + table4_row(cells[n]) for n in names]
+
+
 def _fmt(v: float | None) -> str:
   return "-" if v is None else f"{v:.1f}"
 
@@ -76,14 +107,16 @@ def to_markdown(header: list[str], rows: list[list[str]]) -> str:
 def main(argv: list[str] | None = None) -> int:
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   ap.add_argument("sweep_dir", type=Path)
-  ap.add_argument("--table", choices=("table1", "table2"), default="table2")
+  ap.add_argument("--table", choices=("table1", "table2", "table4"), default="table2")
   ap.add_argument("--out", type=Path, default=None, help="where to write <table>.md/.csv (default: sweep_dir)")
   args = ap.parse_args(argv)
-  runs = find_runs(args.sweep_dir)
+  evaluation = args.table == "table4"
+  runs = (find_eval_runs if evaluation else find_runs)(args.sweep_dir)
   if not runs:
-    print(f"no finished runs (config.yaml + eval.json) under {args.sweep_dir}", file=sys.stderr)
+    print(f"no finished runs (config.yaml + {'metrics' if evaluation else 'eval'}.json) under {args.sweep_dir}",
+          file=sys.stderr)
     return 1
-  header, rows = (table1 if args.table == "table1" else table2)(runs)
+  header, rows = {"table1": table1, "table2": table2, "table4": table4}[args.table](runs)
   out = args.out or args.sweep_dir
   out.mkdir(parents=True, exist_ok=True)
   md = to_markdown(header, rows)
