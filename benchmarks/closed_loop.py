@@ -12,11 +12,11 @@ the step count fixed. Prints a markdown table last.
 from __future__ import annotations
 
 import argparse
-import os
 import time
 
-if os.environ.get("JAX_PLATFORMS") == "cpu":  # MJX compiles pathologically slowly on CPU without it (DESIGN.md)
-  os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+from endovla_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
+
+set_mjx_cpu_flags()  # MJX compiles pathologically slowly on CPU without it
 
 
 def make_policy(name: str, tokenizer_dir: str | None):

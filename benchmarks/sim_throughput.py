@@ -17,14 +17,16 @@ import statistics
 import sys
 import time
 
-# MJX on CPU compiles pathologically slowly with XLA's fusion emitters (DESIGN.md); harmless on GPU.
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+# MJX on CPU compiles pathologically slowly with XLA's fusion emitters (endovla_jax.xla_flags).
+from endovla_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
+
+set_mjx_cpu_flags()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 from endovla_jax.sim import env as E  # noqa: E402
 from endovla_jax.sim import robot as rb  # noqa: E402
 

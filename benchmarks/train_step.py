@@ -59,6 +59,7 @@ def bench_jax(size: str, sft_batch: int, prompts: int, group: int, new_tokens: i
   from endovla_jax.model.sampling import SamplingConfig, generate
   from endovla_jax.rl import grpo
   from endovla_jax.train import pipeline, steps as S
+  from endovla_jax.train.data import target_positions
 
   cfg = _cfg(size)
   rng = np.random.default_rng(0)
@@ -70,8 +71,10 @@ def bench_jax(size: str, sft_batch: int, prompts: int, group: int, new_tokens: i
   tx, _ = S.make_optimizer(2e-4, "constant", 100)
   opt = tx.init(tr)
   sft_step = S.make_update_step(graphdef, tx, S.sft_loss)
-  batch = {k: jax.device_put(v) for k, v in model_batch(_collated(cfg, sft_batch, True, rng), cfg).items()
-           if k in pipeline.DEVICE_KEYS}
+  host = model_batch(_collated(cfg, sft_batch, True, rng), cfg)
+  # As the training app's Batcher: logits at the answer positions only.
+  host["target_pos_bk"], host["target_mask_bk"] = target_positions(host["loss_mask_bt"], -(-ANSWER_TOKENS // 8) * 8)
+  batch = {k: jax.device_put(v) for k, v in host.items() if k in pipeline.DEVICE_KEYS}
   out = {}
   for i in range(steps + 1):
     if i == 1:

@@ -3,10 +3,11 @@
 import os
 import shutil
 
-# MJX kinematics compile pathologically slowly on CPU with XLA's fusion emitters (google-deepmind/mujoco#2957);
-# must be set before jax is imported. GPU builds of XLA reject the flag, so only where there is no GPU.
+from endovla_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
+
+# MJX kinematics compile pathologically slowly on CPU with XLA's fusion emitters; set before jax starts.
+set_mjx_cpu_flags()
 if shutil.which("nvidia-smi") is None:
-  os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
   os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402

@@ -192,7 +192,6 @@ def test_merged_weights_export_loads_in_transformers(base, trained, tmp_path):
 
 def test_load_peft_round_trips_adapters_and_reports_mismatches(tmp_path):
   from endovla_jax.model import lora
-  import json as _json
   from safetensors.numpy import load_file, save_file
   from endovla_jax.model import config as C
   from endovla_jax.model.qwen2vl import Qwen2VL

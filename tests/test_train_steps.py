@@ -91,6 +91,31 @@ def test_non_finite_batch_is_skipped_and_training_continues(setup):
   assert any(not np.array_equal(a, np.asarray(b)) for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(tr)))
 
 
+def test_answer_position_loss_equals_the_full_sequence_loss(setup):
+  """The loss over gathered answer positions (logits at K slots) is the full-sequence masked loss, and the
+  positions are those where the loss mask scores the next token (a plain-numpy check)."""
+  from endovla_jax.train.data import target_positions
+  s = setup
+  loss_mask = np.asarray(s["batch"]["loss_mask_bt"])
+  pos_bk, mask_bk = target_positions(loss_mask, 8)
+  for r in range(loss_mask.shape[0]):
+    assert pos_bk[r, mask_bk[r] > 0].tolist() == [t for t in range(loss_mask.shape[1] - 1) if loss_mask[r, t + 1]]
+  with pytest.raises(ValueError, match="answer slots"):
+    target_positions(loss_mask, 2)
+  full, _ = S.sft_loss(s["model"], s["batch"])
+  gathered, aux = S.sft_loss(s["model"], dict(s["batch"], target_pos_bk=jnp.asarray(pos_bk),
+                                              target_mask_bk=jnp.asarray(mask_bk)))
+  np.testing.assert_allclose(float(gathered), float(full), rtol=1e-6)
+  assert float(aux["answer_tokens"]) == loss_mask[:, 1:].sum()
+  # GRPO's form: the last 5 positions only, the rest 0.
+  t = loss_mask.shape[1]
+  tail_bk = jnp.broadcast_to(jnp.arange(t - 6, t - 1), (loss_mask.shape[0], 5))
+  full_bt = np.asarray(S.next_token_logprobs(s["model"], s["batch"]))
+  part_bt = np.asarray(S.next_token_logprobs(s["model"], dict(s["batch"], target_pos_bk=tail_bk)))
+  np.testing.assert_allclose(part_bt[:, -5:], full_bt[:, -5:], atol=1e-5)
+  assert not part_bt[:, :-5].any()
+
+
 def test_reference_logprobs_are_the_adapters_off_model(setup):
   s = setup
   model = s["model"]

@@ -20,10 +20,12 @@ from __future__ import annotations
 
 import os
 
-# MJX compiles pathologically slowly on CPU with XLA's fusion emitters (DESIGN.md): set before jax is imported.
-# This entry point runs in its own process (the training app starts it as a subprocess), so the flag does not
-# slow other computations.
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+# MJX compiles pathologically slowly on CPU with XLA's fusion emitters (endovla_jax.xla_flags): set before jax
+# starts. This entry point runs in its own process (the training app starts it as a subprocess), so the flag does
+# not slow other computations.
+from endovla_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
+
+set_mjx_cpu_flags()
 
 import dataclasses  # noqa: E402
 import functools  # noqa: E402

@@ -11,6 +11,8 @@ start-up rather than a silent default. The tree:
   lora       adapter rank / alpha / targets
   sft, rft   optimiser and schedule of each phase (paper values for real checkpoints; the tiny preset overrides them)
   rl         GRPO: group size, sampling, clipping, KL, loss aggregation, reward weights
+  mesh       device mesh (data / fsdp / tensor), logical-axis sharding rules, multi-host start-up
+             (schema: `endovla_jax.sharding.MeshConfig`)
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
+
+from endovla_jax.sharding import MeshConfig
 
 
 @dataclasses.dataclass
@@ -47,6 +51,7 @@ class DataConfig:
   max_train_examples: Optional[int] = None
   max_eval_examples: Optional[int] = None
   draw_box: bool = False                  # train on frames with the GT box drawn (paper Table 1's Img_gt)
+  cache_gb: float = 2.0                   # frames' patches kept in host memory after first use (0 = off)
 
 
 @dataclasses.dataclass
@@ -121,6 +126,7 @@ class TrainConfig:
   sft: OptimConfig = field(default_factory=OptimConfig)
   rft: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-5, batch_size=4))
   rl: RLConfig = field(default_factory=RLConfig)
+  mesh: MeshConfig = field(default_factory=MeshConfig)
 
 
 def register() -> None:

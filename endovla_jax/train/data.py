@@ -3,12 +3,17 @@
 A training example is a (frame, prompt type) pair: the paper trains on I_a and I_b texts of every frame
 (2 x N_t samples). Every example of a run is padded to one sequence length (the longest in the dataset, rounded
 up to a multiple of 16) and every frame has the same size, so the jitted step compiles once.
+
+Host cost. Decoding a PNG and resizing it costs milliseconds per frame, as much as a whole tiny training step on a
+GPU: the `Batcher` keeps each frame's patches in memory once made (up to `cache_bytes`; the I_a and I_b examples
+of a frame share them) and `prefetch` builds batches in several worker threads, in order.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import threading
 from typing import Iterator, Sequence
 
 import cv2
@@ -18,7 +23,7 @@ from endovla_jax.data import prompts as P
 from endovla_jax.data.dataset import Sample
 from endovla_jax.model.batch import model_batch
 from endovla_jax.model.config import Qwen2VLConfig
-from endovla_jax.model.processor import Processor, image_grid_thw
+from endovla_jax.model.processor import Example, Processor, image_grid_thw, preprocess_images
 
 PROMPT_SETS = {"ia": ("ia",), "ib": ("ib",), "id": ("id",), "mix": ("ia", "ib")}
 PROMPT_TYPE_INDEX = {p: i for i, p in enumerate(P.PROMPT_TYPES)}
@@ -63,35 +68,83 @@ def load_frame(path: str) -> np.ndarray:
 
 
 class Batcher:
-  """Turns examples into model batches for one processor / model config, at one fixed sequence length."""
+  """Turns examples into model batches for one processor / model config, at one fixed sequence length.
+
+  With answers, batches also carry the answer positions: `target_pos_bk` (index t predicts token t + 1) and
+  `target_mask_bk`, K = the longest answer rounded up to a multiple of 8, so the loss computes logits at K
+  positions per row instead of T (the LM head over a 150k vocabulary is a large part of a real model's step).
+  """
 
   def __init__(self, processor: Processor, cfg: Qwen2VLConfig, examples: Sequence[TrainExample], *,
-               with_answer: bool = True, multiple: int = 16):
+               with_answer: bool = True, multiple: int = 16, cache_bytes: int = 2 << 30):
     self.processor, self.cfg, self.examples = processor, cfg, list(examples)
     self.with_answer = with_answer
-    lengths = [self._tokenize(e).length for e in self.examples]
-    longest = max(lengths) if lengths else 1
+    self._tokens = [self._tokenize(e) for e in self.examples]
+    longest = max((t.length for t in self._tokens), default=1)
     self.seq_len = -(-longest // multiple) * multiple
+    answer = max((int(np.asarray(t.loss_mask).sum()) for t in self._tokens), default=1) if with_answer else 0
+    self.answer_len = max(-(-answer // 8) * 8, 8)
+    self.cache_bytes = cache_bytes
+    self._pixels: dict[str, np.ndarray] = {}
+    self._cached_bytes = 0
+    self._lock = threading.Lock()
 
   def _tokenize(self, e: TrainExample):
     grid = image_grid_thw(e.sample.height, e.sample.width, self.processor.image_config)
     return self.processor.tokenize([grid], e.instruction, e.answer if self.with_answer else None)
 
-  def encode(self, index: int):
-    e = self.examples[index]
-    return self.processor.encode([load_frame(e.image_path)], e.instruction, e.answer if self.with_answer else None)
+  def pixels(self, index: int) -> np.ndarray:
+    """The frame's patches (N, patch_dim), from the cache when there."""
+    path = self.examples[index].image_path
+    cached = self._pixels.get(path)
+    if cached is not None:
+      return cached
+    pixel_values, grid = preprocess_images([load_frame(path)], self.processor.image_config)
+    expected = np.asarray(self._tokens[index].image_grid_thw)
+    if not np.array_equal(grid, expected):
+      s = self.examples[index].sample
+      raise ValueError(f"{path}: image grid {grid.tolist()} but the dataset row at line {s.line} declares "
+                       f"{s.height}x{s.width} (grid {expected.tolist()})")
+    with self._lock:
+      if self._cached_bytes + pixel_values.nbytes <= self.cache_bytes and path not in self._pixels:
+        pixel_values.setflags(write=False)
+        self._pixels[path] = pixel_values
+        self._cached_bytes += pixel_values.nbytes
+    return pixel_values
+
+  def encode(self, index: int) -> Example:
+    t = self._tokens[index]
+    return Example(**{f.name: getattr(t, f.name) for f in dataclasses.fields(t)}, pixel_values=self.pixels(index))
 
   def batch(self, indices: Sequence[int], *, padding_side: str = "right") -> dict[str, np.ndarray]:
-    """Model arrays plus per-row labels: gt_bbox_b4, gt_action_b2, prompt_type_b, example_index_b."""
+    """Model arrays plus per-row labels: gt_bbox_b4, gt_action_b2, prompt_type_b, example_index_b (and, with
+    answers, target_pos_bk / target_mask_bk)."""
     encoded = [self.encode(int(i)) for i in indices]
     collated = self.processor.collate(encoded, padding_side=padding_side, buckets=[self.seq_len])
     out = model_batch(collated, self.cfg)
+    if self.with_answer:
+      out["target_pos_bk"], out["target_mask_bk"] = target_positions(out["loss_mask_bt"], self.answer_len)
     ex = [self.examples[int(i)] for i in indices]
     out["gt_bbox_b4"] = np.asarray([e.sample.bbox for e in ex], np.float32)
     out["gt_action_b2"] = np.asarray([e.sample.action for e in ex], np.int32)
     out["prompt_type_b"] = np.asarray([PROMPT_TYPE_INDEX[e.prompt_type] for e in ex], np.int32)
     out["example_index_b"] = np.asarray(indices, np.int32)
     return out
+
+
+def target_positions(loss_mask_bt: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+  """The positions t whose next token (t + 1) is scored, left-aligned in (B, k), and their validity mask.
+
+  Padding slots repeat position 0 with mask 0. A row with more than k scored tokens is an error (k comes from the
+  dataset's longest answer)."""
+  b = loss_mask_bt.shape[0]
+  pos_bk, mask_bk = np.zeros((b, k), np.int32), np.zeros((b, k), np.int32)
+  for r in range(b):
+    idx = np.flatnonzero(loss_mask_bt[r, 1:])
+    if len(idx) > k:
+      raise ValueError(f"row {r}: {len(idx)} answer tokens, more than the {k} answer slots of this batcher")
+    pos_bk[r, :len(idx)], mask_bk[r, :len(idx)] = idx, 1
+  return pos_bk, mask_bk
 
 
 @dataclasses.dataclass
@@ -128,10 +181,11 @@ class EpochIterator:
     return self
 
 
-def prefetch(make_batch, index_batches: Iterator[np.ndarray], depth: int = 2):
-  """Yields (indices, batch) with `depth` batches prepared ahead in a worker thread (PNG decode + resize overlap
-  the device step)."""
-  with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
+def prefetch(make_batch, index_batches: Iterator[np.ndarray], depth: int = 2, workers: int = 1):
+  """Yields (indices, batch) in order, with `depth` batches prepared ahead by `workers` threads (PNG decode and
+  resize release the GIL, so they overlap each other and the device step)."""
+  depth = max(depth, workers)
+  with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
     pending = []
     for idx in index_batches:
       pending.append((idx, pool.submit(make_batch, idx)))

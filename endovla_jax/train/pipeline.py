@@ -28,8 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from endovla_jax import sharding
 from endovla_jax.data import dataset as D
-from endovla_jax.data import prompts as P
 from endovla_jax.eval.offline import Prediction, offline_metrics
 from endovla_jax.model import lora as L
 from endovla_jax.model.hf_io import load_pretrained, save_pretrained
@@ -47,8 +47,9 @@ from endovla_jax.train.run_dir import MetricsWriter, write_provenance
 
 log = logging.getLogger("endovla_jax.train")
 TASK_SETS = {"pp": ("pp",), "ar": ("ar",), "cc": ("cc",), "all": ("pp", "ar", "cc")}
+PREFETCH_WORKERS = min(8, os.cpu_count() or 1)
 DEVICE_KEYS = ("input_ids_bt", "attention_mask_bt", "position_ids_3bt", "pixel_values_np", "image_pos_hw_n2",
-               "image_segment_n", "loss_mask_bt")
+               "image_segment_n", "loss_mask_bt", "target_pos_bk", "target_mask_bk")
 
 
 @dataclasses.dataclass
@@ -60,6 +61,7 @@ class Context:
   train: D.Split
   eval: D.Split
   metrics: MetricsWriter
+  plan: sharding.ShardingPlan   # the device mesh and rules: weights, optimizer state, batches, activations
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -117,7 +119,9 @@ def build(cfg: TrainConfig, run_dir: Path) -> Context:
     splits[split] = s
   log.info("dataset %s: %d train / %d eval frames for task=%s", data_dir, len(splits["train"]),
            len(splits["eval"]), cfg.task)
-  return Context(cfg, run_dir, model_dir, processor, splits["train"], splits["eval"], MetricsWriter(run_dir))
+  plan = sharding.plan_from_config(cfg.mesh)
+  log.info("mesh %s over %d devices (%d processes)", dict(plan.mesh.shape), plan.mesh.size, jax.process_count())
+  return Context(cfg, run_dir, model_dir, processor, splits["train"], splits["eval"], MetricsWriter(run_dir), plan)
 
 
 def _bad(field: str, value: Any, allowed) -> Any:
@@ -148,9 +152,16 @@ def total_steps(opt: OptimConfig, n_examples: int) -> int:
   return max(1, math.ceil(opt.epochs * (n_examples // opt.batch_size)))
 
 
-def to_device(batch: dict[str, np.ndarray], keys=DEVICE_KEYS) -> dict[str, jax.Array]:
-  # Committed device arrays: uncommitted leaves in a jit argument recompile on the second call.
-  return {k: jax.device_put(batch[k]) for k in keys if k in batch}
+def _cache_bytes(cfg: TrainConfig) -> int:
+  return int(cfg.data.cache_gb * 2**30)
+
+
+def to_device(batch: dict[str, np.ndarray], keys=DEVICE_KEYS, plan: sharding.ShardingPlan | None = None
+              ) -> dict[str, jax.Array]:
+  """The model arrays of a host batch as committed device arrays (uncommitted leaves in a jit argument recompile
+  on the second call), split by rows over the plan's mesh when given."""
+  arrays = {k: batch[k] for k in keys if k in batch}
+  return plan.put_batch(arrays) if plan is not None else {k: jax.device_put(v) for k, v in arrays.items()}
 
 
 class Progress:
@@ -200,9 +211,10 @@ def _rng_from_json(rng_state, data: list):
                                       for x, d in zip(leaves, data)])
 
 
-def _restore(ckpt: Checkpointer, trainable, opt_state, rng):
+def _restore(ckpt: Checkpointer, trainable, opt_state, rng, plan: sharding.ShardingPlan):
+  """The checkpointed state, restored onto the shardings of the given (placed) state: any mesh shape."""
   (trainable, opt_state), meta = ckpt.restore((trainable, opt_state))
-  return trainable, opt_state, _rng_from_json(rng, meta["model_rng"]), meta
+  return trainable, opt_state, plan.put_state(_rng_from_json(rng, meta["model_rng"])), meta
 
 
 def _save(ckpt: Checkpointer, step: int, trainable, opt_state, rng, it_state: IteratorState, key, *, force=False):
@@ -225,7 +237,7 @@ def run_sft(ctx: Context, model) -> Any:
   cfg, opt = ctx.cfg, ctx.cfg.sft
   examples = make_examples(ctx.train.samples, cfg.prompt, draw_box=cfg.data.draw_box,
                            target_names=cfg.target_names, paper_wording=cfg.paper_wording)
-  batcher = Batcher(ctx.processor, model.cfg, examples)
+  batcher = Batcher(ctx.processor, model.cfg, examples, cache_bytes=_cache_bytes(cfg))
   n_steps = total_steps(opt, len(examples))
   if opt.trainable == "lora":
     lcfg = lora_config(cfg)
@@ -237,20 +249,20 @@ def run_sft(ctx: Context, model) -> Any:
   else:
     raise ValueError(f"sft.trainable={opt.trainable!r}: expected 'lora' or 'full'")
   graphdef, trainable, rng, frozen = nnx.split(model, filt, nnx.RngState, ...)
+  trainable, rng, frozen = ctx.plan.put_state((trainable, rng, frozen))
   tx, sched = S.make_optimizer(opt.lr, opt.schedule, n_steps, warmup_steps=opt.warmup_steps,
                                weight_decay=opt.weight_decay, b1=opt.b1, b2=opt.b2, grad_clip=opt.grad_clip)
-  opt_state = tx.init(trainable)
+  opt_state = ctx.plan.put_state(tx.init(trainable))
   ckpt = Checkpointer(ctx.run_dir / "checkpoints" / "sft", keep=cfg.keep_checkpoints)
   step, it_state = 0, IteratorState()
   if cfg.resume and ckpt.latest_step() is not None:
-    trainable, opt_state, rng, meta = _restore(ckpt, trainable, opt_state, rng)
+    trainable, opt_state, rng, meta = _restore(ckpt, trainable, opt_state, rng, ctx.plan)
     step, it_state = int(meta["step"]), IteratorState(**meta["iterator"])
     log.info("sft: resumed from step %d (epoch %d, example %d)", step, it_state.epoch, it_state.cursor)
   n_params = sum(x.size for x in jax.tree.leaves(trainable))
   log.info("sft: %d examples, %d steps of batch %d, sequence length %d, %d trainable parameters (%s)",
            len(examples), n_steps, opt.batch_size, batcher.seq_len, n_params, opt.trainable)
-  update = S.make_update_step(graphdef, tx, S.sft_loss)
-  frozen = jax.device_put(frozen)
+  update = S.make_update_step(graphdef, tx, S.sft_loss, ctx.plan)
   it = EpochIterator(len(examples), opt.batch_size, cfg.seed, it_state)
 
   def indices():
@@ -261,7 +273,7 @@ def run_sft(ctx: Context, model) -> Any:
   progress = Progress(n_steps, step, "sft", cfg.progress)
   window: list[dict[str, float]] = []
   t_last, skipped_total = time.time(), 0
-  stream = prefetch(lambda x: to_device(batcher.batch(x[0])), indices())
+  stream = prefetch(lambda x: to_device(batcher.batch(x[0]), plan=ctx.plan), indices(), depth=4, workers=PREFETCH_WORKERS)
   for (idx, state_after), batch in stream:
     if step >= n_steps:
       break
@@ -294,7 +306,12 @@ def run_sft(ctx: Context, model) -> Any:
 
 
 def export(ctx: Context, model, phase: str, trainable: str) -> None:
-  """PEFT adapters for LoRA phases; a full HF checkpoint (weights + tokenizer + preprocessor) otherwise."""
+  """PEFT adapters for LoRA phases; a full HF checkpoint (weights + tokenizer + preprocessor) otherwise.
+  Several processes: every one gathers the sharded weights, process 0 writes."""
+  if jax.process_count() > 1:
+    nnx.update(model, sharding.to_host(nnx.state(model)))
+    if jax.process_index() != 0:
+      return
   if trainable == "lora":
     L.export_peft(model, lora_config(ctx.cfg), str(ctx.run_dir / "adapters" / phase),
                   base_model_name_or_path=str(ctx.model_dir))
@@ -334,7 +351,9 @@ def assemble_sequences(prompt: dict[str, np.ndarray], tokens_bn: np.ndarray, mas
   out.update(input_ids_bt=ids, attention_mask_bt=attn,
              position_ids_3bt=np.concatenate([pos, comp_pos.astype(np.int32)], axis=2),
              completion_mask_bt=np.concatenate([np.zeros((ids.shape[0], t - 1), np.int32),
-                                                mask_bn.astype(np.int32)], axis=1))
+                                                mask_bn.astype(np.int32)], axis=1),
+             # the loss needs logits at the completion only (t - 1 scores the first completion token)
+             target_pos_bk=np.broadcast_to(t - 1 + np.arange(n, dtype=np.int32), tokens_bn.shape).copy())
   return out
 
 
@@ -342,7 +361,7 @@ def run_rft(ctx: Context, model) -> Any:
   cfg, opt, rl = ctx.cfg, ctx.cfg.rft, ctx.cfg.rl
   examples = make_examples(ctx.train.samples, cfg.prompt, draw_box=cfg.data.draw_box,
                            target_names=cfg.target_names, paper_wording=cfg.paper_wording)
-  batcher = Batcher(ctx.processor, model.cfg, examples, with_answer=False)
+  batcher = Batcher(ctx.processor, model.cfg, examples, with_answer=False, cache_bytes=_cache_bytes(cfg))
   n_steps = total_steps(opt, len(examples))
   lcfg = lora_config(cfg)
   if not has_lora(model):
@@ -353,13 +372,14 @@ def run_rft(ctx: Context, model) -> Any:
   graphdef_ref = nnx.split(model, filt, nnx.RngState, ...)[0]
   L.set_lora_enabled(model, True)
   graphdef, trainable, rng, frozen = nnx.split(model, filt, nnx.RngState, ...)
+  trainable, rng, frozen = ctx.plan.put_state((trainable, rng, frozen))
   tx, sched = S.make_optimizer(opt.lr, opt.schedule, n_steps, warmup_steps=opt.warmup_steps,
                                weight_decay=opt.weight_decay, b1=opt.b1, b2=opt.b2, grad_clip=opt.grad_clip)
-  opt_state = tx.init(trainable)
+  opt_state = ctx.plan.put_state(tx.init(trainable))
   ckpt = Checkpointer(ctx.run_dir / "checkpoints" / "rft", keep=cfg.keep_checkpoints)
   step, it_state, key = 0, IteratorState(), jax.random.key(cfg.seed)
   if cfg.resume and ckpt.latest_step() is not None:
-    trainable, opt_state, rng, meta = _restore(ckpt, trainable, opt_state, rng)
+    trainable, opt_state, rng, meta = _restore(ckpt, trainable, opt_state, rng, ctx.plan)
     step, it_state, key = int(meta["step"]), IteratorState(**meta["iterator"]), key_from_json(meta["key"])
     log.info("rft: resumed from step %d", step)
   tables = build_parser_tables(ctx.processor.tokenizer, vocab_size=model.cfg.text.vocab_size,
@@ -369,12 +389,11 @@ def run_rft(ctx: Context, model) -> Any:
                             top_p=rl.top_p)
   answer_grammar = build_grammar(ctx.processor.tokenizer, vocab_size=model.cfg.text.vocab_size,
                                  stop_ids=model.cfg.eos_token_ids) if rl.constrained else None
-  sampler = Sampler((graphdef, nnx.merge_state(trainable, rng, frozen)), sampling)
+  sampler = Sampler((graphdef, nnx.merge_state(trainable, rng, frozen)), sampling, plan=ctx.plan)
   loss_fn = lambda m, b: S.grpo_loss(m, b, beta=rl.beta, eps_low=rl.eps_low, eps_high=rl.eps_high,
                                      aggregation=rl.aggregation, max_completion_length=rl.max_new_tokens)
-  update = S.make_update_step(graphdef, tx, loss_fn)
+  update = S.make_update_step(graphdef, tx, loss_fn, ctx.plan)
   reward_fn = jax.jit(lambda toks, mask, bb, act, pt: compute_rewards(toks, mask, bb, act, pt, tables, weights))
-  frozen = jax.device_put(frozen)
   it = EpochIterator(len(examples), opt.batch_size, cfg.seed, it_state)
   log.info("rft: %d prompts, %d steps of %d prompts x G=%d, beta=%g, eps=%g, mu=%d, aggregation=%s", len(examples),
            n_steps, opt.batch_size, rl.group_size, rl.beta, rl.eps_low, rl.mu, rl.aggregation)
@@ -390,22 +409,23 @@ def run_rft(ctx: Context, model) -> Any:
     total, terms = reward_fn(out.tokens_bn, out.mask_bn, prompts["gt_bbox_b4"], prompts["gt_action_b2"],
                              prompts["prompt_type_b"])
     adv = grpo.group_advantages(total, rl.group_size, scale=rl.advantage_scale)
-    seq = to_device(assemble_sequences(prompts, np.asarray(out.tokens_bn), np.asarray(out.mask_bn)),
-                    keys=DEVICE_KEYS + ("completion_mask_bt",))
+    tokens_np, mask_np = sharding.to_host((out.tokens_bn, out.mask_bn))
+    seq = to_device(assemble_sequences(prompts, tokens_np, mask_np), keys=DEVICE_KEYS + ("completion_mask_bt",),
+                    plan=ctx.plan)
     seq["advantages_b"] = adv
     t_roll = time.time() - t0
     if rl.beta != 0.0:
-      seq["ref_logp_bt"] = S.sequence_logprobs(graphdef_ref, (trainable, rng, frozen), seq)
+      seq["ref_logp_bt"] = S.sequence_logprobs(graphdef_ref, (trainable, rng, frozen), seq, plan=ctx.plan)
     if rl.mu > 1:
-      seq["old_logp_bt"] = S.sequence_logprobs(graphdef, (trainable, rng, frozen), seq)
+      seq["old_logp_bt"] = S.sequence_logprobs(graphdef, (trainable, rng, frozen), seq, plan=ctx.plan)
     for _ in range(rl.mu):
       trainable, opt_state, rng, m = update(trainable, opt_state, rng, frozen, seq)
     step += 1
     m = _host_metrics(m)
     if m["skipped"]:
       log.warning("rft step %d: non-finite loss/gradient: update skipped (prompts %s)", step, idx.tolist())
-    comp_len = np.asarray(out.mask_bn).sum(axis=1)
-    total_np, terms_np = np.asarray(total), {k: np.asarray(v) for k, v in terms.items()}
+    comp_len = mask_np.sum(axis=1)
+    total_np, terms_np = sharding.to_host((total, dict(terms)))
     dt = time.time() - t0
     row = {"loss": m["loss"], "grad_norm": m["grad_norm"], "lr": float(sched(step - 1)), "kl": m["kl"],
            "clip_region": m["clip_region"], "skipped": m["skipped"],
@@ -460,11 +480,11 @@ def evaluate_split(ctx: Context, model, *, max_new_tokens: int = 24) -> dict[str
                                                target_names=cfg.target_names, paper_wording=cfg.paper_wording)
   if not examples:
     raise ValueError("the eval split is empty: nothing to evaluate")
-  batcher = Batcher(ctx.processor, model.cfg, examples, with_answer=False)
+  batcher = Batcher(ctx.processor, model.cfg, examples, with_answer=False, cache_bytes=_cache_bytes(cfg))
   tables = build_parser_tables(ctx.processor.tokenizer, vocab_size=model.cfg.text.vocab_size,
                                stop_ids=model.cfg.eos_token_ids)
   parse = jax.jit(lambda t, m, p: parse_tokens(t, m, p, tables))
-  sampler = Sampler(model, SamplingConfig(max_new_tokens=max_new_tokens, temperature=0.0))  # split once
+  sampler = Sampler(model, SamplingConfig(max_new_tokens=max_new_tokens, temperature=0.0), plan=ctx.plan)
   bs = min(cfg.eval_batch_size, len(examples))
   preds, records = [], []
   progress = Progress(-(-len(examples) // bs), 0, "eval", cfg.progress)
@@ -473,8 +493,8 @@ def evaluate_split(ctx: Context, model, *, max_new_tokens: int = 24) -> dict[str
     n_real = min(bs, len(examples) - start)
     batch = batcher.batch(idx, padding_side="left")
     out = sampler(batch, jax.random.key(0))
-    parsed = jax.device_get(parse(out.tokens_bn, out.mask_bn, batch["prompt_type_b"]))
-    tokens, mask = np.asarray(out.tokens_bn), np.asarray(out.mask_bn)
+    parsed = sharding.to_host(parse(out.tokens_bn, out.mask_bn, batch["prompt_type_b"]))
+    tokens, mask = sharding.to_host((out.tokens_bn, out.mask_bn))
     for r in range(n_real):
       e = examples[int(idx[r])]
       valid = bool(parsed.valid_b[r])
