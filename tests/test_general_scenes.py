@@ -309,6 +309,9 @@ def test_table4_report_and_collect(tmp_path):
   header, _, row = md.strip().splitlines()
   assert header.split(" | ")[1:4] == ["CORL Full", "C_FR", "O_FR"] and "Fruit Full" in header
   assert row == "| SFT+RFT | 50.0 | 100.0 | 70.0 | 60.0 | 60.0 | 80.0 | 100.0 | 100.0 | 100.0 | 100.0 | 100.0 | 90.0 |"
+  # Row names: an RFT run started from an SFT run is the paper's SFT + RFT.
+  assert [collect.phase_row(c) for c in ({"phase": "sft"}, {"phase": "rft"}, {"phase": "rft", "init_from": "r"},
+                                          {"phase": "dft"})] == ["SFT", "RFT", "SFT + RFT", "SFT + RFT"]
   # An evaluation sweep: two runs of one dft checkpoint (failsafe on / off), on two tasks.
   ckpt = tmp_path / "dft_run"
   ckpt.mkdir()

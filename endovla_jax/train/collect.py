@@ -24,6 +24,13 @@ PHASE_ROWS = {"sft": "SFT", "rft": "RFT", "dft": "SFT + RFT"}
 TASKS = ("pp", "ar", "cc")
 
 
+def phase_row(cfg: dict) -> str | None:
+  """The paper's row name of a training run's config: an RFT run started from an SFT run (`init_from`) is SFT + RFT."""
+  if cfg.get("phase") == "rft" and cfg.get("init_from"):
+    return PHASE_ROWS["dft"]
+  return PHASE_ROWS.get(cfg.get("phase"))
+
+
 def find_runs(sweep_dir: Path) -> list[Path]:
   """Every directory below `sweep_dir` holding a finished run (config.yaml and eval.json)."""
   return sorted(p.parent for p in sweep_dir.rglob("eval.json") if (p.parent / "config.yaml").exists())
@@ -42,7 +49,7 @@ def table2(runs: list[Path]) -> tuple[list[str], list[list[str]]]:
   cells: dict[str, dict[str, float]] = {name: {} for name in PHASE_ROWS.values()}
   for run in runs:
     cfg, m = _load(run)
-    row = PHASE_ROWS.get(cfg["phase"])
+    row = phase_row(cfg)
     if row is None:
       continue
     for t in TASKS:
@@ -83,7 +90,7 @@ def table4(runs: list[Path]) -> tuple[list[str], list[list[str]]]:
     ckpt_cfg = Path(cfg["checkpoint"]).expanduser() / "config.yaml"
     if not ckpt_cfg.exists():
       raise FileNotFoundError(f"{run}: its checkpoint's {ckpt_cfg} is missing (needed for the row's phase)")
-    phase = PHASE_ROWS.get(yaml.safe_load(ckpt_cfg.read_text()).get("phase"), "?")
+    phase = phase_row(yaml.safe_load(ckpt_cfg.read_text())) or "?"
     for name, per_task in m["closed_loop"].items():
       if name not in ("model", "model (no failsafe)"):
         continue
