@@ -45,7 +45,7 @@ NO_FAILSAFE = "model (no failsafe)"
 @dataclasses.dataclass
 class EvaluateConfig:
   checkpoint: Optional[str] = None       # a training run directory (its last phase's weights/adapters)
-  policy: str = "model"                  # model (needs checkpoint) | base (model.path or tiny, untrained) | oracle | random
+  policy: str = "model"                  # model (needs checkpoint) | base (untrained model.path/tiny) | oracle | random
   baselines: list[str] = dataclasses.field(default_factory=lambda: ["oracle", "random"])
   task: str = "pp"                       # pp | ar | cc | all | corl | fruit | hole | general
   prompt: str = "ia"                     # the prompt type the policy answers in the loop: ia | ib | id

@@ -281,6 +281,11 @@ def put(tree: Any, shardings: Any) -> Any:
   return jax.tree.map(_put_one, tree, shardings)
 
 
+def put_batch(batch: Mapping[str, Any], plan: ShardingPlan | None) -> dict[str, jax.Array]:
+  """A host batch as committed device arrays: split by rows over `plan`'s mesh, or on the default device."""
+  return plan.put_batch(batch) if plan is not None else {k: jax.device_put(v) for k, v in batch.items()}
+
+
 def to_host(x: Any) -> Any:
   """Host numpy copies of (possibly sharded, possibly multi-host) arrays."""
   if jax.process_count() == 1:

@@ -36,7 +36,8 @@ def _in_fr(seq, k=8):
 def test_cc_metrics_full_partial_and_clockwise():
   k = 8
   full = [-1, 3, 3, 4, 5, -1, 6, 7, 0, 1, 2]   # every marker once, anticlockwise from target 3
-  m = CL.episode_metrics("cc", np.zeros(len(full)), np.zeros(len(full), bool), [UR] * (len(full) - 1), _in_fr(full), 3, k)
+  m = CL.episode_metrics("cc", np.zeros(len(full)), np.zeros(len(full), bool), [UR] * (len(full) - 1), _in_fr(full),
+                         3, k)
   assert m["cr"] == 1.0 and m["sr"] == 1.0
   partial = [-1, 3, 4, 5, -1]
   m = CL.episode_metrics("cc", np.zeros(5), np.zeros(5, bool), [UR] * 4, _in_fr(partial), 3, k)

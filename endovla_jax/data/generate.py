@@ -52,7 +52,8 @@ from endovla_jax.sim import scene as S  # noqa: E402
 
 log = logging.getLogger(__name__)
 
-# Paper Table 5: frames per (split, task, action) — actions in prompts.ACTIONS order [1,1] [-1,1] [-1,-1] [1,-1] [0,0].
+# Paper Table 5: frames per (split, task, action), actions in prompts.ACTIONS order [1,1] [-1,1] [-1,-1] [1,-1]
+# [0,0].
 PAPER_COUNTS = {
     "train": {"pp": (373, 69, 270, 216, 125), "ar": (67, 236, 493, 202, 132), "cc": (747, 458, 804, 824, 0)},
     "eval": {"pp": (113, 21, 61, 48, 36), "ar": (16, 62, 107, 40, 41), "cc": (191, 131, 201, 195, 0)},

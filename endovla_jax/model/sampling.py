@@ -296,8 +296,7 @@ def _device_arrays(batch: dict[str, Any], plan: sharding.ShardingPlan | None = N
   if isinstance(mask, np.ndarray) and not mask[:, -1].all():
     bad = np.flatnonzero(mask[:, -1] == 0).tolist()
     raise ValueError(f"sampler: prompts must be left-padded; rows {bad} have attention_mask_bt[:, -1] == 0")
-  arrays = {k: batch[k] for k in _BATCH_KEYS if batch.get(k) is not None}
-  return plan.put_batch(arrays) if plan is not None else {k: jnp.asarray(v) for k, v in arrays.items()}
+  return sharding.put_batch({k: batch[k] for k in _BATCH_KEYS if batch.get(k) is not None}, plan)
 
 
 def _uniform_image_count(batch: dict[str, Any]) -> int:

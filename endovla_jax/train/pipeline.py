@@ -160,8 +160,7 @@ def to_device(batch: dict[str, np.ndarray], keys=DEVICE_KEYS, plan: sharding.Sha
               ) -> dict[str, jax.Array]:
   """The model arrays of a host batch as committed device arrays (uncommitted leaves in a jit argument recompile
   on the second call), split by rows over the plan's mesh when given."""
-  arrays = {k: batch[k] for k in keys if k in batch}
-  return plan.put_batch(arrays) if plan is not None else {k: jax.device_put(v) for k, v in arrays.items()}
+  return sharding.put_batch({k: batch[k] for k in keys if k in batch}, plan)
 
 
 class Progress:
@@ -273,7 +272,8 @@ def run_sft(ctx: Context, model) -> Any:
   progress = Progress(n_steps, step, "sft", cfg.progress)
   window: list[dict[str, float]] = []
   t_last, skipped_total = time.time(), 0
-  stream = prefetch(lambda x: to_device(batcher.batch(x[0]), plan=ctx.plan), indices(), depth=4, workers=PREFETCH_WORKERS)
+  stream = prefetch(lambda x: to_device(batcher.batch(x[0]), plan=ctx.plan), indices(), depth=4,
+                    workers=PREFETCH_WORKERS)
   for (idx, state_after), batch in stream:
     if step >= n_steps:
       break
