@@ -11,7 +11,8 @@ FLOPs / matmul rate, then a markdown table last.
   python benchmarks/latency.py                         # GPU: 2b and 7b, JAX and torch
   python benchmarks/latency.py --sizes 2b --skip-torch
   python benchmarks/latency.py --tiny                  # CPU smoke test: tiny shapes, both frameworks
-  python benchmarks/latency.py --sizes 2b --cases 1x20,1x1 --phases --exit-check-interval 4 --skip-torch
+  python benchmarks/latency.py --sizes 2b --cases 1x20,1x1 --phases --exit-check-interval 1,4 --skip-torch
+  python benchmarks/latency.py --sizes 2b --attention xla,cudnn --skip-torch   # fused attention vs XLA's
 
 "host dispatch" is how long the call blocks the host: about the whole call when the decode loop syncs with the
 host every step (XLA's dynamic while loop), much less when it does not.
@@ -55,6 +56,16 @@ DEVICE_PEAKS = {"H200": (4.8e12, 990e12), "H100": (3.35e12, 990e12)}
 class Case:
   batch: int
   new_tokens: int
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+  """Sampler settings compared on the same weights."""
+  attention: str
+  interval: int
+
+  def __str__(self) -> str:
+    return f"{self.attention}/exit{self.interval}"
 
 
 def default_cases(batches: list[int]) -> list[Case]:
@@ -140,8 +151,14 @@ def jax_model(cfg: model_config.Qwen2VLConfig):
   return graphdef, jax.tree.unflatten(treedef, [draw(k, x.shape, x.dtype) for k, x in zip(keys, leaves)])
 
 
-def time_jax(model, cfg, batch_np: dict, case: Case, repeats: int, interval: int) -> tuple[float, float, float]:
-  """(median seconds per generate call, first-call seconds incl. compile, host seconds until the call returns)."""
+def graphdef_for(cfg: model_config.Qwen2VLConfig) -> nnx.GraphDef:
+  return nnx.split(nnx.eval_shape(lambda: Qwen2VL(cfg, rngs=nnx.Rngs(0))))[0]
+
+
+def time_jax(model, cfg, batch_np: dict, case: Case, repeats: int,
+             interval: int) -> tuple[float, float, float, np.ndarray]:
+  """(median seconds per generate call, first-call seconds incl. compile, host seconds until the call returns,
+  the log-probs of the first generated tokens (B,), to compare variants)."""
   sc = sampling.SamplingConfig(max_new_tokens=case.new_tokens, min_new_tokens=case.new_tokens, temperature=0.0,
                                exit_check_interval=interval)
   # Large arrays go to the device once; the small host arrays generate() inspects stay numpy.
@@ -160,7 +177,7 @@ def time_jax(model, cfg, batch_np: dict, case: Case, repeats: int, interval: int
   out = sampler(batch, key)
   dispatch = time.perf_counter() - t0  # host time until the call returns (the device runs on)
   jax.block_until_ready(out)
-  return _median_time(run, repeats), first, dispatch
+  return _median_time(run, repeats), first, dispatch, np.asarray(out.logprobs_bn[:, 0], np.float32)
 
 
 def time_phases(model, batch_np: dict, repeats: int) -> dict[str, float]:
@@ -265,8 +282,9 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--batches", default="1,16,64", help="batch sizes at 20 new tokens (batch 1 also runs 6)")
   ap.add_argument("--cases", default=None, help="explicit BxN list, e.g. 1x20,1x1,64x1 (overrides --batches)")
   ap.add_argument("--skip-torch", action="store_true", help="JAX only")
-  ap.add_argument("--exit-check-interval", type=int, default=sampling.SamplingConfig.exit_check_interval,
-                  help="decode steps between all-rows-finished tests (SamplingConfig.exit_check_interval)")
+  ap.add_argument("--exit-check-interval", default=str(sampling.SamplingConfig.exit_check_interval),
+                  help="comma list: decode steps between all-rows-finished tests (SamplingConfig.exit_check_interval)")
+  ap.add_argument("--attention", default="xla", help="comma list of Qwen2VLConfig.attention: xla, cudnn (GPU, bf16)")
   ap.add_argument("--phases", action="store_true", help="also time the vision tower and the prefill alone")
   ap.add_argument("--tiny", action="store_true", help="tiny fp32 model on CPU (smoke test)")
   ap.add_argument("--repeats", type=int, default=5)
@@ -288,6 +306,7 @@ def main(argv: list[str] | None = None) -> None:
   print(f"device: {name} ({dev.platform}); peaks used for floors: {bandwidth / 1e12:.2f} TB/s, "
         f"{flops / 1e12:.0f} TFLOP/s; jax {jax.__version__}")
 
+  variants = [Variant(a, int(i)) for a in args.attention.split(",") for i in args.exit_check_interval.split(",")]
   rows = []
   for size, cfg in model_configs(args.sizes.split(","), args.tiny).items():
     ids_t, source = prompt_ids(cfg, tokenizer, frame_grid)
@@ -298,54 +317,68 @@ def main(argv: list[str] | None = None) -> None:
     counts = param_counts(model[1])
     print(f"[{size}] params {counts} (init {time.perf_counter() - t0:.1f}s)")
     results = {}
-    for case in cases:
-      batch_np = build_batch(cfg, ids_t, frame_grid, case.batch)
-      sec, first, dispatch = time_jax(model, cfg, batch_np, case, args.repeats, args.exit_check_interval)
-      pre, step = floor_seconds(cfg, counts, len(ids_t), n_patches, case, bandwidth, flops)
-      floor = pre + (case.new_tokens - 1) * step
-      results[case] = dict(jax=sec, floor=floor)
-      print(f"[{size}] JAX   B={case.batch:<3} N={case.new_tokens:<3} {sec * 1e3:9.2f} ms  "
-            f"{case.batch / sec:9.1f} frames/s  (host dispatch {dispatch * 1e3:.2f} ms; first call {first:.1f}s; floor {floor * 1e3:.2f} ms = prefill "
-            f"{pre * 1e3:.2f} + {case.new_tokens - 1} x step {step * 1e3:.3f})", flush=True)
-    if args.phases:
-      phases = time_phases(model, build_batch(cfg, ids_t, frame_grid, 1), args.repeats)
-      print(f"[{size}] JAX B=1 phases: vision tower {phases['vision'] * 1e3:.2f} ms, decoder prefill "
-            f"{phases['prefill'] * 1e3:.2f} ms")
-    one = {c.new_tokens: results[c]["jax"] for c in cases if c.batch == 1}
-    if 20 in one and 6 in one:
-      step = (one[20] - one[6]) / 14
-      print(f"[{size}] JAX B=1 derived: decode step {step * 1e3:.3f} ms, prefill+first token "
-            f"{(one[6] - 5 * step) * 1e3:.2f} ms")
+    first_logits = {}
+    for variant in variants:
+      # Same weights under another graph definition: only the attention kernel differs.
+      vmodel = (graphdef_for(cfg.replace(attention=variant.attention)), model[1])
+      for case in cases:
+        batch_np = build_batch(cfg, ids_t, frame_grid, case.batch)
+        try:
+          sec, first, dispatch, logits = time_jax(vmodel, cfg, batch_np, case, args.repeats, variant.interval)
+        except Exception as e:  # noqa: BLE001 - e.g. cuDNN without a kernel for this shape: report, go on
+          print(f"[{size}] JAX   {variant} B={case.batch} N={case.new_tokens}: FAILED {type(e).__name__}: "
+                f"{str(e)[:300]}", flush=True)
+          continue
+        first_logits.setdefault(case, logits)
+        drift = float(np.max(np.abs(logits - first_logits[case])))
+        pre, step = floor_seconds(cfg, counts, len(ids_t), n_patches, case, bandwidth, flops)
+        floor = pre + (case.new_tokens - 1) * step
+        results[case, variant] = dict(jax=sec, floor=floor)
+        print(f"[{size}] JAX   {variant} B={case.batch:<3} N={case.new_tokens:<3} {sec * 1e3:9.2f} ms  "
+              f"{case.batch / sec:9.1f} frames/s  (host dispatch {dispatch * 1e3:.2f} ms; first call {first:.1f}s; "
+              f"floor {floor * 1e3:.2f} ms = prefill {pre * 1e3:.2f} + {case.new_tokens - 1} x step "
+              f"{step * 1e3:.3f}; max |first-token log-prob - first variant's| {drift:.3g})", flush=True)
+      if args.phases:
+        phases = time_phases(vmodel, build_batch(cfg, ids_t, frame_grid, 1), args.repeats)
+        print(f"[{size}] JAX {variant} B=1 phases: vision tower {phases['vision'] * 1e3:.2f} ms, decoder prefill "
+              f"{phases['prefill'] * 1e3:.2f} ms")
+      one = {c.new_tokens: r["jax"] for (c, v), r in results.items() if c.batch == 1 and v == variant}
+      if 20 in one and 6 in one:
+        step = (one[20] - one[6]) / 14
+        print(f"[{size}] JAX {variant} B=1 derived: decode step {step * 1e3:.3f} ms, prefill+first token "
+              f"{(one[6] - 5 * step) * 1e3:.2f} ms")
     del model
     gc.collect()
     jax.clear_caches()
+    torch_sec = {}
     if not args.skip_torch:
       import torch
       tmodel = torch_model(cfg, torch_device)
       for case in cases:
         batch_np = build_batch(cfg, ids_t, frame_grid, case.batch)
-        sec = time_torch(tmodel, cfg, batch_np, case, max(2, args.repeats // 2), torch_device)
-        results[case]["torch"] = sec
+        torch_sec[case] = sec = time_torch(tmodel, cfg, batch_np, case, max(2, args.repeats // 2), torch_device)
         print(f"[{size}] torch B={case.batch:<3} N={case.new_tokens:<3} {sec * 1e3:9.2f} ms  "
               f"{case.batch / sec:9.1f} frames/s", flush=True)
       del tmodel
       gc.collect()
       if torch_device == "cuda":
         torch.cuda.empty_cache()
-    for case in cases:
-      rows.append((size, case, results[case]))
+    for (case, variant), r in results.items():
+      rows.append((size, case, variant, dict(r, **({"torch": torch_sec[case]} if case in torch_sec else {}))))
 
-  print(f"\n### Policy latency on {name} (random weights, bf16 unless --tiny, greedy, exactly N new tokens)\n")
-  print("| model | batch | new tokens | JAX frames/s | JAX ms | floor frames/s | JAX / floor | torch frames/s | "
-        "JAX / torch |")
-  print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
-  for size, case, r in rows:
+  flags = os.environ.get("XLA_FLAGS", "")
+  print(f"\n### Policy latency on {name} (random weights, bf16 unless --tiny, greedy, exactly N new tokens"
+        f"{'; XLA_FLAGS=' + flags if flags else ''})\n")
+  print("| model | attention | exit check | batch | new tokens | JAX frames/s | JAX ms | floor frames/s | "
+        "JAX / floor | torch frames/s | JAX / torch |")
+  print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+  for size, case, variant, r in sorted(rows, key=lambda x: (x[0], x[1].batch, -x[1].new_tokens)):
     fps = case.batch / r["jax"]
     floor_fps = case.batch / r["floor"]
     tfps = case.batch / r["torch"] if "torch" in r else None
-    print(f"| {size} | {case.batch} | {case.new_tokens} | {fps:.1f} | {r['jax'] * 1e3:.1f} | {floor_fps:.1f} | "
-          f"{fps / floor_fps:.2f} | {'-' if tfps is None else f'{tfps:.2f}'} | "
-          f"{'-' if tfps is None else f'{fps / tfps:.1f}x'} |")
+    print(f"| {size} | {variant.attention} | {variant.interval} | {case.batch} | {case.new_tokens} | {fps:.1f} | "
+          f"{r['jax'] * 1e3:.1f} | {floor_fps:.1f} | {fps / floor_fps:.2f} | "
+          f"{'-' if tfps is None else f'{tfps:.2f}'} | {'-' if tfps is None else f'{fps / tfps:.1f}x'} |")
 
 
 if __name__ == "__main__":

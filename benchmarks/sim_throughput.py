@@ -7,6 +7,7 @@ function is reported apart. Physics-only: the same MJX physics step without rend
   python benchmarks/sim_throughput.py                       # GPU: batches 1024, 4096; 400 and 224 px
   python benchmarks/sim_throughput.py --cpu                 # CPU: batches 16, 64; 400, 224 and 64 px
   python benchmarks/sim_throughput.py --batches 256 --sizes 64 --chunk 128
+  python benchmarks/sim_throughput.py --batches 1024 --sizes 400 --hlo --hlo-dir /tmp/hlo   # how fused it is
 """
 
 from __future__ import annotations
@@ -44,14 +45,39 @@ def _time(fn, args, repeats: int) -> tuple[float, float]:
   return jit_s, statistics.median(times)
 
 
-def bench_env(task: str, size: int, batch: int, repeats: int, chunk: int | None) -> dict:
+def hlo_stats(fn, args, per: int, dump: str | None, name: str) -> str:
+  """Kernels in the compiled program and XLA's cost estimate per env: how fused the renderer is. A per-pixel
+  shader that XLA keeps in one fusion reads and writes a few bytes per pixel; one it splits materialises its
+  intermediates in HBM (bytes per pixel in the hundreds)."""
+  compiled = fn.lower(*args).compile()
+  text = compiled.as_text()
+  if dump:
+    os.makedirs(dump, exist_ok=True)
+    with open(os.path.join(dump, f"{name}.hlo.txt"), "w") as f:
+      f.write(text)
+  lines = text.splitlines()
+  fusions = sum(1 for ln in lines if " fusion(" in ln and "calls=" in ln)
+  custom = sum(1 for ln in lines if "custom-call(" in ln)
+  cost = compiled.cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else (cost or {})
+  flops, nbytes = cost.get("flops", float("nan")), cost.get("bytes accessed", float("nan"))
+  return (f"{fusions} fusion kernels, {custom} custom calls; XLA cost per env {flops / per / 1e6:.1f} MFLOP, "
+          f"{nbytes / per / 1e6:.2f} MB accessed")
+
+
+def bench_env(task: str, size: int, batch: int, repeats: int, chunk: int | None, hlo: bool = False,
+              dump: str | None = None) -> dict:
   env = E.make_env(task, render={"height": size, "width": size})
   venv = E.VmapWrapper(env, chunk=chunk)
   states = jax.jit(venv.reset)(jax.random.split(jax.random.key(0), batch))
   actions = jax.random.randint(jax.random.key(1), (batch,), 0, 5)
-  jit_s, run_s = _time(jax.jit(venv.step), (states, actions), repeats)
-  return {"case": f"env step {task} {size}x{size}", "batch": batch, "jit_s": jit_s, "step_ms": 1e3 * run_s,
-          "steps_per_s": batch / run_s}
+  step = jax.jit(venv.step)
+  jit_s, run_s = _time(step, (states, actions), repeats)
+  row = {"case": f"env step {task} {size}x{size}", "batch": batch, "jit_s": jit_s, "step_ms": 1e3 * run_s,
+         "steps_per_s": batch / run_s}
+  if hlo:
+    row["hlo"] = hlo_stats(step, (states, actions), batch, dump, f"env_step_{task}_{size}px_b{batch}")
+  return row
 
 
 def bench_physics(batch: int, repeats: int) -> dict:
@@ -73,6 +99,8 @@ def main() -> None:
   p.add_argument("--tasks", nargs="+", default=["pp"])
   p.add_argument("--repeats", type=int, default=5)
   p.add_argument("--chunk", type=int, default=None, help="envs rendered at a time (bounds memory)")
+  p.add_argument("--hlo", action="store_true", help="also report kernel count and XLA's cost estimate per env")
+  p.add_argument("--hlo-dir", default=None, help="with --hlo: write each compiled program's HLO text here")
   args = p.parse_args()
   batches = args.batches or ([16, 64] if args.cpu else [1024, 4096])
   sizes = args.sizes or ([400, 224, 64] if args.cpu else [400, 224])
@@ -84,12 +112,15 @@ def main() -> None:
   for task in args.tasks:
     for size in sizes:
       for b in batches:
-        rows.append(bench_env(task, size, b, args.repeats, args.chunk))
+        rows.append(bench_env(task, size, b, args.repeats, args.chunk, args.hlo, args.hlo_dir))
         print(rows[-1], flush=True)
   print(f"\n| case | batch | jit (s) | step (ms) | env steps/s |  ({jax.devices()[0].device_kind})")
   print("|---|---|---|---|---|")
   for r in rows:
     print(f"| {r['case']} | {r['batch']} | {r['jit_s']:.1f} | {r['step_ms']:.2f} | {r['steps_per_s']:,.0f} |")
+  for r in rows:
+    if "hlo" in r:
+      print(f"{r['case']} @ {r['batch']}: {r['hlo']}")
 
 
 if __name__ == "__main__":

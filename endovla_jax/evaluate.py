@@ -85,7 +85,7 @@ def load_run_policy(run_dir: Path, plan: ShardingPlan | None = None):
     full, adapters = run_dir / "model" / phase, run_dir / "adapters" / phase
     if (full / "config.json").exists():
       return Policy.from_pretrained(str(full), dtype=tcfg.model.dtype, param_dtype=tcfg.model.param_dtype,
-                                    plan=plan), tcfg
+                                    attention=tcfg.model.attention, plan=plan), tcfg
     if (adapters / "adapter_model.safetensors").exists():
       base_dir = pipeline.resolve_model_dir(tcfg)
       if phase == "rft" and (run_dir / "model" / "sft" / "config.json").exists():
@@ -93,7 +93,8 @@ def load_run_policy(run_dir: Path, plan: ShardingPlan | None = None):
       elif phase == "rft" and tcfg.init_from and (Path(tcfg.init_from) / "model" / "sft" / "config.json").exists():
         base_dir = Path(tcfg.init_from) / "model" / "sft"
       from endovla_jax.model.hf_io import load_pretrained
-      model, _ = load_pretrained(str(base_dir), dtype=tcfg.model.dtype, param_dtype=tcfg.model.param_dtype)
+      model, _ = load_pretrained(str(base_dir), dtype=tcfg.model.dtype, param_dtype=tcfg.model.param_dtype,
+                                 attention=tcfg.model.attention)
       L.load_peft(model, str(adapters), rngs=nnx.Rngs(0))
       return Policy(model, Processor.from_dir(base_dir, max_pixels=tcfg.model.max_pixels), plan=plan), tcfg
   raise FileNotFoundError(f"{run_dir}: no model/<phase>/config.json or adapters/<phase>/ (not a finished run?)")

@@ -209,3 +209,21 @@ def test_bf16_compute_with_fp32_params(models, tmp_path_factory):
   diff = np.abs(np.asarray(logits, np.float32) - ref)[mask.astype(bool)]
   print(f"bf16 max abs diff {diff.max():.3e}, mean {diff.mean():.3e} (scale {np.abs(ref).max():.2f})")
   assert diff.max() <= 0.05 * np.abs(ref).max()
+
+
+def test_attention_option_reaches_every_attention_module(models, tmp_path_factory):
+  """`attention=` selects the kernel of every softmax attention (the cuDNN one itself needs an NVIDIA GPU: its
+  speed and agreement are measured by `benchmarks/latency.py --attention xla,cudnn`); fp32 + cuDNN is refused."""
+  hf, _, _ = models
+  path = str(tmp_path_factory.mktemp("attn"))
+  hf.save_pretrained(path)
+  model, cfg = load_pretrained(path, dtype="bfloat16", param_dtype="bfloat16", attention="cudnn")
+  assert cfg.attention == "cudnn"
+  impls = {m.attention for _, m in nnx.iter_graph(model) if hasattr(m, "attention") and isinstance(m, nnx.Module)}
+  assert impls == {"cudnn"}
+  n_attn = sum(1 for _, m in nnx.iter_graph(model) if type(m).__name__ in ("Attention", "VisionAttention"))
+  assert n_attn == cfg.text.num_layers + cfg.vision.depth
+  with pytest.raises(ValueError, match="bfloat16 or float16"):
+    load_pretrained(path, attention="cudnn")
+  with pytest.raises(ValueError, match="expected one of"):
+    load_pretrained(path, dtype="bfloat16", attention="flash")

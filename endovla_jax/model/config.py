@@ -13,6 +13,7 @@ from typing import Any
 
 import jax.numpy as jnp
 
+ATTENTION_IMPLS = ("xla", "cudnn")
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
 
@@ -86,10 +87,19 @@ class Qwen2VLConfig:
   tie_word_embeddings: bool = True
   dtype: str = "float32"        # compute dtype
   param_dtype: str = "float32"  # storage dtype of the weights
+  # Softmax attention of the vision tower and of multi-token decoder calls (prefill, training): "xla" (einsum +
+  # softmax, any backend) or "cudnn" (fused flash attention, NVIDIA GPUs, bf16/fp16). Single-token decode steps
+  # always use the XLA form: one query row gains nothing from a fused kernel.
+  attention: str = "xla"
 
   def __post_init__(self):
     as_jnp_dtype(self.dtype)
     as_jnp_dtype(self.param_dtype)
+    if self.attention not in ATTENTION_IMPLS:
+      raise ValueError(f"attention={self.attention!r}; expected one of {ATTENTION_IMPLS}")
+    if self.attention == "cudnn" and self.dtype == "float32":
+      raise ValueError("attention='cudnn' needs a bfloat16 or float16 compute dtype (cuDNN's fused attention has "
+                       "no fp32 kernel); got dtype='float32'")
     t, v = self.text, self.vision
     if t.hidden_size % t.num_heads or t.num_heads % t.num_kv_heads:
       raise ValueError(f"text: hidden_size {t.hidden_size} / num_heads {t.num_heads} / num_kv_heads "

@@ -118,11 +118,11 @@ def _tensor_shapes(files: list[str]) -> dict[str, tuple[str, tuple[int, ...]]]:
   return out
 
 
-def load_pretrained(path: str, *, dtype: str = "float32",
-                    param_dtype: str = "float32") -> tuple[Qwen2VL, Qwen2VLConfig]:
+def load_pretrained(path: str, *, dtype: str = "float32", param_dtype: str = "float32",
+                    attention: str = "xla") -> tuple[Qwen2VL, Qwen2VLConfig]:
   """Builds `Qwen2VL` from a local HF checkpoint directory. Any missing / unexpected / wrong-shape tensor -> one
-  ValueError listing all of them."""
-  cfg = Qwen2VLConfig.from_pretrained_dir(path, dtype=dtype, param_dtype=param_dtype)
+  ValueError listing all of them. `attention`: `Qwen2VLConfig.attention` ("xla" | "cudnn")."""
+  cfg = Qwen2VLConfig.from_pretrained_dir(path, dtype=dtype, param_dtype=param_dtype).replace(attention=attention)
   model = nnx.eval_shape(lambda: Qwen2VL(cfg, rngs=nnx.Rngs(0)))  # no memory until tensors arrive
   entries = _entries(model)
   found = _tensor_shapes(_weight_files(path))

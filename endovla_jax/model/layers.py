@@ -112,3 +112,25 @@ class Embed(nnx.Module):
 
   def attend(self, x: Array) -> Array:
     return x.astype(self.dtype) @ self.embedding[...].astype(self.dtype).T
+
+
+def dot_product_attention(q_btnk: Array, k_bsmk: Array, v_bsmk: Array, allowed_bts: Array | None, *,
+                          impl: str = "xla") -> Array:
+  """Softmax attention with grouped KV heads (n = m * groups): (B, T, n, k) queries over (B, S, m, k) keys and
+  values -> (B, T, n, k). `allowed_bts` masks keys per query (None = all allowed).
+
+  "xla": scores in fp32, softmax in fp32 (as transformers' eager attention). "cudnn": cuDNN's fused flash
+  attention (`jax.nn.dot_product_attention`), bf16/fp16 inputs, fp32 accumulation; the mask becomes an additive
+  bias, so a None mask is the cheap case.
+  """
+  b, t, n, hd = q_btnk.shape
+  if impl == "cudnn":
+    mask = None if allowed_bts is None else allowed_bts[:, None]
+    return jax.nn.dot_product_attention(q_btnk, k_bsmk, v_bsmk, mask=mask, implementation="cudnn")
+  m = k_bsmk.shape[2]
+  q_btmgk = q_btnk.reshape(b, t, m, n // m, hd)
+  scores = jnp.einsum("btmgk,bsmk->bmgts", q_btmgk, k_bsmk).astype(jnp.float32) * hd ** -0.5
+  if allowed_bts is not None:
+    scores = jnp.where(allowed_bts[:, None, None], scores, jnp.finfo(jnp.float32).min)
+  probs = jax.nn.softmax(scores, axis=-1).astype(v_bsmk.dtype)
+  return jnp.einsum("bmgts,bsmk->btmgk", probs, v_bsmk).reshape(b, t, n, hd)

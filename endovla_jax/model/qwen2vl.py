@@ -63,8 +63,9 @@ class Qwen2VL(nnx.Module):
   def __init__(self, cfg: Qwen2VLConfig, *, rngs: nnx.Rngs):
     self.cfg = cfg
     dtype, param_dtype = cfg.compute_dtype, cfg.weight_dtype
-    self.visual = VisionTower(cfg.vision, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
-    self.language_model = TextModel(cfg.text, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+    self.visual = VisionTower(cfg.vision, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=cfg.attention)
+    self.language_model = TextModel(cfg.text, dtype=dtype, param_dtype=param_dtype, rngs=rngs,
+                                   attention=cfg.attention)
     self.lm_head = None if cfg.tie_word_embeddings else Linear(
         cfg.text.hidden_size, cfg.text.vocab_size, use_bias=False, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
 

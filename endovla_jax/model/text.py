@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from endovla_jax.model.config import TextConfig
-from endovla_jax.model.layers import Embed, Linear, RMSNorm
+from endovla_jax.model.layers import Embed, Linear, RMSNorm, dot_product_attention
 from endovla_jax.model.rope import apply_rotary, mrope_cos_sin
 from endovla_jax.sharding import constrain
 
@@ -43,21 +43,17 @@ def init_cache(cfg: TextConfig, batch: int, max_len: int, *, dtype=jnp.float32,
   return KVCache(kv(), kv(), jnp.zeros((batch, max_len), bool), delta)
 
 
-def attend(q_btnk: Array, k_bsmk: Array, v_bsmk: Array, allowed_bts: Array) -> Array:
-  """Grouped-query softmax attention in fp32 logits; q has n = m * groups heads. Returns (B, T, n, k)."""
-  b, t, n, hd = q_btnk.shape
-  m = k_bsmk.shape[2]
-  q_btmgk = q_btnk.reshape(b, t, m, n // m, hd)
-  scores = jnp.einsum("btmgk,bsmk->bmgts", q_btmgk, k_bsmk).astype(jnp.float32) * hd ** -0.5
-  scores = jnp.where(allowed_bts[:, None, None], scores, jnp.finfo(jnp.float32).min)
-  probs = jax.nn.softmax(scores, axis=-1).astype(v_bsmk.dtype)
-  return jnp.einsum("bmgts,bsmk->btmgk", probs, v_bsmk).reshape(b, t, n, hd)
+def attend(q_btnk: Array, k_bsmk: Array, v_bsmk: Array, allowed_bts: Array, impl: str = "xla") -> Array:
+  """Grouped-query softmax attention; q has n = m * groups heads. Returns (B, T, n, k). A single query row
+  (a decode step) always takes the XLA form."""
+  return dot_product_attention(q_btnk, k_bsmk, v_bsmk, allowed_bts, impl=impl if q_btnk.shape[1] > 1 else "xla")
 
 
 class Attention(nnx.Module):
 
-  def __init__(self, cfg: TextConfig, *, dtype, param_dtype, rngs: nnx.Rngs):
+  def __init__(self, cfg: TextConfig, *, dtype, param_dtype, rngs: nnx.Rngs, attention: str = "xla"):
     d, hd = cfg.hidden_size, cfg.head_dim
+    self.attention = attention
     self.num_heads, self.num_kv_heads, self.head_dim = cfg.num_heads, cfg.num_kv_heads, hd
     kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
     self.q_proj = Linear(d, cfg.num_heads * hd, **kw)
@@ -74,7 +70,7 @@ class Attention(nnx.Module):
 
   def __call__(self, q_btnk: Array, k_bsmk: Array, v_bsmk: Array, allowed_bts: Array) -> Array:
     b, t = q_btnk.shape[:2]
-    return self.o_proj(attend(q_btnk, k_bsmk, v_bsmk, allowed_bts).reshape(b, t, -1))
+    return self.o_proj(attend(q_btnk, k_bsmk, v_bsmk, allowed_bts, self.attention).reshape(b, t, -1))
 
 
 class Mlp(nnx.Module):
@@ -92,21 +88,22 @@ class Mlp(nnx.Module):
 
 class DecoderLayer(nnx.Module):
 
-  def __init__(self, cfg: TextConfig, *, dtype, param_dtype, rngs: nnx.Rngs):
+  def __init__(self, cfg: TextConfig, *, dtype, param_dtype, rngs: nnx.Rngs, attention: str = "xla"):
     self.input_layernorm = RMSNorm(cfg.hidden_size, eps=cfg.rms_norm_eps, param_dtype=param_dtype)
     self.post_attention_layernorm = RMSNorm(cfg.hidden_size, eps=cfg.rms_norm_eps, param_dtype=param_dtype)
-    self.self_attn = Attention(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+    self.self_attn = Attention(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=attention)
     self.mlp = Mlp(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
 
 
 class TextModel(nnx.Module):
   """Token embedding, decoder layers and final norm (transformers' `Qwen2VLTextModel`)."""
 
-  def __init__(self, cfg: TextConfig, *, dtype=jnp.float32, param_dtype=jnp.float32, rngs: nnx.Rngs):
+  def __init__(self, cfg: TextConfig, *, dtype=jnp.float32, param_dtype=jnp.float32, rngs: nnx.Rngs,
+               attention: str = "xla"):
     self.cfg = cfg
     self.dtype = dtype
     self.embed_tokens = Embed(cfg.vocab_size, cfg.hidden_size, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
-    self.layers = nnx.List([DecoderLayer(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+    self.layers = nnx.List([DecoderLayer(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=attention)
                             for _ in range(cfg.num_layers)])
     self.norm = RMSNorm(cfg.hidden_size, eps=cfg.rms_norm_eps, param_dtype=param_dtype)
 

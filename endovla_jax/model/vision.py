@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from endovla_jax.model.config import VisionConfig
-from endovla_jax.model.layers import LayerNorm, Linear
+from endovla_jax.model.layers import LayerNorm, Linear, dot_product_attention
 from endovla_jax.model.rope import apply_rotary, vision_cos_sin
 from endovla_jax.sharding import constrain
 
@@ -29,8 +29,9 @@ def quick_gelu(x: Array) -> Array:
 
 class VisionAttention(nnx.Module):
 
-  def __init__(self, cfg: VisionConfig, *, dtype, param_dtype, rngs: nnx.Rngs):
+  def __init__(self, cfg: VisionConfig, *, dtype, param_dtype, rngs: nnx.Rngs, attention: str = "xla"):
     d = cfg.embed_dim
+    self.attention = attention
     self.num_heads = cfg.num_heads
     self.qkv = Linear(d, 3 * d, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
     self.proj = Linear(d, d, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
@@ -43,10 +44,11 @@ class VisionAttention(nnx.Module):
     # Rotary in fp32 as transformers' apply_rotary_pos_emb_vision, then back to the compute dtype.
     q_nhk = apply_rotary(q_nhk.astype(jnp.float32), cos_nk, sin_nk).astype(x_nd.dtype)
     k_nhk = apply_rotary(k_nhk.astype(jnp.float32), cos_nk, sin_nk).astype(x_nd.dtype)
-    scores = jnp.einsum("...nhk,...mhk->...hnm", q_nhk, k_nhk).astype(jnp.float32) * (d // self.num_heads) ** -0.5
-    scores = jnp.where(allowed_nn[..., None, :, :], scores, jnp.finfo(jnp.float32).min)
-    probs = jax.nn.softmax(scores, axis=-1).astype(x_nd.dtype)
-    out_nhk = jnp.einsum("...hnm,...mhk->...nhk", probs, v_nhk)
+    if lead:  # stacked (I, P, ...): one image per row, every patch sees every other (no mask)
+      out_nhk = dot_product_attention(q_nhk, k_nhk, v_nhk, None, impl=self.attention)
+    else:  # packed: one row of all images, block-diagonal mask
+      out_nhk = dot_product_attention(q_nhk[None], k_nhk[None], v_nhk[None], allowed_nn[None],
+                                      impl=self.attention)[0]
     return self.proj(out_nhk.reshape(*lead, n, d))
 
 
@@ -62,10 +64,10 @@ class VisionMlp(nnx.Module):
 
 class VisionBlock(nnx.Module):
 
-  def __init__(self, cfg: VisionConfig, *, dtype, param_dtype, rngs: nnx.Rngs):
+  def __init__(self, cfg: VisionConfig, *, dtype, param_dtype, rngs: nnx.Rngs, attention: str = "xla"):
     self.norm1 = LayerNorm(cfg.embed_dim, eps=cfg.layer_norm_eps, param_dtype=param_dtype)
     self.norm2 = LayerNorm(cfg.embed_dim, eps=cfg.layer_norm_eps, param_dtype=param_dtype)
-    self.attn = VisionAttention(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+    self.attn = VisionAttention(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=attention)
     self.mlp = VisionMlp(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
 
   def __call__(self, x_nd: Array, cos_nk: Array, sin_nk: Array, allowed_nn: Array) -> Array:
@@ -92,13 +94,14 @@ class PatchMerger(nnx.Module):
 class VisionTower(nnx.Module):
   """pixel patches, packed (N, 1176) or stacked (I, P, 1176) -> merged visual tokens (N / 4, out_hidden_size)."""
 
-  def __init__(self, cfg: VisionConfig, *, dtype=jnp.float32, param_dtype=jnp.float32, rngs: nnx.Rngs):
+  def __init__(self, cfg: VisionConfig, *, dtype=jnp.float32, param_dtype=jnp.float32, rngs: nnx.Rngs,
+               attention: str = "xla"):
     self.cfg = cfg
     self.dtype = dtype
     # Conv3d with stride == kernel over one patch is a matmul with the (embed, C*T*P*P) reshaped weight.
     self.patch_embed = Linear(cfg.patch_dim, cfg.embed_dim, use_bias=False, dtype=dtype, param_dtype=param_dtype,
                               rngs=rngs)
-    self.blocks = nnx.List([VisionBlock(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+    self.blocks = nnx.List([VisionBlock(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=attention)
                             for _ in range(cfg.depth)])
     self.merger = PatchMerger(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
 

@@ -33,6 +33,7 @@ class ModelConfig:
   path: Optional[str] = None              # local HF checkpoint dir (config.json + *.safetensors + tokenizer files)
   dtype: str = "float32"                  # compute dtype
   param_dtype: str = "float32"            # storage dtype of base weights
+  attention: str = "xla"                  # xla | cudnn (fused flash attention on NVIDIA GPUs, bf16 only)
   # tiny preset only: where the random-initialised tiny checkpoint (weights + tokenizer) is built and cached
   tiny_seed: int = 0
   tiny_layers: int = 2                    # tiny preset only: decoder layers
