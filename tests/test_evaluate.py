@@ -28,6 +28,15 @@ def test_pp_metrics_on_hand_made_trajectories():
   assert CL.flip_rate([STOP, STOP]) == 0.0
 
 
+def test_summary_means_and_the_median_final_distance():
+  """An episode ending near the camera plane (a huge projected distance) moves the mean, not the median."""
+  rows = [CL.episode_metrics("pp", [50, d], [False, d < 28], [UR]) for d in (10.0, 20.0, 30.0, 40.0, 5000.0)]
+  s = CL.summarize(rows)
+  assert s["final_dist"] == pytest.approx(np.mean([10, 20, 30, 40, 5000]))
+  assert s["final_dist_median"] == 30.0 and s["episodes"] == 5
+  assert s["sr_r"] == pytest.approx(2 / 5) and s["steps_to_fr"] == 1.0  # NaN-aware: only the two that entered
+
+
 def _in_fr(seq, k=8):
   """Per-step FR membership (T, K) from the index of the one marker in the FR at each step (-1: none)."""
   return np.stack([np.arange(k) == m for m in seq])

@@ -14,7 +14,7 @@ invalid / unconfident / off-frame), and sequential tasks name each env's current
 
 Metrics (per episode, from the trajectory arrays; `episode_metrics`):
   PP/AR  sr_c: the target ends closer to the FR centre than it started; sr_r: the target centre entered the FR;
-         steps_to_fr (NaN when never), final_dist (px)
+         steps_to_fr (NaN when never), final_dist (px; summaries add its median)
   CC     cr: markers visited in anticlockwise order / K; sr: the full circle
   corl / fruit / hole (paper Table 4)  sr_<T> per target T of `general.SEQUENCES` (held in the FR for hold_steps
          steps, in order), sr_full: the whole sequence, completion: targets done / K
@@ -148,10 +148,12 @@ def trajectory_metrics(task: str, traj: Trajectory, num_markers: int,
 
 
 def summarize(rows: list[dict[str, float]]) -> dict[str, float]:
-  """Means over episodes (NaN-aware for steps_to_fr), plus the episode count."""
+  """Means over episodes (NaN-aware for steps_to_fr), plus the episode count and `final_dist_median`: a target
+  that ends near the camera plane projects thousands of px off-frame (general scenes), which swamps the mean."""
   keys = rows[0].keys()
   out = {k: float(np.nanmean([r[k] for r in rows])) if not all(np.isnan(r[k]) for r in rows) else float("nan")
          for k in keys}
+  out["final_dist_median"] = float(np.median([r["final_dist"] for r in rows]))
   out["episodes"] = len(rows)
   return out
 
