@@ -19,7 +19,7 @@ from endovla_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
 set_mjx_cpu_flags()  # MJX compiles pathologically slowly on CPU without it
 
 
-def make_policy(name: str, tokenizer_dir: str | None):
+def make_policy(name: str, tokenizer_dir: str | None, attention: str = "xla"):
   from endovla_jax.policy import Policy
   if name == "tiny":
     from pathlib import Path
@@ -33,7 +33,7 @@ def make_policy(name: str, tokenizer_dir: str | None):
     from endovla_jax.model.qwen2vl import Qwen2VL
     if not tokenizer_dir:
       raise SystemExit("--tokenizer <dir with a Qwen2 tokenizer.json> is needed for the 2b policy")
-    model = Qwen2VL(C.qwen2vl_2b(dtype="bfloat16", param_dtype="bfloat16"), rngs=nnx.Rngs(0))
+    model = Qwen2VL(C.qwen2vl_2b(dtype="bfloat16", param_dtype="bfloat16", attention=attention), rngs=nnx.Rngs(0))
     tok = AutoTokenizer.from_pretrained(tokenizer_dir, local_files_only=True)
     return Policy(model, Processor(tok, ImageProcessorConfig()))
   raise SystemExit(f"unknown policy {name!r}")
@@ -48,6 +48,8 @@ def main():
   ap.add_argument("--render", type=int, default=400)
   ap.add_argument("--prompt", default="ia")
   ap.add_argument("--tokenizer", default=None)
+  ap.add_argument("--attention", default="xla", help="2b policy: xla | cudnn (fused attention; the vision tower's "
+                  "score matrix of 1024 frames at 400 px is 40 GB in the XLA form)")
   args = ap.parse_args()
 
   import jax
@@ -57,7 +59,7 @@ def main():
   env = E.make_env(args.task, render={"height": args.render, "width": args.render}, max_steps=args.steps)
   rows = []
   for name in args.policies.split(","):
-    policy = None if name in ("oracle", "random") else make_policy(name, args.tokenizer)
+    policy = None if name in ("oracle", "random") else make_policy(name, args.tokenizer, args.attention)
     for b in (int(x) for x in args.batches.split(",")):
       keys = jax.random.split(jax.random.key(0), b)
 
@@ -77,7 +79,8 @@ def main():
       rows.append((name, b, steps, b / dt, b * steps / dt, t_first - dt))
       print(rows[-1], flush=True)
   device = jax.devices()[0].device_kind
-  print(f"\n## Closed-loop throughput, task {args.task}, {args.render}x{args.render} frames, {device}\n")
+  print(f"\n## Closed-loop throughput, task {args.task}, {args.render}x{args.render} frames, {device}, "
+        f"attention {args.attention}\n")
   print("| policy | batch | steps | episodes/s | env-steps/s | compile s |")
   print("|---|---|---|---|---|---|")
   for name, b, steps, eps, sps, comp in rows:

@@ -23,12 +23,12 @@ ANSWER_TOKENS = 22         # "[123, 45, 67, 89][1,-1]<|im_end|>\n"
 GRID = (1, 28, 28)         # 400x400 -> 392x392 -> 28x28 patches -> 196 merged tokens
 
 
-def _cfg(size: str):
+def _cfg(size: str, attention: str = "xla"):
   from endovla_jax.model import config as C
   if size == "2b":
-    return C.qwen2vl_2b(dtype="bfloat16", param_dtype="bfloat16")
+    return C.qwen2vl_2b(dtype="bfloat16", param_dtype="bfloat16", attention=attention)
   if size == "7b":
-    return C.qwen2vl_7b(dtype="bfloat16", param_dtype="bfloat16")
+    return C.qwen2vl_7b(dtype="bfloat16", param_dtype="bfloat16", attention=attention)
   return C.tiny(1000, image_token_id=990, video_token_id=991, vision_start_token_id=992, vision_end_token_id=993,
                 eos_token_ids=(994, 995), pad_token_id=995)
 
@@ -48,7 +48,8 @@ def _collated(cfg, b: int, with_answer: bool, rng):
           "pixel_values": rng.standard_normal((b * GRID[1] * GRID[2], 1176)).astype(np.float32)}
 
 
-def bench_jax(size: str, sft_batch: int, prompts: int, group: int, new_tokens: int, steps: int, rank: int):
+def bench_jax(size: str, sft_batch: int, prompts: int, group: int, new_tokens: int, steps: int, rank: int,
+              attention: str = "xla"):
   import jax
   import jax.numpy as jnp
   from flax import nnx
@@ -61,7 +62,7 @@ def bench_jax(size: str, sft_batch: int, prompts: int, group: int, new_tokens: i
   from endovla_jax.train import pipeline, steps as S
   from endovla_jax.train.data import target_positions
 
-  cfg = _cfg(size)
+  cfg = _cfg(size, attention)
   rng = np.random.default_rng(0)
   model = Qwen2VL(cfg, rngs=nnx.Rngs(0))
   L.apply_lora(model, L.LoRAConfig(rank=rank, alpha=2 * rank), nnx.Rngs(1))
@@ -203,16 +204,18 @@ def main():
   ap.add_argument("--rank", type=int, default=16)
   ap.add_argument("--skip-torch", action="store_true")
   ap.add_argument("--skip-jax", action="store_true", help="PyTorch only (the two sides fit one device call apart)")
+  ap.add_argument("--attention", default="xla", help="JAX side: xla | cudnn (Qwen2VLConfig.attention)")
   args = ap.parse_args()
   common = (args.size, args.sft_batch, args.prompts, args.group, args.new_tokens, args.steps, args.rank)
   import jax
   device = str(jax.devices()[0].device_kind)
-  j = None if args.skip_jax else bench_jax(*common)
+  j = None if args.skip_jax else bench_jax(*common, attention=args.attention)
   t = None if args.skip_torch else bench_torch(*common)
   rows = [("SFT samples/s (batch %d)" % args.sft_batch, "sft_samples_per_s", True),
           ("GRPO step s (%d prompts x G=%d, %d tokens)" % (args.prompts, args.group, args.new_tokens),
            "grpo_step_s", False)]
-  print(f"\n## Training throughput, Qwen2-VL-{args.size} shape, random weights, bf16, LoRA r={args.rank}, {device}\n")
+  print(f"\n## Training throughput, Qwen2-VL-{args.size} shape, random weights, bf16, LoRA r={args.rank}, {device}, "
+        f"JAX attention {args.attention}\n")
   print("| metric | JAX (endovla_jax) | PyTorch (transformers+peft) | speed-up |")
   print("|---|---|---|---|")
   for name, key, higher in rows:
