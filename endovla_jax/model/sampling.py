@@ -324,8 +324,8 @@ def _encode_images(model: nnx.Module, arrays: dict[str, Array], n_images: int) -
   if not n_images:
     return model.encode_images(px_nf, pos_n2, seg_n)
   per = lambda x: x.reshape((n_images, x.shape[0] // n_images) + x.shape[1:])
-  embeds_imd = jax.vmap(model.encode_images)(per(px_nf), per(pos_n2), per(seg_n))
-  return embeds_imd.reshape(-1, embeds_imd.shape[-1])
+  # The stacked layout (I, P, ...): per-image attention with no mask (also what the fused cuDNN kernel needs).
+  return model.encode_images(per(px_nf), per(pos_n2), per(seg_n))
 
 
 @functools.cache
