@@ -125,8 +125,18 @@ def dot_product_attention(q_btnk: Array, k_bsmk: Array, v_bsmk: Array, allowed_b
   """
   b, t, n, hd = q_btnk.shape
   if impl == "cudnn":
-    mask = None if allowed_bts is None else allowed_bts[:, None]
-    return jax.nn.dot_product_attention(q_btnk, k_bsmk, v_bsmk, mask=mask, implementation="cudnn")
+    s = k_bsmk.shape[1]
+    if allowed_bts is None or (t % 2 == 0 and s % 2 == 0):
+      mask = None if allowed_bts is None else allowed_bts[:, None]
+      return jax.nn.dot_product_attention(q_btnk, k_bsmk, v_bsmk, mask=mask, implementation="cudnn")
+    # cuDNN's kernels with a bias (our mask) need even query and key lengths: pad one masked key / one query row.
+    pt, ps = t % 2, s % 2
+    pad = lambda x, p: jnp.pad(x, ((0, 0), (0, p), (0, 0), (0, 0)))  # noqa: E731
+    allowed = jnp.pad(allowed_bts, ((0, 0), (0, pt), (0, ps)))
+    allowed = allowed.at[:, t:, 0].set(True) if pt else allowed  # a padded query row attends somewhere (no NaN)
+    out = jax.nn.dot_product_attention(pad(q_btnk, pt), pad(k_bsmk, ps), pad(v_bsmk, ps), mask=allowed[:, None],
+                                       implementation="cudnn")
+    return out[:, :t]
   m = k_bsmk.shape[2]
   q_btmgk = q_btnk.reshape(b, t, m, n // m, hd)
   scores = jnp.einsum("btmgk,bsmk->bmgts", q_btmgk, k_bsmk).astype(jnp.float32) * hd ** -0.5
