@@ -324,10 +324,7 @@ def render(scene: Scene, cam_pos_3: jax.Array, cam_rot_33: jax.Array, cfg: Rende
   cam_pos_3 = jnp.asarray(cam_pos_3, jnp.float32)
   cam_rot_33 = jnp.asarray(cam_rot_33, jnp.float32)
   shade = jax.vmap(lambda d: _shade_pixel(scene, geo, cam_pos_3, d, cfg))
-  # The barrier keeps XLA from fusing the per-pixel shader with the frame-wide reductions after it (auto exposure,
-  # boxes). Without it the GPU program (400 px, H200) splits the shader into ~100 kernels that write dozens of
-  # per-pixel intermediates to HBM, ~1.6 KB per pixel where rgb, id and depth are 20 bytes.
-  rgb_n3, ids_n, t_n = jax.lax.optimization_barrier(shade(world_rays(cam_rot_33, cfg)))
+  rgb_n3, ids_n, t_n = shade(world_rays(cam_rot_33, cfg))
   return finish_frame(rgb_n3, ids_n, t_n, cfg, scene.num_targets, scene.blur_px, key)
 
 
