@@ -26,14 +26,13 @@ def make_policy(name: str, tokenizer_dir: str | None, attention: str = "xla"):
     from endovla_jax.model.tiny import ensure_tiny_checkpoint
     return Policy.from_pretrained(str(ensure_tiny_checkpoint(Path("~/.cache/endovla_jax/models").expanduser())))
   if name == "2b":
-    from flax import nnx
     from transformers import AutoTokenizer
     from endovla_jax.model import config as C
     from endovla_jax.model.processor import ImageProcessorConfig, Processor
-    from endovla_jax.model.qwen2vl import Qwen2VL
+    from endovla_jax.model.qwen2vl import random_model
     if not tokenizer_dir:
       raise SystemExit("--tokenizer <dir with a Qwen2 tokenizer.json> is needed for the 2b policy")
-    model = Qwen2VL(C.qwen2vl_2b(dtype="bfloat16", param_dtype="bfloat16", attention=attention), rngs=nnx.Rngs(0))
+    model = random_model(C.qwen2vl_2b(dtype="bfloat16", param_dtype="bfloat16", attention=attention))
     tok = AutoTokenizer.from_pretrained(tokenizer_dir, local_files_only=True)
     return Policy(model, Processor(tok, ImageProcessorConfig()))
   raise SystemExit(f"unknown policy {name!r}")

@@ -44,7 +44,7 @@ from endovla_jax.data.prompts import prompt_text  # noqa: E402
 from endovla_jax.model import config as model_config  # noqa: E402
 from endovla_jax.model import processor as proc  # noqa: E402
 from endovla_jax.model import sampling  # noqa: E402
-from endovla_jax.model.qwen2vl import Qwen2VL, image_inputs  # noqa: E402
+from endovla_jax.model.qwen2vl import Qwen2VL, image_inputs, random_model  # noqa: E402
 from endovla_jax.model.rope import get_rope_index  # noqa: E402
 
 FRAME = 400
@@ -142,13 +142,8 @@ def _median_time(fn, repeats: int) -> float:
 # --- JAX -------------------------------------------------------------------------------------------------------
 
 def jax_model(cfg: model_config.Qwen2VLConfig):
-  """Random (graphdef, state): N(0, 0.02) for every parameter, drawn on the device leaf by leaf (jitting the
-  module's own init for a 2B model takes minutes to compile; timings do not depend on the values)."""
-  graphdef, abstract = nnx.split(nnx.eval_shape(lambda: Qwen2VL(cfg, rngs=nnx.Rngs(0))))
-  leaves, treedef = jax.tree.flatten(abstract)
-  draw = jax.jit(lambda key, shape, dtype: 0.02 * jax.random.normal(key, shape, dtype), static_argnums=(1, 2))
-  keys = jax.random.split(jax.random.key(0), len(leaves))
-  return graphdef, jax.tree.unflatten(treedef, [draw(k, x.shape, x.dtype) for k, x in zip(keys, leaves)])
+  """Random (graphdef, state) at the config's shapes (`qwen2vl.random_model`; timings do not depend on values)."""
+  return nnx.split(random_model(cfg))
 
 
 def graphdef_for(cfg: model_config.Qwen2VLConfig) -> nnx.GraphDef:

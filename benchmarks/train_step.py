@@ -56,7 +56,7 @@ def bench_jax(size: str, sft_batch: int, prompts: int, group: int, new_tokens: i
 
   from endovla_jax.model import lora as L
   from endovla_jax.model.batch import model_batch
-  from endovla_jax.model.qwen2vl import Qwen2VL
+  from endovla_jax.model.qwen2vl import random_model
   from endovla_jax.model.sampling import SamplingConfig, generate
   from endovla_jax.rl import grpo
   from endovla_jax.train import pipeline, steps as S
@@ -64,7 +64,7 @@ def bench_jax(size: str, sft_batch: int, prompts: int, group: int, new_tokens: i
 
   cfg = _cfg(size, attention)
   rng = np.random.default_rng(0)
-  model = Qwen2VL(cfg, rngs=nnx.Rngs(0))
+  model = random_model(cfg)
   L.apply_lora(model, L.LoRAConfig(rank=rank, alpha=2 * rank), nnx.Rngs(1))
   graphdef, tr, rngs, frozen = nnx.split(model, nnx.LoRAParam, nnx.RngState, ...)
   L.set_lora_enabled(model, False)

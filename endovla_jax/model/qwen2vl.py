@@ -140,3 +140,15 @@ def image_inputs(image_grid_thw: np.ndarray, spatial_merge_size: int = 2, num_pa
   else:
     pos, seg = vision_patch_inputs(image_grid_thw, spatial_merge_size, num_patches)
   return {"image_pos_hw_n2": pos, "image_segment_n": seg}
+
+
+def random_model(cfg: Qwen2VLConfig, *, seed: int = 0, std: float = 0.02) -> Qwen2VL:
+  """A `Qwen2VL` whose every parameter is drawn N(0, std) on the device, one jitted draw per distinct shape: the
+  fast way to get real-shape weights for speed measurements (the module's own init, jitted, compiles for minutes
+  at 2B; run eagerly it dispatches every initialiser op one by one). Norm weights are random too, so the outputs
+  are meaningless: for benchmarks only."""
+  graphdef, abstract = nnx.split(nnx.eval_shape(lambda: Qwen2VL(cfg, rngs=nnx.Rngs(0))))
+  leaves, treedef = jax.tree.flatten(abstract)
+  draw = jax.jit(lambda key, shape, dtype: std * jax.random.normal(key, shape, dtype), static_argnums=(1, 2))
+  keys = jax.random.split(jax.random.key(seed), len(leaves))
+  return nnx.merge(graphdef, jax.tree.unflatten(treedef, [draw(k, x.shape, x.dtype) for k, x in zip(keys, leaves)]))
