@@ -30,17 +30,22 @@ run() {  # name, seconds, command...
 }
 case $part in
   1)
-    run latency_2b 260 python benchmarks/latency.py --sizes 2b --tokenizer "$tok"
-    run latency_7b 200 python benchmarks/latency.py --sizes 7b --skip-torch --tokenizer "$tok" ;;
+    run latency_2b 290 python benchmarks/latency.py --sizes 2b --attention xla,cudnn --tokenizer "$tok"
+    # The decode loop is host-launch-bound (session 4): CUDA graphs over the whole while loop.
+    XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
+      run latency_2b_graphs 110 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6 \
+      --attention cudnn --tokenizer "$tok"
+    run latency_7b 140 python benchmarks/latency.py --sizes 7b --skip-torch --attention cudnn --cases 1x20,64x20 \
+      --repeats 3 --tokenizer "$tok" ;;
   2)
-    run train_step_jax 250 python benchmarks/train_step.py --size 2b --steps 3 --skip-torch
+    run train_step_jax 250 python benchmarks/train_step.py --size 2b --steps 3 --skip-torch --attention cudnn
     run train_step_torch 250 python benchmarks/train_step.py --size 2b --steps 3 --skip-jax ;;
   3)
-    run sim_throughput 120 python benchmarks/sim_throughput.py --chunk 512 --repeats 3
+    run sim_throughput 120 python benchmarks/sim_throughput.py --chunk 512 --repeats 3 --hlo
     run closed_loop 100 python benchmarks/closed_loop.py --policies tiny,oracle --batches 256,1024
     # The 2B policy costs ~1 s of prefill per 256 envs and step: 3 steps give its env-steps/s within the limit.
-    run closed_loop_2b 250 python benchmarks/closed_loop.py --policies 2b --batches 256,1024 --steps 3 \
-      --tokenizer "$tok" ;;
+    run closed_loop_2b 250 python benchmarks/closed_loop.py --policies 2b --batches 1024,256 --steps 3 \
+      --attention cudnn --tokenizer "$tok" ;;
   *) echo "part must be 1, 2 or 3"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
