@@ -44,11 +44,16 @@ class VisionAttention(nnx.Module):
     # Rotary in fp32 as transformers' apply_rotary_pos_emb_vision, then back to the compute dtype.
     q_nhk = apply_rotary(q_nhk.astype(jnp.float32), cos_nk, sin_nk).astype(x_nd.dtype)
     k_nhk = apply_rotary(k_nhk.astype(jnp.float32), cos_nk, sin_nk).astype(x_nd.dtype)
-    if lead:  # stacked (I, P, ...): one image per row, every patch sees every other (no mask)
-      out_nhk = dot_product_attention(q_nhk, k_nhk, v_nhk, None, impl=self.attention)
-    else:  # packed: one row of all images, block-diagonal mask
-      out_nhk = dot_product_attention(q_nhk[None], k_nhk[None], v_nhk[None], allowed_nn[None],
-                                      impl=self.attention)[0]
+    if self.attention == "cudnn":
+      if lead:  # stacked (I, P, ...): one image per row, every patch sees every other (no mask)
+        out_nhk = dot_product_attention(q_nhk, k_nhk, v_nhk, None, impl="cudnn")
+      else:  # packed: one row of all images, block-diagonal mask
+        out_nhk = dot_product_attention(q_nhk[None], k_nhk[None], v_nhk[None], allowed_nn[None], impl="cudnn")[0]
+    else:  # XLA: heads-major scores over any leading axes, op for op as before the cuDNN option (same trained runs)
+      scores = jnp.einsum("...nhk,...mhk->...hnm", q_nhk, k_nhk).astype(jnp.float32) * (d // self.num_heads) ** -0.5
+      scores = jnp.where(allowed_nn[..., None, :, :], scores, jnp.finfo(jnp.float32).min)
+      probs = jax.nn.softmax(scores, axis=-1).astype(x_nd.dtype)
+      out_nhk = jnp.einsum("...hnm,...mhk->...nhk", probs, v_nhk)
     return self.proj(out_nhk.reshape(*lead, n, d))
 
 
