@@ -4,7 +4,8 @@
 # 71%), so SFT runs the paper's batch of 2 with a larger learning rate and a fixed step budget that fits the main
 # job in about 10 minutes on 2 cores (twice the steps, 8000, overfits the 1053 training frames: I_a 60%).
 # All of these are single runs of the default init; the init seed alone spreads I_a PR by +-12 points (62.5 +- 12.3 over
-# model.tiny_seed=0,1,2), so weigh new comparisons over seeds (sweeps/experiment/tiny_capacity.yaml).
+# model.tiny_seed=0,1,2), and so does a ~1e-8 change in float rounding (61% I_a with the same seed), so weigh new
+# comparisons over seeds (sweeps/experiment/tiny_capacity.yaml).
 # Its processor feeds the model 224x224 frames (max_pixels), so its simulator data is rendered at 224x224 (3x less
 # generation time than the paper's 400x400; labels, FR and boxes scale).
 sft: {lr: 1.0e-3, schedule: cosine, warmup_steps: 100, batch_size: 2, epochs: 1.0, max_steps: 4000, weight_decay: 0.01, trainable: full}
