@@ -313,13 +313,13 @@ def main(argv: list[str] | None = None) -> None:
     print(f"[{size}] params {counts} (init {time.perf_counter() - t0:.1f}s)")
     results = {}
     first_logits = {}
+    batches = {case: build_batch(cfg, ids_t, frame_grid, case.batch) for case in cases}  # host arrays, built once
     for variant in variants:
       # Same weights under another graph definition: only the attention kernel differs.
       vmodel = (graphdef_for(cfg.replace(attention=variant.attention)), model[1])
       for case in cases:
-        batch_np = build_batch(cfg, ids_t, frame_grid, case.batch)
         try:
-          sec, first, dispatch, logits = time_jax(vmodel, cfg, batch_np, case, args.repeats, variant.interval)
+          sec, first, dispatch, logits = time_jax(vmodel, cfg, batches[case], case, args.repeats, variant.interval)
         except Exception as e:  # noqa: BLE001 - e.g. cuDNN without a kernel for this shape: report, go on
           print(f"[{size}] JAX   {variant} B={case.batch} N={case.new_tokens}: FAILED {type(e).__name__}: "
                 f"{str(e)[:300]}", flush=True)
@@ -350,8 +350,7 @@ def main(argv: list[str] | None = None) -> None:
       import torch
       tmodel = torch_model(cfg, torch_device)
       for case in cases:
-        batch_np = build_batch(cfg, ids_t, frame_grid, case.batch)
-        torch_sec[case] = sec = time_torch(tmodel, cfg, batch_np, case, max(2, args.repeats // 2), torch_device)
+        torch_sec[case] = sec = time_torch(tmodel, cfg, batches[case], case, max(2, args.repeats // 2), torch_device)
         print(f"[{size}] torch B={case.batch:<3} N={case.new_tokens:<3} {sec * 1e3:9.2f} ms  "
               f"{case.batch / sec:9.1f} frames/s", flush=True)
       del tmodel
