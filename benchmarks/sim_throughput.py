@@ -8,6 +8,7 @@ function is reported apart. Physics-only: the same MJX physics step without rend
   python benchmarks/sim_throughput.py --cpu                 # CPU: batches 16, 64; 400, 224 and 64 px
   python benchmarks/sim_throughput.py --batches 256 --sizes 64 --chunk 128
   python benchmarks/sim_throughput.py --batches 1024 --sizes 400 --hlo --hlo-dir /tmp/hlo   # how fused it is
+  python benchmarks/sim_throughput.py --batches 1024 --sizes 400 --shaders xla pallas --pallas-blocks 128 256
 """
 
 from __future__ import annotations
@@ -66,17 +67,20 @@ def hlo_stats(fn, args, per: int, dump: str | None, name: str) -> str:
 
 
 def bench_env(task: str, size: int, batch: int, repeats: int, chunk: int | None, hlo: bool = False,
-              dump: str | None = None) -> dict:
-  env = E.make_env(task, render={"height": size, "width": size})
+              dump: str | None = None, shader: dict | None = None) -> dict:
+  shader = shader or {"shader": "xla"}
+  env = E.make_env(task, render={"height": size, "width": size, **shader})
   venv = E.VmapWrapper(env, chunk=chunk)
   states = jax.jit(venv.reset)(jax.random.split(jax.random.key(0), batch))
   actions = jax.random.randint(jax.random.key(1), (batch,), 0, 5)
   step = jax.jit(venv.step)
   jit_s, run_s = _time(step, (states, actions), repeats)
-  row = {"case": f"env step {task} {size}x{size}", "batch": batch, "jit_s": jit_s, "step_ms": 1e3 * run_s,
+  label = " ".join(f"{v}" for v in shader.values())
+  row = {"case": f"env step {task} {size}x{size} {label}", "batch": batch, "jit_s": jit_s, "step_ms": 1e3 * run_s,
          "steps_per_s": batch / run_s}
   if hlo:
-    row["hlo"] = hlo_stats(step, (states, actions), batch, dump, f"env_step_{task}_{size}px_b{batch}")
+    name = f"env_step_{task}_{size}px_b{batch}_{label.replace(' ', '_')}"
+    row["hlo"] = hlo_stats(step, (states, actions), batch, dump, name)
   return row
 
 
@@ -101,7 +105,14 @@ def main() -> None:
   p.add_argument("--chunk", type=int, default=None, help="envs rendered at a time (bounds memory)")
   p.add_argument("--hlo", action="store_true", help="also report kernel count and XLA's cost estimate per env")
   p.add_argument("--hlo-dir", default=None, help="with --hlo: write each compiled program's HLO text here")
+  p.add_argument("--shaders", nargs="+", default=["xla"], help="RenderConfig.shader values to compare: xla pallas")
+  p.add_argument("--pallas-blocks", type=int, nargs="+", default=[256], help="pixels per Pallas program")
+  p.add_argument("--pallas-warps", type=int, nargs="+", default=[4], help="warps per Pallas program (GPU)")
   args = p.parse_args()
+  shaders = [{"shader": "xla"}] if "xla" in args.shaders else []
+  if "pallas" in args.shaders:
+    shaders += [{"shader": "pallas", "pallas_block": bl, "pallas_warps": w}
+                for bl in args.pallas_blocks for w in args.pallas_warps]
   batches = args.batches or ([16, 64] if args.cpu else [1024, 4096])
   sizes = args.sizes or ([400, 224, 64] if args.cpu else [400, 224])
   print(f"devices: {jax.devices()}", flush=True)
@@ -112,8 +123,13 @@ def main() -> None:
   for task in args.tasks:
     for size in sizes:
       for b in batches:
-        rows.append(bench_env(task, size, b, args.repeats, args.chunk, args.hlo, args.hlo_dir))
-        print(rows[-1], flush=True)
+        for shader in shaders:
+          try:
+            rows.append(bench_env(task, size, b, args.repeats, args.chunk, args.hlo, args.hlo_dir, shader))
+          except Exception as e:  # noqa: BLE001 - e.g. a Triton lowering or resource error: report, go on
+            print(f"{task} {size}px b{b} {shader}: FAILED {type(e).__name__}: {str(e)[:400]}", flush=True)
+            continue
+          print(rows[-1], flush=True)
   print(f"\n| case | batch | jit (s) | step (ms) | env steps/s |  ({jax.devices()[0].device_kind})")
   print("|---|---|---|---|---|")
   for r in rows:

@@ -1,5 +1,6 @@
 """Scenes and the tip-camera renderer: geometry conventions, exact GT boxes, determinism, no NaN, jit time."""
 
+import dataclasses
 import functools
 import time
 
@@ -246,3 +247,47 @@ def test_jit_time(render_fn):
   for task in S.TASKS:
     render_fn(*scene_and_pose(0, task))
   assert max(_COMPILE_S.values()) < 30.0, _COMPILE_S
+
+
+def _batch_for(task, n=3, seed=21):
+  scfg = S.SceneConfig(fluid_prob=0.6, bubble_prob=0.8, blur_prob=0.5, motion_amp=0.05, motion_shift=0.002)
+  keys = jax.random.split(jax.random.key(seed), n)
+  scenes = jax.vmap(lambda k: S.scene_at_time(S.sample_scene(k, task, scfg), 0.9))(keys)
+  pos, rot = jax.vmap(lambda k, s: S.sample_tip_pose(k, s))(keys, scenes)
+  return scenes, pos, rot
+
+
+@pytest.mark.parametrize("task", S.TASKS)
+def test_pallas_shader_equals_xla_shader(task):
+  """The Pallas kernel (run by the interpreter on CPU) shades with the same code as the vmapped XLA path: same
+  target ids and depths, colours within one uint8 step; a frame size that is not a multiple of the pixel block."""
+  args = _batch_for(task)
+  xla = R.RenderConfig(height=20, width=28, return_maps=True)
+  pallas = dataclasses.replace(xla, shader="pallas", pallas_block=128)  # 560 px: 5 blocks, the last one padded
+  a = jax.jit(functools.partial(R.render_batch, cfg=xla))(*args)
+  b = jax.jit(functools.partial(R.render_batch, cfg=pallas))(*args)
+  np.testing.assert_array_equal(np.asarray(a.ids_hw), np.asarray(b.ids_hw))
+  np.testing.assert_allclose(np.asarray(a.depth_hw), np.asarray(b.depth_hw), rtol=1e-6)
+  assert np.abs(np.asarray(a.rgb_hw3, int) - np.asarray(b.rgb_hw3, int)).max() <= 1
+  for x, y in ((a.boxes_k4, b.boxes_k4), (a.visible_k, b.visible_k), (a.pixels_k, b.pixels_k)):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  assert np.asarray(a.visible_k).any()  # the comparison saw targets
+
+
+def test_pallas_shader_lowers_to_triton_for_cuda():
+  """Exporting the batched render for CUDA on this CPU-only machine runs Pallas' Triton lowering of the whole
+  shader: every primitive it uses has a Triton rule (no GPU needed to catch an unsupported op)."""
+  cfg = R.RenderConfig(height=16, width=16, shader="pallas", pallas_block=256)
+  fn = jax.jit(functools.partial(R.render_batch, cfg=cfg))
+  checks = [jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
+  for task in S.TASKS:
+    shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), _batch_for(task, n=2))
+    module = jax.export.export(fn, platforms=["cuda"], disabled_checks=checks)(*shapes).mlir_module()
+    assert module.count("__gpu$xla.gpu.triton") == 1 and "endoscope_shader" in module, task
+
+
+def test_render_config_rejects_bad_shader_settings():
+  with pytest.raises(ValueError, match="shader"):
+    R.RenderConfig(shader="cuda")
+  with pytest.raises(ValueError, match="pallas_block"):
+    R.RenderConfig(pallas_block=100)

@@ -20,6 +20,7 @@ pixels with (x, y) the top-left corner; an invisible target gets visible=False a
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import NamedTuple
 
@@ -27,7 +28,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from endovla_jax.sim import vec3 as v3
 from endovla_jax.sim.scene import Scene, deformed, motion_scale_shift, patch_boundary_radius, ray_wall, wall_normal
+from endovla_jax.sim.vec3 import V3
+
+
+SHADERS = ("xla", "pallas")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,8 +52,18 @@ class RenderConfig:
   noise: bool = True  # master switch for fluid, bubbles and blur sampled in the scene
   sensor_noise: float = 0.01  # Gaussian std on [0, 1] pixel values, only when a key is given
   return_maps: bool = False  # also return per-pixel depth (range, m) and target ids
+  # Who runs the per-pixel shader (the same `_shade_pixel` code either way): "xla" vmaps it over pixels and lets
+  # XLA fuse it; "pallas" runs it as one Pallas kernel per block of `pallas_block` pixels (Triton on a GPU, with
+  # `pallas_warps` warps; the interpreter elsewhere, for tests), so no per-pixel intermediate reaches memory.
+  shader: str = "xla"
+  pallas_block: int = 256
+  pallas_warps: int = 4
 
   def __post_init__(self):
+    if self.shader not in SHADERS:
+      raise ValueError(f"RenderConfig.shader={self.shader!r}; expected one of {SHADERS}")
+    if self.pallas_block < 16 or self.pallas_block & (self.pallas_block - 1):
+      raise ValueError(f"RenderConfig.pallas_block={self.pallas_block}; expected a power of two >= 16")
     if self.height < 8 or self.width < 8:
       raise ValueError(f"RenderConfig: frame {self.height}x{self.width} is too small (>= 8x8 expected)")
     if not 1.0 < self.fovy_deg < 170.0:
@@ -78,37 +94,39 @@ def _mix01(h: jax.Array) -> jax.Array:
   return (h >> 8).astype(jnp.float32) * (1.0 / (1 << 24))
 
 
-def value_noise(p_3: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """Smooth 3D value noise in [0, 1] and its gradient (d/dp), for one point.
+def value_noise(p_3) -> tuple[jax.Array, V3]:
+  """Smooth 3D value noise in [0, 1] and its gradient (d/dp), for one point (a (3,) array or a `V3`).
 
-  The 8 lattice hashes are written as separate scalars (not an (8,) array) so XLA keeps the whole per-pixel
-  computation in registers instead of materialising a (pixels, 8) hash array.
+  The 8 lattice hashes are separate scalars (not an (8,) array) so the whole per-pixel computation stays in
+  registers instead of materialising a (pixels, 8) hash array.
   """
-  i = jnp.floor(p_3)
-  f = p_3 - i
+  p = V3.of(p_3)
+  i = p.map(jnp.floor)
+  f = p - i
   u = f * f * (3.0 - 2.0 * f)
   du = 6.0 * f * (1.0 - f)
-  ii = i.astype(jnp.int32).astype(jnp.uint32)
-  hx = [(ii[0] + o) * jnp.uint32(0x8DA6B343) for o in (0, 1)]
-  hy = [(ii[1] + o) * jnp.uint32(0xD8163841) for o in (0, 1)]
-  hz = [(ii[2] + o) * jnp.uint32(0xCB1AB31F) for o in (0, 1)]
+  ii = i.map(lambda c: c.astype(jnp.int32).astype(jnp.uint32))
+  hx = [(ii.x + o) * jnp.uint32(0x8DA6B343) for o in (0, 1)]
+  hy = [(ii.y + o) * jnp.uint32(0xD8163841) for o in (0, 1)]
+  hz = [(ii.z + o) * jnp.uint32(0xCB1AB31F) for o in (0, 1)]
   a, b, c, d, e, f_, g, h = (_mix01(hx[x] ^ hy[y] ^ hz[z]) for z in (0, 1) for y in (0, 1) for x in (0, 1))
   k1, k2, k3 = b - a, c - a, e - a
   k4, k5, k6 = a - b - c + d, a - c - e + g, a - b - e + f_
   k7 = -a + b + c - d + e - f_ - g + h
-  ux, uy, uz = u[0], u[1], u[2]
+  ux, uy, uz = u
   val = a + k1 * ux + k2 * uy + k3 * uz + k4 * ux * uy + k5 * uy * uz + k6 * uz * ux + k7 * ux * uy * uz
-  grad = du * jnp.stack([k1 + k4 * uy + k6 * uz + k7 * uy * uz,
-                         k2 + k5 * uz + k4 * ux + k7 * uz * ux,
-                         k3 + k6 * ux + k5 * uy + k7 * ux * uy])
+  grad = du * V3(k1 + k4 * uy + k6 * uz + k7 * uy * uz,
+                 k2 + k5 * uz + k4 * ux + k7 * uz * ux,
+                 k3 + k6 * ux + k5 * uy + k7 * ux * uy)
   return val, grad
 
 
-def fbm(p_3: jax.Array, octaves: int, gain: float = 0.5) -> tuple[jax.Array, jax.Array]:
+def fbm(p_3, octaves: int, gain: float = 0.5) -> tuple[jax.Array, V3]:
   """Fractal sum of `octaves` value-noise layers, normalised to [0, 1], with its gradient."""
+  p = V3.of(p_3)
   val, grad, amp, freq, norm = 0.0, 0.0, 1.0, 1.0, 0.0
   for o in range(octaves):  # static, tiny
-    v, g = value_noise(p_3 * freq + 17.31 * o)
+    v, g = value_noise(p * freq + 17.31 * o)
     val, grad, norm = val + amp * v, grad + amp * freq * g, norm + amp
     amp, freq = amp * gain, freq * 2.03
   return val / norm, grad / norm
@@ -120,15 +138,19 @@ def _smoothstep(e0, e1, x):
 
 
 def _dot3(a, b):
-  """Dot product over the last axis of size 3, written out: per-pixel reductions would split XLA's fusions."""
+  """Dot product over the last axis of size 3 (or of `V3`s), written out: per-pixel reductions would split
+  XLA's fusions."""
+  if isinstance(a, V3) or isinstance(b, V3):
+    return v3.dot(V3.of(a), V3.of(b))
   return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
 def _normalize(v):
-  return v * jax.lax.rsqrt(jnp.maximum(_dot3(v, v), 1e-20))[..., None]
+  s = jax.lax.rsqrt(jnp.maximum(_dot3(v, v), 1e-20))
+  return v * (s if isinstance(v, V3) else s[..., None])
 
 
-def _ray_sphere_near(o_3, d_3, c_3, r):
+def _ray_sphere_near(o_3: V3, d_3: V3, c_3: V3, r):
   """Nearest positive hit of a unit ray with a sphere; +inf on a miss (or r == 0)."""
   oc = o_3 - c_3
   b = _dot3(oc, d_3)
@@ -139,33 +161,42 @@ def _ray_sphere_near(o_3, d_3, c_3, r):
 
 # ------------------------------------------------------------------------------------------------- shading
 
-_SPEC_RGB = np.array([1.0, 0.95, 0.9], np.float32)
-_MARKER_RGB = np.array([0.035, 0.03, 0.035], np.float32)
-_FLUID_RGB = np.array([0.75, 0.62, 0.35], np.float32)
+# float32 components: constant arithmetic on them (0.45 * _FLUID_RGB) rounds in float32, as the shader always did.
+_SPEC_RGB = V3.of(np.array([1.0, 0.95, 0.9], np.float32))
+_MARKER_RGB = V3.of(np.array([0.035, 0.03, 0.035], np.float32))
+_FLUID_RGB = V3.of(np.array([0.75, 0.62, 0.35], np.float32))
 
 
-def _shade_pixel(rest: Scene, geo: Scene, o_3: jax.Array, d_3: jax.Array, cfg: RenderConfig):
-  """Linear RGB, target id (-1 = none) and hit distance for one ray."""
+def _shade_pixel(rest: Scene, geo: Scene, o_3: V3, d_3: V3, cfg: RenderConfig) -> tuple[V3, jax.Array, jax.Array]:
+  """Linear RGB, target id (-1 = none) and hit distance for rays from `o_3` along `d_3`.
+
+  Written over `V3` components so the same code shades one pixel under `jax.vmap` (XLA) and a block of pixels
+  inside the Pallas kernel, where `rest` / `geo` leaves are scalars read from the kernel's parameter block: the
+  shader only reads scene leaves by indexing them (`V3.of(leaf)`, `leaf[i]`) or as scalars.
+  """
   task = rest.task
-  t = jnp.minimum(ray_wall(o_3, d_3, geo.centre_3, geo.inv_r2_3), cfg.max_dist)
+  centre, inv_r2 = V3.of(geo.centre_3), V3.of(geo.inv_r2_3)
+  t = jnp.minimum(ray_wall(o_3, d_3, centre, inv_r2), cfg.max_dist)
   if task == "pp":
-    t_p = _ray_sphere_near(o_3, d_3, geo.polyp_centre_3, geo.polyp_radius)
+    polyp_c = V3.of(geo.polyp_centre_3)
+    t_p = _ray_sphere_near(o_3, d_3, polyp_c, geo.polyp_radius)
     on_polyp = t_p < t
     t = jnp.minimum(t, t_p)
-  else:
-    on_polyp = jnp.asarray(False)
   p = o_3 + t * d_3
-  n = jnp.where(on_polyp, _normalize(p - geo.polyp_centre_3), wall_normal(p, geo.centre_3, geo.inv_r2_3))
+  n = wall_normal(p, centre, inv_r2)
+  if task == "pp":
+    n = v3.where(on_polyp, _normalize(p - polyp_c), n)
 
   # Texture lives in the tissue's rest frame so it moves with breathing.
   s, _ = motion_scale_shift(rest)
-  p_rest = rest.centre_3 + (p - geo.centre_3) / s
+  p_rest = V3.of(rest.centre_3) + (p - centre) / s
   # Level of detail: fade features finer than ~2 px (the footprint of a pixel at distance t) to avoid aliasing.
   footprint = t / cfg.focal_px / jnp.maximum(jnp.abs(_dot3(n, d_3)), 0.2)
-  q = p_rest * rest.tex_freq + rest.tex_offset_3
+  tex_offset = V3.of(rest.tex_offset_3)
+  q = p_rest * rest.tex_freq + tex_offset
   mott, g = fbm(q, 3)
   g = g * (1.0 - _smoothstep(0.08, 0.3, footprint * rest.tex_freq))
-  qv = p_rest * rest.vessel_freq + 1.7 * rest.tex_offset_3
+  qv = p_rest * rest.vessel_freq + 1.7 * tex_offset
   v_big, _ = fbm(qv, 2)
   v_cap, _ = value_noise(qv * 2.7 + 5.0)
   lod_v = footprint * rest.vessel_freq / rest.vessel_width
@@ -175,34 +206,37 @@ def _shade_pixel(rest: Scene, geo: Scene, o_3: jax.Array, d_3: jax.Array, cfg: R
   vessel = jnp.minimum(vessel, 1.0) * rest.vessel_strength
 
   # Haustral folds (colon): periodic tilt of the normal along the axis plus darker valleys.
-  fold_phase = 2.0 * math.pi * p_rest[2] / rest.fold_period
-  fold = (rest.fold_strength * jnp.where(on_polyp, 0.0, 1.0)
+  fold_phase = 2.0 * math.pi * p_rest.z / rest.fold_period
+  off_polyp = jnp.where(on_polyp, 0.0, 1.0) if task == "pp" else 1.0
+  fold = (rest.fold_strength * off_polyp
           * (1.0 - _smoothstep(0.08, 0.25, footprint / rest.fold_period)))
-  n = n + jnp.array([0.0, 0.0, 1.0]) * fold * jnp.cos(fold_phase)
+  n = n + V3(0.0, 0.0, 1.0) * fold * jnp.cos(fold_phase)
 
-  base = rest.mucosa_rgb_3 * (0.8 + 0.4 * mott) * (1.0 - 0.25 * fold * (0.5 + 0.5 * jnp.sin(fold_phase)))
-  vessel_rgb = rest.mucosa_rgb_3 * jnp.array([0.6, 0.22, 0.3])
-  albedo = base + (vessel_rgb - base) * vessel[None]
+  mucosa = V3.of(rest.mucosa_rgb_3)
+  base = mucosa * (0.8 + 0.4 * mott) * (1.0 - 0.25 * fold * (0.5 + 0.5 * jnp.sin(fold_phase)))
+  vessel_rgb = mucosa * V3(0.6, 0.22, 0.3)
+  albedo = base + (vessel_rgb - base) * vessel
   bump, shine, spec_gain = rest.bump_strength, rest.shininess, 1.0
 
-  # Polyp: paler/orange, finer mottling (pit pattern), faint vessels, glossier.
-  polyp_rgb = rest.polyp_rgb_3 * (0.85 + 0.3 * mott) * (1.0 - 0.25 * vessel)
-  albedo = jnp.where(on_polyp, polyp_rgb, albedo)
-  shine = jnp.where(on_polyp, 1.3 * shine, shine)
-  spec_gain = jnp.where(on_polyp, 1.4, spec_gain)
-
-  target_id = jnp.where(on_polyp, 0, -1)
+  target_id = jnp.asarray(-1, jnp.int32)
+  if task == "pp":
+    # Polyp: paler/orange, finer mottling (pit pattern), faint vessels, glossier.
+    polyp_rgb = V3.of(rest.polyp_rgb_3) * (0.85 + 0.3 * mott) * (1.0 - 0.25 * vessel)
+    albedo = v3.where(on_polyp, polyp_rgb, albedo)
+    shine = jnp.where(on_polyp, 1.3 * shine, shine)
+    spec_gain = jnp.where(on_polyp, 1.4, spec_gain)
+    target_id = jnp.where(on_polyp, 0, -1)
   if task in ("ar", "cc"):
-    rel = p - geo.patch_centre_3
-    t1 = geo.patch_t1_3
-    t2 = jnp.cross(geo.patch_normal_3, t1)
+    rel = p - V3.of(geo.patch_centre_3)
+    t1 = V3.of(geo.patch_t1_3)
+    t2 = v3.cross(V3.of(geo.patch_normal_3), t1)
     angle = jnp.arctan2(_dot3(rel, t2), _dot3(rel, t1))
     r_b = patch_boundary_radius(geo, angle)
     dist = jnp.sqrt(_dot3(rel, rel))
     in_patch = dist < r_b
     # Mottled interior, loss of the vascular pattern, feathered colour edge (mask stays the exact boundary).
     w_patch = _smoothstep(r_b, 0.75 * r_b, dist) * (0.75 + 0.25 * mott)
-    patch_rgb = rest.patch_rgb_3 * (0.75 + 0.5 * mott)
+    patch_rgb = V3.of(rest.patch_rgb_3) * (0.75 + 0.5 * mott)
     albedo = albedo + (patch_rgb - albedo) * w_patch
     bump = bump * (1.0 - 0.5 * w_patch)
     if task == "ar":
@@ -211,7 +245,7 @@ def _shade_pixel(rest: Scene, geo: Scene, o_3: jax.Array, d_3: jax.Array, cfg: R
     # Nearest marker by a static loop with a running min (argmin/gather would split the per-pixel fusion).
     k, dm = jnp.asarray(0, jnp.int32), jnp.asarray(jnp.inf, jnp.float32)
     for i in range(geo.marker_centres_k3.shape[0]):
-      rel_m = geo.marker_centres_k3[i] - p
+      rel_m = V3.of(geo.marker_centres_k3[i]) - p
       di = _dot3(rel_m, rel_m)
       k, dm = jnp.where(di < dm, i, k), jnp.minimum(di, dm)
     dm = jnp.sqrt(dm)
@@ -233,19 +267,20 @@ def _shade_pixel(rest: Scene, geo: Scene, o_3: jax.Array, d_3: jax.Array, cfg: R
 
   if cfg.noise:
     # Fluid pool: a horizontal plane below fluid_y; tinted, with glints from rippled normals.
-    t_f = (geo.fluid_y - o_3[1]) / jnp.minimum(d_3[1], -1e-12)
-    in_fluid = geo.fluid_on & (o_3[1] > geo.fluid_y) & (t_f > 0.0) & (t_f < t)
-    n_f = _normalize(jnp.array([0.0, 1.0, 0.0]) - 0.25 * g_t)
+    t_f = (geo.fluid_y - o_3.y) / jnp.minimum(d_3.y, -1e-12)
+    in_fluid = geo.fluid_on & (o_3.y > geo.fluid_y) & (t_f > 0.0) & (t_f < t)
+    n_f = _normalize(V3(0.0, 1.0, 0.0) - 0.25 * g_t)
     ndl_f = jnp.maximum(_dot3(n_f, light), 0.0)
     irr_f = rest.light_power * (cfg.light_ref_dist / jnp.maximum(t_f, 1e-3)) ** 2
     fluid_rgb = rgb * (0.55 + 0.45 * _FLUID_RGB) + irr_f * (0.04 * _FLUID_RGB + 0.8 * ndl_f**30 * _SPEC_RGB)
-    rgb = jnp.where(in_fluid, fluid_rgb, rgb)
+    rgb = v3.where(in_fluid, fluid_rgb, rgb)
     t_near = jnp.where(in_fluid, t_f, t)
     # Bubbles: transparent spheres with a bright rim and a sharp glint; they do not hide targets.
-    t_b, c_b = jnp.asarray(jnp.inf, jnp.float32), jnp.zeros(3, jnp.float32)
+    t_b, c_b = jnp.asarray(jnp.inf, jnp.float32), V3(*(jnp.zeros((), jnp.float32),) * 3)
     for i in range(geo.bubble_radii_b.shape[0]):
-      ti = _ray_sphere_near(o_3, d_3, geo.bubble_centres_b3[i], geo.bubble_radii_b[i])
-      c_b = jnp.where(ti < t_b, geo.bubble_centres_b3[i], c_b)
+      c_i = V3.of(geo.bubble_centres_b3[i])
+      ti = _ray_sphere_near(o_3, d_3, c_i, geo.bubble_radii_b[i])
+      c_b = v3.where(ti < t_b, c_i, c_b)
       t_b = jnp.minimum(ti, t_b)
     hit_b = t_b < t_near
     t_bj = jnp.minimum(t_b, cfg.max_dist)  # finite even on a miss, so the unused branch has no NaN
@@ -254,7 +289,7 @@ def _shade_pixel(rest: Scene, geo: Scene, o_3: jax.Array, d_3: jax.Array, cfg: R
     rim = (1.0 - ndl_b) ** 3
     irr_b = rest.light_power * (cfg.light_ref_dist / jnp.maximum(t_bj, 1e-3)) ** 2
     bubble_rgb = rgb * (1.0 - 0.4 * rim) + irr_b * (0.5 * rim + 3.0 * ndl_b**200) * _SPEC_RGB
-    rgb = jnp.where(hit_b, bubble_rgb, rgb)
+    rgb = v3.where(hit_b, bubble_rgb, rgb)
   return rgb, target_id, t
 
 
@@ -323,9 +358,95 @@ def render(scene: Scene, cam_pos_3: jax.Array, cam_rot_33: jax.Array, cfg: Rende
   geo = deformed(scene)
   cam_pos_3 = jnp.asarray(cam_pos_3, jnp.float32)
   cam_rot_33 = jnp.asarray(cam_rot_33, jnp.float32)
-  shade = jax.vmap(lambda d: _shade_pixel(scene, geo, cam_pos_3, d, cfg))
-  rgb_n3, ids_n, t_n = shade(world_rays(cam_rot_33, cfg))
+  rgb_n3, ids_n, t_n = shade_rays(scene, geo, cam_pos_3, world_rays(cam_rot_33, cfg), cfg)
   return finish_frame(rgb_n3, ids_n, t_n, cfg, scene.num_targets, scene.blur_px, key)
+
+
+def shade_rays(scene: Scene, geo: Scene, cam_pos_3: jax.Array, rays_n3: jax.Array,
+               cfg: RenderConfig) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """Linear RGB (N, 3), target ids (N,) and hit distances (N,) of N rays from the camera, by `cfg.shader`."""
+  if cfg.shader == "pallas":
+    return _shade_rays_pallas(scene, geo, cam_pos_3, rays_n3, cfg)
+  shade = jax.vmap(lambda d: _shade_pixel(scene, geo, V3.of(cam_pos_3), V3.of(d), cfg))
+  rgb, ids_n, t_n = shade(rays_n3)
+  return rgb.stack(-1), ids_n, t_n
+
+
+class _ParamLeaf:
+  """A non-scalar scene leaf inside the Pallas kernel: indexing it down to a scalar loads that scalar from the
+  kernel's parameter block (Triton has no 3- or 8-element vectors); partial indexing gives a smaller leaf."""
+
+  def __init__(self, ref, offset: int, shape: tuple[int, ...], dtype):
+    self.ref, self.offset, self.shape, self.dtype = ref, offset, shape, dtype
+
+  def __getitem__(self, idx):
+    idx = tuple(i for i in (idx if isinstance(idx, tuple) else (idx,)) if i is not Ellipsis)
+    if len(idx) > len(self.shape) or not all(isinstance(i, int) and 0 <= i < n for i, n in zip(idx, self.shape)):
+      raise IndexError(f"kernel parameter of shape {self.shape}: static in-range integer indices expected, got {idx}")
+    rest = self.shape[len(idx):]
+    offset = self.offset + int(np.ravel_multi_index(idx + (0,) * len(rest), self.shape)) if idx else self.offset
+    if rest:
+      return _ParamLeaf(self.ref, offset, rest, self.dtype)
+    return _load_param(self.ref, offset, self.dtype)
+
+
+def _load_param(ref, offset: int, dtype):
+  v = ref[offset]
+  if dtype == jnp.bool_:
+    return v != 0.0
+  return v if jnp.issubdtype(dtype, jnp.floating) else v.astype(dtype)
+
+
+def _pack_params(tree) -> tuple[jax.Array, object]:
+  """Every leaf of `tree` as float32 in one flat (P,) vector (P a power of two: a Triton block), and the
+  function that rebuilds `tree` from the kernel's reference to it (scalars loaded, arrays as `_ParamLeaf`s)."""
+  leaves, treedef = jax.tree.flatten(tree)
+  leaves = [jnp.asarray(x) for x in leaves]
+  flat = jnp.concatenate([x.ravel().astype(jnp.float32) for x in leaves]) if leaves else jnp.zeros(0, jnp.float32)
+  size = max(16, 1 << max(int(flat.shape[0]) - 1, 0).bit_length())
+  flat = jnp.pad(flat, (0, size - flat.shape[0]))
+  layout, offset = [], 0
+  for x in leaves:
+    layout.append((offset, x.shape, x.dtype))
+    offset += x.size
+
+  def unpack(ref):
+    return jax.tree.unflatten(treedef, [_load_param(ref, o, dt) if not shape else _ParamLeaf(ref, o, shape, dt)
+                                        for o, shape, dt in layout])
+  return flat, unpack
+
+
+def _shade_rays_pallas(scene: Scene, geo: Scene, cam_pos_3: jax.Array, rays_n3: jax.Array,
+                       cfg: RenderConfig) -> tuple[jax.Array, jax.Array, jax.Array]:
+  from jax.experimental import pallas as pl
+
+  n = rays_n3.shape[0]
+  block = cfg.pallas_block
+  n_pad = -(-n // block) * block
+  rays = jnp.pad(rays_n3, ((0, n_pad - n), (0, 0)), mode="edge")
+  params, unpack = _pack_params((scene, geo, cam_pos_3))
+
+  def kernel(params_ref, dx_ref, dy_ref, dz_ref, r_ref, g_ref, b_ref, id_ref, t_ref):
+    rest, geo_k, o = unpack(params_ref)
+    rgb, ids, t = _shade_pixel(rest, geo_k, V3.of(o), V3(dx_ref[...], dy_ref[...], dz_ref[...]), cfg)
+    for ref, val in zip((r_ref, g_ref, b_ref, id_ref, t_ref), (*rgb, ids, t)):
+      ref[...] = jnp.broadcast_to(val, (block,)).astype(ref.dtype)
+
+  pix = pl.BlockSpec((block,), lambda i: (i,))
+  f32 = jax.ShapeDtypeStruct((n_pad,), jnp.float32)
+  call = functools.partial(
+      pl.pallas_call, kernel, grid=(n_pad // block,), in_specs=[pl.BlockSpec(params.shape, lambda i: (0,)), pix, pix, pix],
+      out_specs=(pix,) * 5, out_shape=(f32, f32, f32, jax.ShapeDtypeStruct((n_pad,), jnp.int32), f32),
+      name="endoscope_shader")
+
+  def triton(*args):
+    from jax.experimental.pallas import triton as plt
+    return call(compiler_params=plt.CompilerParams(num_warps=cfg.pallas_warps, num_stages=1))(*args)
+
+  # Chosen when lowering, so exporting for "cuda" on a CPU-only machine lowers (and so checks) the Triton kernel.
+  r, g, b, ids, t = jax.lax.platform_dependent(params, rays[:, 0], rays[:, 1], rays[:, 2], cuda=triton,
+                                               default=lambda *args: call(interpret=True)(*args))
+  return jnp.stack([r[:n], g[:n], b[:n]], axis=-1), ids[:n], t[:n]
 
 
 def world_rays(cam_rot_33: jax.Array, cfg: RenderConfig) -> jax.Array:

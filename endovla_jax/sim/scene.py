@@ -26,6 +26,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from endovla_jax.sim.vec3 import V3
+
 TASKS = ("pp", "ar", "cc")
 LUMENS = ("stomach", "colon")
 
@@ -148,12 +150,15 @@ def num_targets(task: str, n_markers: int) -> int:
 
 def _sum3(v: jax.Array) -> jax.Array:
   """Sum over a last axis of size 3, written out (the renderer calls this per pixel; a reduce op there would
-  split XLA's fusion)."""
+  split XLA's fusion). Also takes a `V3` (the renderer's structure-of-arrays vectors)."""
+  if isinstance(v, V3):
+    return v.x + v.y + v.z
   return v[..., 0] + v[..., 1] + v[..., 2]
 
 
 def _normalize(v: jax.Array) -> jax.Array:
-  return v / jnp.sqrt(jnp.maximum(_sum3(v * v), 1e-20))[..., None]
+  norm = jnp.sqrt(jnp.maximum(_sum3(v * v), 1e-20))
+  return v / (norm if isinstance(v, V3) else norm[..., None])
 
 
 def ray_wall(o_3: jax.Array, d_3: jax.Array, centre_3: jax.Array, inv_r2_3: jax.Array) -> jax.Array:
