@@ -55,6 +55,7 @@ class EvaluateConfig:
   failsafe: FailsafeConfig = dataclasses.field(default_factory=FailsafeConfig)  # model policy only
   failsafe_compare: bool = False         # with the failsafe on, also run the model without it
   render_size: int = 400
+  render_shader: str = "xla"             # xla | pallas (sim/render.py RenderConfig.shader; pallas: one GPU kernel)
   latency_steps: int = 0                 # env steps the policy "thinks" while the scene moves (see closed_loop)
   tissue_motion: bool = False            # breathing motion of the wall and targets
   videos: int = 2                        # annotated rollouts saved per policy and task
@@ -140,7 +141,7 @@ def run(cfg: EvaluateConfig, out_dir: Path) -> dict:
   results: dict[str, dict[str, dict[str, float]]] = {n: {} for n in names}
   for task in tasks:
     general = task in G.SEQUENCES
-    env_over = {"render": {"height": cfg.render_size, "width": cfg.render_size}}
+    env_over = {"render": {"height": cfg.render_size, "width": cfg.render_size, "shader": cfg.render_shader}}
     if cfg.max_steps is not None:
       env_over["max_steps"] = cfg.max_steps
     if general and cfg.hold_steps is not None:

@@ -72,6 +72,7 @@ class GenerateConfig:
   lumen: str = "stomach"                # stomach | colon (SceneConfig.lumen)
   batch: int = 64                       # envs per rollout chunk
   render_batch: int = 16                # frames per render call
+  render_shader: str = "xla"            # xla | pallas (RenderConfig.shader; pallas: one GPU kernel per pixel block)
   episode_steps: dict[str, int] = dataclasses.field(default_factory=lambda: {"pp": 30, "ar": 30, "cc": 60})
   oracle_fraction: float = 0.5          # episodes driven by the (noisy) oracle; the rest are random walks
   oracle_noise: float = 0.15            # probability of a random action in an oracle episode
@@ -238,8 +239,9 @@ def generate(cfg: GenerateConfig) -> dict[str, Any]:
   key = jax.random.key(cfg.seed)
   rng = np.random.default_rng(cfg.seed)
   for ti, task in enumerate(cfg.tasks):
-    env = E.make_env(task, render={"height": cfg.frame_size, "width": cfg.frame_size}, render_frames=False,
-                     init_theta=cfg.init_theta, max_steps=cfg.episode_steps[task], scene={"lumen": cfg.lumen})
+    env = E.make_env(task, render={"height": cfg.frame_size, "width": cfg.frame_size, "shader": cfg.render_shader},
+                     render_frames=False, init_theta=cfg.init_theta, max_steps=cfg.episode_steps[task],
+                     scene={"lumen": cfg.lumen})
     hw = env.cfg.frame_hw
     total = sum(sum(want[s][task]) for s in D.SPLITS)
     # Whole chunks: a partly used chunk would cost the same.

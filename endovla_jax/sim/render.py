@@ -34,6 +34,8 @@ from endovla_jax.sim.vec3 import V3
 
 
 SHADERS = ("xla", "pallas")
+# Bump when rendered frames change (even by rounding): cached simulator datasets are keyed by it.
+RENDER_VERSION = 2
 
 
 @dataclasses.dataclass(frozen=True)

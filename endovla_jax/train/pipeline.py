@@ -40,6 +40,7 @@ from endovla_jax.model.sampling import Sampler, SamplingConfig, grammar_constrai
 from endovla_jax.rl import grpo
 from endovla_jax.rl.grammar import build_grammar
 from endovla_jax.rl.rewards import RewardWeights, build_parser_tables, compute_rewards, parse_tokens
+from endovla_jax.sim.render import RENDER_VERSION
 from endovla_jax.train import steps as S
 from endovla_jax.train.checkpoint import Checkpointer, key_from_json, key_to_json
 from endovla_jax.train.config import OptimConfig, TrainConfig
@@ -92,7 +93,7 @@ def resolve_dataset_dir(cfg: TrainConfig, tasks: tuple[str, ...]) -> Path:
     return Path(d.path).expanduser()
   if d.source != "sim":
     raise ValueError(f"data.source={d.source!r}: expected 'sim' or 'jsonl'")
-  name = f"sim-{d.size}-s{d.seed}-{d.frame_size}px-{'-'.join(tasks)}"
+  name = f"sim-r{RENDER_VERSION}-{d.size}-s{d.seed}-{d.frame_size}px-{'-'.join(tasks)}"
   out = Path(d.path).expanduser() if d.path else Path(d.cache_dir).expanduser() / name
   if not (out / "train.jsonl").exists():
     # A subprocess: the generator sets the XLA CPU flags MJX needs before jax is imported, without slowing
