@@ -41,7 +41,7 @@ case $part in
     run train_step_jax 250 python benchmarks/train_step.py --size 2b --steps 3 --skip-torch --attention cudnn
     run train_step_torch 250 python benchmarks/train_step.py --size 2b --steps 3 --skip-jax ;;
   3)
-    run sim_throughput 120 python benchmarks/sim_throughput.py --chunk 512 --repeats 3 --hlo
+    run sim_throughput 200 python benchmarks/sim_throughput.py --repeats 3 --shaders xla pallas
     run closed_loop 100 python benchmarks/closed_loop.py --policies tiny,oracle --batches 256,1024
     # The 2B policy costs ~1 s of prefill per 256 envs and step: 3 steps give its env-steps/s within the limit.
     run closed_loop_2b 250 python benchmarks/closed_loop.py --policies 2b --batches 1024,256 --steps 3 \
