@@ -27,6 +27,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pl_triton
 
 from endovla_jax.sim import vec3 as v3
 from endovla_jax.sim.scene import Scene, deformed, motion_scale_shift, patch_boundary_radius, ray_wall, wall_normal
@@ -420,8 +422,8 @@ def _pack_params(tree) -> tuple[jax.Array, object]:
 
 def _shade_rays_pallas(scene: Scene, geo: Scene, cam_pos_3: jax.Array, rays_n3: jax.Array,
                        cfg: RenderConfig) -> tuple[jax.Array, jax.Array, jax.Array]:
-  from jax.experimental import pallas as pl
-
+  """`shade_rays` as one Pallas program per `pallas_block` rays (padded to a whole number of blocks); under vmap
+  over envs Pallas adds the env axis to the grid."""
   n = rays_n3.shape[0]
   block = cfg.pallas_block
   n_pad = -(-n // block) * block
@@ -437,13 +439,12 @@ def _shade_rays_pallas(scene: Scene, geo: Scene, cam_pos_3: jax.Array, rays_n3: 
   pix = pl.BlockSpec((block,), lambda i: (i,))
   f32 = jax.ShapeDtypeStruct((n_pad,), jnp.float32)
   call = functools.partial(
-      pl.pallas_call, kernel, grid=(n_pad // block,), in_specs=[pl.BlockSpec(params.shape, lambda i: (0,)), pix, pix, pix],
-      out_specs=(pix,) * 5, out_shape=(f32, f32, f32, jax.ShapeDtypeStruct((n_pad,), jnp.int32), f32),
-      name="endoscope_shader")
+      pl.pallas_call, kernel, grid=(n_pad // block,),
+      in_specs=[pl.BlockSpec(params.shape, lambda i: (0,)), pix, pix, pix], out_specs=(pix,) * 5,
+      out_shape=(f32, f32, f32, jax.ShapeDtypeStruct((n_pad,), jnp.int32), f32), name="endoscope_shader")
 
   def triton(*args):
-    from jax.experimental.pallas import triton as plt
-    return call(compiler_params=plt.CompilerParams(num_warps=cfg.pallas_warps, num_stages=1))(*args)
+    return call(compiler_params=pl_triton.CompilerParams(num_warps=cfg.pallas_warps, num_stages=1))(*args)
 
   # Chosen when lowering, so exporting for "cuda" on a CPU-only machine lowers (and so checks) the Triton kernel.
   r, g, b, ids, t = jax.lax.platform_dependent(params, rays[:, 0], rays[:, 1], rays[:, 2], cuda=triton,
