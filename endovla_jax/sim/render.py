@@ -280,7 +280,8 @@ def _shade_pixel(rest: Scene, geo: Scene, o_3: V3, d_3: V3, cfg: RenderConfig) -
     rgb = v3.where(in_fluid, fluid_rgb, rgb)
     t_near = jnp.where(in_fluid, t_f, t)
     # Bubbles: transparent spheres with a bright rim and a sharp glint; they do not hide targets.
-    t_b, c_b = jnp.asarray(jnp.inf, jnp.float32), V3(*(jnp.zeros((), jnp.float32),) * 3)
+    zero = jnp.zeros((), jnp.float32)
+    t_b, c_b = jnp.asarray(jnp.inf, jnp.float32), V3(zero, zero, zero)
     for i in range(geo.bubble_radii_b.shape[0]):
       c_i = V3.of(geo.bubble_centres_b3[i])
       ti = _ray_sphere_near(o_3, d_3, c_i, geo.bubble_radii_b[i])
@@ -406,7 +407,7 @@ def _pack_params(tree) -> tuple[jax.Array, object]:
   function that rebuilds `tree` from the kernel's reference to it (scalars loaded, arrays as `_ParamLeaf`s)."""
   leaves, treedef = jax.tree.flatten(tree)
   leaves = [jnp.asarray(x) for x in leaves]
-  flat = jnp.concatenate([x.ravel().astype(jnp.float32) for x in leaves]) if leaves else jnp.zeros(0, jnp.float32)
+  flat = jnp.concatenate([x.ravel().astype(jnp.float32) for x in leaves])
   size = max(16, 1 << max(int(flat.shape[0]) - 1, 0).bit_length())
   flat = jnp.pad(flat, (0, size - flat.shape[0]))
   layout, offset = [], 0

@@ -29,22 +29,22 @@ class V3(NamedTuple):
   def stack(self, axis: int = -1) -> jax.Array:
     return jnp.stack(jnp.broadcast_arrays(self.x, self.y, self.z), axis)
 
-  def _map(self, other, op) -> V3:
+  def _binary(self, other, op) -> V3:
     if isinstance(other, V3):
       return V3(op(self.x, other.x), op(self.y, other.y), op(self.z, other.z))
     return V3(op(self.x, other), op(self.y, other), op(self.z, other))
 
-  def _rmap(self, other, op) -> V3:
+  def _rbinary(self, other, op) -> V3:
     return V3(op(other, self.x), op(other, self.y), op(other, self.z))
 
   # tuple's + and * (concatenation, repetition) are replaced by component-wise arithmetic
-  def __add__(self, o): return self._map(o, operator.add)  # noqa: E704
-  def __radd__(self, o): return self._rmap(o, operator.add)  # noqa: E704
-  def __sub__(self, o): return self._map(o, operator.sub)  # noqa: E704
-  def __rsub__(self, o): return self._rmap(o, operator.sub)  # noqa: E704
-  def __mul__(self, o): return self._map(o, operator.mul)  # noqa: E704
-  def __rmul__(self, o): return self._rmap(o, operator.mul)  # noqa: E704
-  def __truediv__(self, o): return self._map(o, operator.truediv)  # noqa: E704
+  def __add__(self, o): return self._binary(o, operator.add)  # noqa: E704
+  def __radd__(self, o): return self._rbinary(o, operator.add)  # noqa: E704
+  def __sub__(self, o): return self._binary(o, operator.sub)  # noqa: E704
+  def __rsub__(self, o): return self._rbinary(o, operator.sub)  # noqa: E704
+  def __mul__(self, o): return self._binary(o, operator.mul)  # noqa: E704
+  def __rmul__(self, o): return self._rbinary(o, operator.mul)  # noqa: E704
+  def __truediv__(self, o): return self._binary(o, operator.truediv)  # noqa: E704
   def __neg__(self): return V3(-self.x, -self.y, -self.z)  # noqa: E704
 
   def map(self, fn) -> V3:
