@@ -30,13 +30,16 @@ run() {  # name, seconds, command...
 }
 case $part in
   1)
-    run latency_2b 290 python benchmarks/latency.py --sizes 2b --attention xla,cudnn --tokenizer "$tok"
-    # The decode loop is host-launch-bound (session 4): CUDA graphs over the whole while loop.
+    # The decode loop is host-launch-bound (sessions 3-4): CUDA graphs over the whole loop (command buffers for
+    # WHILE), with the early-exit loop (exit check 1) and the fixed-trip-count loop (0), the prime suspect first.
     XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
-      run latency_2b_graphs 110 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6 \
-      --attention cudnn --tokenizer "$tok"
-    run latency_7b 140 python benchmarks/latency.py --sizes 7b --skip-torch --attention cudnn --cases 1x20,64x20 \
-      --repeats 3 --tokenizer "$tok" ;;
+      run latency_2b_graphs 170 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6,64x20 \
+      --attention cudnn --exit-check-interval 1,0 --phases --tokenizer "$tok"
+    run latency_2b 250 python benchmarks/latency.py --sizes 2b --attention cudnn --exit-check-interval 1,0 \
+      --tokenizer "$tok"
+    XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
+      run latency_7b 150 python benchmarks/latency.py --sizes 7b --skip-torch --attention cudnn --cases 1x20,64x20 \
+      --exit-check-interval 0 --repeats 3 --tokenizer "$tok" ;;
   2)
     run train_step_jax 250 python benchmarks/train_step.py --size 2b --steps 3 --skip-torch --attention cudnn
     run train_step_torch 250 python benchmarks/train_step.py --size 2b --steps 3 --skip-jax ;;

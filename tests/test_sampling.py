@@ -215,7 +215,7 @@ def _scripted_step(script_bnv):
   return step_fn
 
 
-@pytest.mark.parametrize("interval", [1, 4])
+@pytest.mark.parametrize("interval", [1, 4, 0])  # 0: fixed trip count, no early exit
 def test_eos_stops_each_row(interval):
   eos, pad, v, n = 7, 0, 10, 6
   # Row r emits token 1 + r until step r + 1 emits EOS; the last row never does.

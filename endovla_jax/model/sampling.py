@@ -5,7 +5,8 @@ single `jax.jit`:
   1. prefill: the vision tower and the whole left-padded prompt, writing the preallocated KV cache at 0..T-1;
   2. a `lax.while_loop` over new tokens that feeds one token per row, writes the cache at T + i, and stops early
      once every row has emitted an EOS token (or after `max_new_tokens`), testing that every
-     `exit_check_interval` steps.
+     `exit_check_interval` steps; with `exit_check_interval=0` a loop of static trip count that always runs
+     max_new_tokens - 1 steps (no loop test at all: XLA may then capture the whole loop as one CUDA graph).
 
 Positions follow transformers' `generate` for Qwen2-VL: prompt tokens take `get_rope_index`'s M-RoPE ids, and
 the j-th new token of a row sits at position `n_valid + rope_delta + j` on all three axes (= the prompt's max
@@ -58,7 +59,7 @@ class SamplingConfig:
   """
   max_new_tokens: int = 20
   min_new_tokens: int = 0
-  exit_check_interval: int = 1  # decode steps between tests for "all rows finished" (see `decode`)
+  exit_check_interval: int = 1  # decode steps between tests for "all rows finished"; 0 = never (see `decode`)
   temperature: float = 1.0
   top_k: int = 0
   top_p: float = 1.0
@@ -66,8 +67,9 @@ class SamplingConfig:
   def __post_init__(self):
     if self.max_new_tokens < 1:
       raise ValueError(f"SamplingConfig.max_new_tokens must be >= 1, got {self.max_new_tokens}")
-    if self.exit_check_interval < 1:
-      raise ValueError(f"SamplingConfig.exit_check_interval must be >= 1, got {self.exit_check_interval}")
+    if self.exit_check_interval < 0:
+      raise ValueError(f"SamplingConfig.exit_check_interval must be >= 0 (0 = never exit early), "
+                       f"got {self.exit_check_interval}")
     if not 0 <= self.min_new_tokens <= self.max_new_tokens:
       raise ValueError(f"SamplingConfig.min_new_tokens must be in [0, max_new_tokens], got {self.min_new_tokens}")
     if self.temperature < 0:
@@ -160,7 +162,7 @@ def decode(step_fn: StepFn, logits0_bv: Array, cache: Any, key: Array, config: S
 
   `logits0_bv` are the logits at the last prompt position. Token i is drawn with `fold_in(key, i)`. The loop
   calls `step_fn` at most `decode_steps(config)` times and exits at the first chunk boundary after every row
-  is finished.
+  is finished (with `exit_check_interval=0`: exactly `decode_steps(config)` times, finished rows masked).
   """
   b = logits0_bv.shape[0]
   n = config.max_new_tokens
@@ -222,8 +224,11 @@ def decode(step_fn: StepFn, logits0_bv: Array, cache: Any, key: Array, config: S
     # Unrolled: the chunk's k steps are straight-line code, with no loop test (a host round trip on GPU) between.
     return c + 1, jax.lax.fori_loop(0, k, lambda j, inner: step(1 + c * k + j, inner), inner, unroll=True)
 
-  carry = (jnp.asarray(0, jnp.int32), (tokens_b, done_b, state_b, cache, bufs))
-  _, (*_, bufs) = jax.lax.while_loop(cond, chunk, carry)
+  inner = (tokens_b, done_b, state_b, cache, bufs)
+  if k == 0:  # static bounds: a known trip count, no device-to-host test of the condition per step
+    *_, bufs = jax.lax.fori_loop(1, 1 + decode_steps(config), step, inner)
+  else:
+    _, (*_, bufs) = jax.lax.while_loop(cond, chunk, (jnp.asarray(0, jnp.int32), inner))
   tok_bn, logp_bn, slogp_bn, mask_bn = (x[:, :n] for x in bufs)
   finished_b = jnp.any(jnp.isin(tok_bn, eos_e) & (mask_bn > 0), axis=1)
   return SampleOutput(tok_bn, logp_bn, slogp_bn, mask_bn, finished_b)
@@ -233,6 +238,8 @@ def decode_steps(config: SamplingConfig) -> int:
   """How many times `decode` may call `step_fn` (max_new_tokens - 1, rounded up to whole chunks): a KV cache
   needs prompt length + this many slots."""
   k = config.exit_check_interval
+  if k == 0:
+    return config.max_new_tokens - 1
   return -(-(config.max_new_tokens - 1) // k) * k
 
 
