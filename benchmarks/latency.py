@@ -11,7 +11,7 @@ FLOPs / matmul rate, then a markdown table last.
   python benchmarks/latency.py                         # GPU: 2b and 7b, JAX and torch
   python benchmarks/latency.py --sizes 2b --skip-torch
   python benchmarks/latency.py --tiny                  # CPU smoke test: tiny shapes, both frameworks
-  python benchmarks/latency.py --sizes 2b --cases 1x20,1x1 --phases --exit-check-interval 1,4 --skip-torch
+  python benchmarks/latency.py --sizes 2b --cases 1x20,1x1 --phases --exit-check-interval 1,0 --skip-torch
   python benchmarks/latency.py --sizes 2b --attention xla,cudnn --skip-torch   # fused attention vs XLA's
 
 "host dispatch" is how long the call blocks the host: about the whole call when the decode loop syncs with the
@@ -278,7 +278,8 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--cases", default=None, help="explicit BxN list, e.g. 1x20,1x1,64x1 (overrides --batches)")
   ap.add_argument("--skip-torch", action="store_true", help="JAX only")
   ap.add_argument("--exit-check-interval", default=str(sampling.SamplingConfig.exit_check_interval),
-                  help="comma list: decode steps between all-rows-finished tests (SamplingConfig.exit_check_interval)")
+                  help="comma list: decode steps between all-rows-finished tests, 0 = a fixed-trip-count loop "
+                       "(SamplingConfig.exit_check_interval)")
   ap.add_argument("--attention", default="xla", help="comma list of Qwen2VLConfig.attention: xla, cudnn (GPU, bf16)")
   ap.add_argument("--phases", action="store_true", help="also time the vision tower and the prefill alone")
   ap.add_argument("--tiny", action="store_true", help="tiny fp32 model on CPU (smoke test)")
