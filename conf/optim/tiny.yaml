@@ -6,9 +6,10 @@
 # All of these are single runs of the default init; the init seed alone spreads I_a PR by +-12 points (62.5 +- 12.3 over
 # model.tiny_seed=0,1,2), and so does a ~1e-8 change in float rounding (61% I_a with the same seed), so weigh new
 # comparisons over seeds (sweeps/experiment/tiny_capacity.yaml).
-# Other sizes do worse with this recipe (single runs, session 6, I_a PR / I_b PR / IoU): decoder 256 wide
-# 60.2 / 50.5 / 0.018, ViT 128 wide 48.0 / 30.5 / 0.055, 112 px frames 52.7 / 48.8 / 0.094, against 67.0 / 60.9 / 0.138. With the GT box
-# drawn on the frames the default reaches 89.3 / 87.8 / 0.516: the box read-out is learned, finding the polyp is not.
+# Other sizes do worse with this recipe (single runs, session 6, I_a PR / I_b PR / IoU): decoder 256 wide 60.2 / 50.5
+# / 0.018, ViT 128 wide 48.0 / 30.5 / 0.055, 112 px frames 52.7 / 48.8 / 0.094, against 67.0 / 60.9 / 0.138. With the
+# GT box drawn on the frames the default reaches 89.3 / 87.8 / 0.516: the box read-out is learned, finding the polyp
+# is not.
 # Its processor feeds the model 224x224 frames (max_pixels), so its simulator data is rendered at 224x224 (3x less
 # generation time than the paper's 400x400; labels, FR and boxes scale).
 sft: {lr: 1.0e-3, schedule: cosine, warmup_steps: 100, batch_size: 2, epochs: 1.0, max_steps: 4000, weight_decay: 0.01, trainable: full}
