@@ -31,8 +31,8 @@ run() {  # name, seconds, command...
 }
 case $part in
   1)
-    # The decode loop is host-launch-bound (sessions 3-4): CUDA graphs over the whole loop (command buffers for
-    # WHILE), with the early-exit loop (exit check 1) and the fixed-trip-count loop (0), the prime suspect first.
+    # Sampler variants: CUDA graphs over the whole loop (command buffers for WHILE), the early-exit loop (exit
+    # check 1) and the fixed-trip-count loop (0). Session 6: neither moves batch 1 (it is kernel-bound, part 4).
     XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
       run latency_2b_graphs 170 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6,64x20 \
       --attention cudnn --exit-check-interval 1,0 --phases --tokenizer "$tok"
