@@ -6,12 +6,15 @@
 # All of these are single runs of the default init; the init seed alone spreads I_a PR by +-12 points (62.5 +- 12.3 over
 # model.tiny_seed=0,1,2), and so does a ~1e-8 change in float rounding (61% I_a with the same seed), so weigh new
 # comparisons over seeds (sweeps/experiment/tiny_capacity.yaml).
+# Learning rate (session 6, same data and steps, I_a PR / I_b PR / IoU): 5e-4 gives 76.3 / 72.8 / 0.213 with the
+# default init and 73.1 / 68.5 / 0.181 with model.tiny_seed=1, against 67.0 / 60.9 / 0.138 and 48.4 / 29.4 / 0.090
+# (session 3) at 1e-3; 2.5e-4 gives 61.3 / 50.9 / 0.086 and 3e-3 was worse (session 2). The probes below ran at 1e-3.
 # Other sizes do worse with this recipe (single runs, session 6, I_a PR / I_b PR / IoU): decoder 256 wide 60.2 / 50.5
 # / 0.018, ViT 128 wide 48.0 / 30.5 / 0.055, 112 px frames 52.7 / 48.8 / 0.094, against 67.0 / 60.9 / 0.138. With the
-# GT box drawn on the frames the default reaches 89.3 / 87.8 / 0.516: the box read-out is learned, finding the polyp
+# GT box drawn on the frames the 1e-3 recipe reached 89.3 / 87.8 / 0.516: the box read-out is learned, finding the polyp
 # is not.
 # Its processor feeds the model 224x224 frames (max_pixels), so its simulator data is rendered at 224x224 (3x less
 # generation time than the paper's 400x400; labels, FR and boxes scale).
-sft: {lr: 1.0e-3, schedule: cosine, warmup_steps: 100, batch_size: 2, epochs: 1.0, max_steps: 4000, weight_decay: 0.01, trainable: full}
+sft: {lr: 5.0e-4, schedule: cosine, warmup_steps: 100, batch_size: 2, epochs: 1.0, max_steps: 4000, weight_decay: 0.01, trainable: full}
 rft: {lr: 2.0e-4, schedule: constant, batch_size: 8, epochs: 1.0, max_steps: 60}
 data: {frame_size: 224}
