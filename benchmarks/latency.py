@@ -150,15 +150,24 @@ def graphdef_for(cfg: model_config.Qwen2VLConfig) -> nnx.GraphDef:
   return nnx.split(nnx.eval_shape(lambda: Qwen2VL(cfg, rngs=nnx.Rngs(0))))[0]
 
 
+def exact_tokens_config(new_tokens: int, interval: int) -> sampling.SamplingConfig:
+  """Greedy, exactly `new_tokens` per row (EOS banned before), as every timed case runs."""
+  return sampling.SamplingConfig(max_new_tokens=new_tokens, min_new_tokens=new_tokens, temperature=0.0,
+                                 exit_check_interval=interval)
+
+
+def device_batch(batch_np: dict) -> dict:
+  """Large arrays on the device once; the small host arrays the sampler inspects stay numpy."""
+  return {k: (jax.device_put(v) if k in ("pixel_values_np", "position_ids_3bt", "input_ids_bt") else v)
+          for k, v in batch_np.items()}
+
+
 def time_jax(model, cfg, batch_np: dict, case: Case, repeats: int,
              interval: int) -> tuple[float, float, float, np.ndarray]:
   """(median seconds per generate call, first-call seconds incl. compile, host seconds until the call returns,
   the log-probs of the first generated tokens (B,), to compare variants)."""
-  sc = sampling.SamplingConfig(max_new_tokens=case.new_tokens, min_new_tokens=case.new_tokens, temperature=0.0,
-                               exit_check_interval=interval)
-  # Large arrays go to the device once; the small host arrays generate() inspects stay numpy.
-  batch = {k: (jax.device_put(v) if k in ("pixel_values_np", "position_ids_3bt", "input_ids_bt") else v)
-           for k, v in batch_np.items()}
+  sc = exact_tokens_config(case.new_tokens, interval)
+  batch = device_batch(batch_np)
   key = jax.random.key(0)
   sampler = sampling.Sampler(model, sc)
   run = lambda: jax.block_until_ready(sampler(batch, key))

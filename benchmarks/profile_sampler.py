@@ -107,12 +107,8 @@ def main(argv: list[str] | None = None) -> None:
   cfg = next(iter(L.model_configs([args.size], args.tiny).values())).replace(attention=args.attention)
   grid = (1, 8, 8) if args.tiny else proc.image_grid_thw(L.FRAME, L.FRAME, proc.ImageProcessorConfig())
   ids_t, source = L.prompt_ids(cfg, L.find_tokenizer(args.tokenizer), grid)
-  batch_np = L.build_batch(cfg, ids_t, grid, args.batch)
-  batch = {k: (jax.device_put(v) if k in ("pixel_values_np", "position_ids_3bt", "input_ids_bt") else v)
-           for k, v in batch_np.items()}
-  sc = sampling.SamplingConfig(max_new_tokens=args.new_tokens, min_new_tokens=args.new_tokens, temperature=0.0,
-                               exit_check_interval=args.exit_check_interval)
-  sampler = sampling.Sampler(L.jax_model(cfg), sc)
+  batch = L.device_batch(L.build_batch(cfg, ids_t, grid, args.batch))
+  sampler = sampling.Sampler(L.jax_model(cfg), L.exact_tokens_config(args.new_tokens, args.exit_check_interval))
   key = jax.random.key(0)
   for _ in range(3):  # compile + warm up
     jax.block_until_ready(sampler(batch, key))
