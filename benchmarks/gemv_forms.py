@@ -5,9 +5,10 @@ projections (one operand a vector, operands under 1e7 elements) into a broadcast
 whole D x N product in HBM, then a separate column reduction: ~3x the bytes of a GEMV and two kernels. This
 script times candidate formulations of the same product on one card, checks they agree, and says for each
 whether the optimised HLO still holds the materialised multiply:
-  plain        x @ W as the model writes it (strength-reduced by XLA)
+  plain        x @ W (strength-reduced by XLA; the model's form before session 7)
   rows2        x padded to two rows (a zero row): not a vector, so it stays a dot; row 0 taken
   rows2_opaque the same with the padded operand behind an optimization barrier (no simplification across it)
+  (these three are `endovla_jax.model.layers.single_row_matmul`, chosen by Qwen2VLConfig.single_row_matmul)
   transposed   W stored (N, D), x contracted over W's minor dim: a row reduction if it is still strength-reduced
 Each is timed as a chain of `--layers` projections per call (like one decode step of a model), so launch costs
 and the per-kernel gaps count as in the decoder.
@@ -19,34 +20,29 @@ and the per-kernel gaps count as in the decoder.
 from __future__ import annotations
 
 import argparse
+import functools
+import os
 import re
 import statistics
+import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-
-def plain(x_1d, w_dn):
-  return x_1d @ w_dn
-
-
-def rows2(x_1d, w_dn):
-  x_2d = jnp.concatenate([x_1d, jnp.zeros_like(x_1d)], axis=0)
-  return (x_2d @ w_dn)[:1]
-
-
-def rows2_opaque(x_1d, w_dn):
-  x_2d = jax.lax.optimization_barrier(jnp.concatenate([x_1d, jnp.zeros_like(x_1d)], axis=0))
-  return (x_2d @ w_dn)[:1]
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from endovla_jax.model.config import SINGLE_ROW_MATMULS  # noqa: E402
+from endovla_jax.model.layers import single_row_matmul  # noqa: E402
 
 
 def transposed(x_1d, w_nd):
   return jnp.einsum("bd,nd->bn", x_1d, w_nd)
 
 
-FORMS = {"plain": plain, "rows2": rows2, "rows2_opaque": rows2_opaque, "transposed": transposed}
+# plain / rows2 / rows2_opaque are the model's own forms (Qwen2VLConfig.single_row_matmul).
+FORMS = {form: functools.partial(single_row_matmul, form=form) for form in SINGLE_ROW_MATMULS}
+FORMS["transposed"] = transposed
 
 
 def chain_fn(form, layers: int):
@@ -54,7 +50,9 @@ def chain_fn(form, layers: int):
   def run(x_1d, ws, back_nd):
     for w in ws:
       y_1n = FORMS[form](x_1d, w)
-      x_1d = (y_1n @ back_nd).astype(x_1d.dtype)  # N -> D, the same for every form
+      # N -> D, the same for every form and kept a GEMM, so that only the form under test can be strength-reduced
+      # (session 7's first run used a plain back map: every form then showed a materialised product).
+      x_1d = single_row_matmul(y_1n, back_nd, "rows2").astype(x_1d.dtype)
     return x_1d
   return jax.jit(run)
 

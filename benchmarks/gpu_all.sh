@@ -6,7 +6,7 @@
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
 #   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|3     # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
-#            4: batch-1 projection forms, profile of the 2B batch-1 sampler (kernel vs wall time)
+#            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -51,14 +51,15 @@ case $part in
     run closed_loop_2b 250 python benchmarks/closed_loop.py --policies 2b --batches 1024,256 --steps 3 \
       --attention cudnn --tokenizer "$tok" ;;
   4)
-    # Batch-1 projections: which formulation escapes XLA's strength reduction (session 6 profile), then
-    # where the batch-1 decode time goes: kernel time vs wall time from a profiler trace.
+    # Batch-1 projections: which formulation escapes XLA's strength reduction (session 6 profile), the same
+    # forms inside the 2B sampler (Qwen2VLConfig.single_row_matmul), then where the batch-1 time goes: kernel
+    # vs wall time of the generate call, the vision tower alone and the prefill alone, from a profiler trace.
     run gemv_forms 60 python benchmarks/gemv_forms.py
+    run latency_2b_forms 240 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6 \
+      --attention cudnn --exit-check-interval 0 --single-row-matmul plain,rows2 --phases \
+      --tokenizer "$tok"
     run profile_2b_b1 200 python benchmarks/profile_sampler.py --size 2b --batch 1 --new-tokens 20 \
-      --attention cudnn --tokenizer "$tok" --out /tmp/trace_2b_b1
-    XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" \
-      run profile_2b_b1_nographs 150 python benchmarks/profile_sampler.py --size 2b --batch 1 --new-tokens 20 \
-      --attention cudnn --tokenizer "$tok" --out /tmp/trace_nographs ;;
+      --attention cudnn --phases --tokenizer "$tok" --out /tmp/trace_2b_b1 ;;
   *) echo "part must be 1, 2, 3 or 4"; exit 2 ;;
 esac
 for name in "${names[@]}"; do

@@ -63,9 +63,10 @@ class Variant:
   """Sampler settings compared on the same weights."""
   attention: str
   interval: int
+  single_row: str = "rows2"
 
   def __str__(self) -> str:
-    return f"{self.attention}/exit{self.interval}"
+    return f"{self.attention}/exit{self.interval}/{self.single_row}"
 
 
 def default_cases(batches: list[int]) -> list[Case]:
@@ -184,21 +185,27 @@ def time_jax(model, cfg, batch_np: dict, case: Case, repeats: int,
   return _median_time(run, repeats), first, dispatch, np.asarray(out.logprobs_bn[:, 0], np.float32)
 
 
-def time_phases(model, batch_np: dict, repeats: int) -> dict[str, float]:
-  """Median seconds of the vision tower alone and of the decoder prefill alone (no cache, last hidden state)."""
+def phase_fns(model, batch_np: dict) -> tuple[dict, object]:
+  """({"vision": fn, "prefill": fn}, state): the vision tower alone (in the sampler's layout: one tower per
+  frame) and the decoder prefill alone (no cache, last hidden state), each jitted and taking the model state."""
   graphdef, state = model
   b = {k: jax.device_put(v) for k, v in batch_np.items()}
-  vision = jax.jit(lambda st: nnx.merge(graphdef, st).encode_images(
-      b["pixel_values_np"], b["image_pos_hw_n2"], b["image_segment_n"]))
+  n_images = len(batch_np["image_grid_thw"])
+  vision = jax.jit(lambda st: sampling.encode_images(nnx.merge(graphdef, st), b, n_images))
   embeds = vision(state)
 
   def prefill(st):
     m = nnx.merge(graphdef, st)
     return m.decode(m.embed(b["input_ids_bt"], embeds), b["attention_mask_bt"], b["position_ids_3bt"])[0][:, -1]
 
-  prefill = jax.jit(prefill)
+  return {"vision": vision, "prefill": jax.jit(prefill)}, state
+
+
+def time_phases(model, batch_np: dict, repeats: int) -> dict[str, float]:
+  """Median seconds of the vision tower alone and of the decoder prefill alone."""
+  fns, state = phase_fns(model, batch_np)
   out = {}
-  for name, fn in (("vision", vision), ("prefill", prefill)):
+  for name, fn in fns.items():
     jax.block_until_ready(fn(state))
     out[name] = _median_time(lambda: jax.block_until_ready(fn(state)), repeats)
   return out
@@ -290,6 +297,9 @@ def main(argv: list[str] | None = None) -> None:
                   help="comma list: decode steps between all-rows-finished tests, 0 = a fixed-trip-count loop "
                        "(SamplingConfig.exit_check_interval)")
   ap.add_argument("--attention", default="xla", help="comma list of Qwen2VLConfig.attention: xla, cudnn (GPU, bf16)")
+  ap.add_argument("--single-row-matmul", default=model_config.Qwen2VLConfig.single_row_matmul,
+                  help="comma list of Qwen2VLConfig.single_row_matmul: how batch-1 decode projections multiply "
+                       f"({', '.join(model_config.SINGLE_ROW_MATMULS)})")
   ap.add_argument("--phases", action="store_true", help="also time the vision tower and the prefill alone")
   ap.add_argument("--tiny", action="store_true", help="tiny fp32 model on CPU (smoke test)")
   ap.add_argument("--repeats", type=int, default=5)
@@ -311,7 +321,8 @@ def main(argv: list[str] | None = None) -> None:
   print(f"device: {name} ({dev.platform}); peaks used for floors: {bandwidth / 1e12:.2f} TB/s, "
         f"{flops / 1e12:.0f} TFLOP/s; jax {jax.__version__}")
 
-  variants = [Variant(a, int(i)) for a in args.attention.split(",") for i in args.exit_check_interval.split(",")]
+  variants = [Variant(a, int(i), f) for a in args.attention.split(",") for i in args.exit_check_interval.split(",")
+              for f in args.single_row_matmul.split(",")]
   rows = []
   for size, cfg in model_configs(args.sizes.split(","), args.tiny).items():
     ids_t, source = prompt_ids(cfg, tokenizer, frame_grid)
@@ -325,8 +336,9 @@ def main(argv: list[str] | None = None) -> None:
     first_logits = {}
     batches = {case: build_batch(cfg, ids_t, frame_grid, case.batch) for case in cases}  # host arrays, built once
     for variant in variants:
-      # Same weights under another graph definition: only the attention kernel differs.
-      vmodel = (graphdef_for(cfg.replace(attention=variant.attention)), model[1])
+      # Same weights under another graph definition: only the attention kernel / single-row matmul differ.
+      vmodel = (graphdef_for(cfg.replace(attention=variant.attention, single_row_matmul=variant.single_row)),
+                model[1])
       for case in cases:
         try:
           sec, first, dispatch, logits = time_jax(vmodel, cfg, batches[case], case, args.repeats, variant.interval)
@@ -373,14 +385,15 @@ def main(argv: list[str] | None = None) -> None:
   flags = os.environ.get("XLA_FLAGS", "")
   print(f"\n### Policy latency on {name} (random weights, bf16 unless --tiny, greedy, exactly N new tokens"
         f"{'; XLA_FLAGS=' + flags if flags else ''})\n")
-  print("| model | attention | exit check | batch | new tokens | JAX frames/s | JAX ms | floor frames/s | "
-        "JAX / floor | torch frames/s | JAX / torch |")
-  print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+  print("| model | attention | exit check | single-row matmul | batch | new tokens | JAX frames/s | JAX ms | "
+        "floor frames/s | JAX / floor | torch frames/s | JAX / torch |")
+  print("|---|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
   for size, case, variant, r in sorted(rows, key=lambda x: (x[0], x[1].batch, -x[1].new_tokens)):
     fps = case.batch / r["jax"]
     floor_fps = case.batch / r["floor"]
     tfps = case.batch / r["torch"] if "torch" in r else None
-    print(f"| {size} | {variant.attention} | {variant.interval} | {case.batch} | {case.new_tokens} | {fps:.1f} | "
+    print(f"| {size} | {variant.attention} | {variant.interval} | {variant.single_row} | {case.batch} | "
+          f"{case.new_tokens} | {fps:.1f} | "
           f"{r['jax'] * 1e3:.1f} | {floor_fps:.1f} | {fps / floor_fps:.2f} | "
           f"{'-' if tfps is None else f'{tfps:.2f}'} | {'-' if tfps is None else f'{fps / tfps:.1f}x'} |")
 

@@ -1,9 +1,11 @@
 """Where the sampler's time goes on the device: a profiler trace of `latency.py`'s case, summarised per kernel.
 
-Runs one case (model size, batch, new tokens, attention, exit check) like `latency.py`, then traces `--calls`
-generate calls with `jax.profiler` (Perfetto JSON) and prints, from the trace:
+Runs one case (model size, batch, new tokens, attention, exit check, single-row matmul) like `latency.py`, then
+traces `--calls` generate calls with `jax.profiler` (Perfetto JSON) and prints, from the trace:
   - per call: wall time, device busy time (union of kernel intervals on the device's streams), kernel count;
   - the kernels by total device time (name, count per call, mean us, share of busy time).
+With `--phases` it also traces the vision tower alone and the decoder prefill alone (latency.py's phase
+functions) and prints the same two tables for each, so the prefill's kernels are seen apart from the decode loop's.
 Busy close to wall: the kernels themselves are slow (look at the top of the table). Busy far below wall: the
 device waits for the host (launch-bound or synchronising), and fewer/larger kernels or CUDA graphs are the lever.
 
@@ -70,15 +72,32 @@ def busy_us(intervals: list[tuple[float, float]]) -> float:
   return total
 
 
-def summarise(kernels: list[dict], calls: list[tuple[float, float]], top: int) -> None:
+def idle_gaps(intervals: list[tuple[float, float]], lo: float) -> tuple[float, list[tuple[float, float]]]:
+  """(device idle time from `lo` to the first kernel, [(offset from lo, length)] of the idle gaps between
+  kernels, longest first), all in us."""
+  gaps, end = [], None
+  for s, e in sorted(intervals):
+    if end is not None and s > end:
+      gaps.append((end - lo, s - end))
+    end = e if end is None else max(end, e)
+  lead = min(s for s, _ in intervals) - lo if intervals else 0.0
+  return lead, sorted(gaps, key=lambda g: -g[1])
+
+
+def summarise(kernels: list[dict], calls: list[tuple[float, float]], top: int, title: str = "call") -> None:
   per_call = []
   for lo, hi in calls:
     ks = [e for e in kernels if lo <= e["ts"] < hi]
-    per_call.append((hi - lo, busy_us([(e["ts"], e["ts"] + e["dur"]) for e in ks]), len(ks)))
-  print("\n| call | wall ms | device busy ms | busy / wall | kernels |")
-  print("|---:|---:|---:|---:|---:|")
-  for i, (wall, busy, n) in enumerate(per_call):
-    print(f"| {i} | {wall / 1e3:.2f} | {busy / 1e3:.2f} | {busy / max(wall, 1e-9):.2f} | {n} |")
+    spans = [(e["ts"], e["ts"] + e["dur"]) for e in ks]
+    lead, gaps = idle_gaps(spans, lo)
+    per_call.append((hi - lo, busy_us(spans), len(ks), lead, gaps))
+  print(f"\n| {title} | wall ms | device busy ms | busy / wall | kernels | idle before 1st kernel ms | "
+        "idle between kernels ms | longest gaps (at ms: ms) |")
+  print("|---:|---:|---:|---:|---:|---:|---:|---|")
+  for i, (wall, busy, n, lead, gaps) in enumerate(per_call):
+    longest = ", ".join(f"{at / 1e3:.1f}: {g / 1e3:.2f}" for at, g in gaps[:4])
+    print(f"| {i} | {wall / 1e3:.2f} | {busy / 1e3:.2f} | {busy / max(wall, 1e-9):.2f} | {n} | {lead / 1e3:.2f} | "
+          f"{sum(g for _, g in gaps) / 1e3:.2f} | {longest} |")
   inside = [e for e in kernels if any(lo <= e["ts"] < hi for lo, hi in calls)]
   by_name = collections.defaultdict(list)
   for e in inside:
@@ -98,36 +117,59 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--new-tokens", type=int, default=20)
   ap.add_argument("--attention", default="xla")
   ap.add_argument("--exit-check-interval", type=int, default=0)
+  ap.add_argument("--single-row-matmul", default="rows2", help="Qwen2VLConfig.single_row_matmul")
+  ap.add_argument("--phases", action="store_true", help="also trace the vision tower and the prefill alone")
   ap.add_argument("--calls", type=int, default=3)
   ap.add_argument("--top", type=int, default=25)
   ap.add_argument("--tokenizer", default=None)
   ap.add_argument("--out", default=os.path.join(os.environ.get("OUT", "/tmp"), "profile_sampler"))
   args = ap.parse_args(argv)
 
-  cfg = next(iter(L.model_configs([args.size], args.tiny).values())).replace(attention=args.attention)
+  cfg = next(iter(L.model_configs([args.size], args.tiny).values())).replace(
+      attention=args.attention, single_row_matmul=args.single_row_matmul)
   grid = (1, 8, 8) if args.tiny else proc.image_grid_thw(L.FRAME, L.FRAME, proc.ImageProcessorConfig())
   ids_t, source = L.prompt_ids(cfg, L.find_tokenizer(args.tokenizer), grid)
-  batch = L.device_batch(L.build_batch(cfg, ids_t, grid, args.batch))
-  sampler = sampling.Sampler(L.jax_model(cfg), L.exact_tokens_config(args.new_tokens, args.exit_check_interval))
+  batch_np = L.build_batch(cfg, ids_t, grid, args.batch)
+  batch = L.device_batch(batch_np)
+  model = L.jax_model(cfg)
+  sampler = sampling.Sampler(model, L.exact_tokens_config(args.new_tokens, args.exit_check_interval))
   key = jax.random.key(0)
-  for _ in range(3):  # compile + warm up
-    jax.block_until_ready(sampler(batch, key))
+  phases = {"generate": lambda: sampler(batch, key)}
+  if args.phases:
+    fns, state = L.phase_fns(model, batch_np)
+    phases.update({name: (lambda fn=fn: fn(state)) for name, fn in fns.items()})
+  for fn in phases.values():  # compile + warm up
+    for _ in range(3):
+      jax.block_until_ready(fn())
   print(f"{jax.devices()[0].device_kind}: {args.size if not args.tiny else 'tiny'} B={args.batch} "
-        f"N={args.new_tokens} attention={args.attention} exit check {args.exit_check_interval}; prompt {len(ids_t)} "
+        f"N={args.new_tokens} attention={args.attention} exit check {args.exit_check_interval} single-row "
+        f"{args.single_row_matmul}; prompt {len(ids_t)} "
         f"tokens ({source}); XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
   os.makedirs(args.out, exist_ok=True)
-  marks = []
+  marks = collections.defaultdict(list)
   with jax.profiler.trace(args.out, create_perfetto_trace=True):
-    for i in range(args.calls):
-      with jax.profiler.TraceAnnotation(f"generate_call_{i}"):
-        t0 = time.perf_counter()
-        jax.block_until_ready(sampler(batch, key))
-        marks.append(time.perf_counter() - t0)
+    for name, fn in phases.items():
+      for i in range(args.calls):
+        with jax.profiler.TraceAnnotation(f"{name}_call_{i}"):
+          t0 = time.perf_counter()
+          jax.block_until_ready(fn())
+          marks[name].append(time.perf_counter() - t0)
   events = load_trace(args.out)
-  calls = sorted((e["ts"], e["ts"] + e["dur"]) for e in events
-                 if e.get("ph") == "X" and str(e.get("name", "")).startswith("generate_call_"))
-  print("host-timed calls (ms):", ", ".join(f"{m * 1e3:.2f}" for m in marks))
-  summarise(device_kernel_events(events), calls, args.top)
+  kernels = device_kernel_events(events)
+  kernel_ids = {id(e) for e in kernels}
+  host = [e for e in events if e.get("ph") == "X" and id(e) not in kernel_ids and e.get("dur", 0) > 0]
+  for name in phases:
+    calls = sorted((e["ts"], e["ts"] + e["dur"]) for e in events
+                   if e.get("ph") == "X" and str(e.get("name", "")).startswith(f"{name}_call_"))
+    print(f"\n## {name}: host-timed calls (ms):", ", ".join(f"{m * 1e3:.2f}" for m in marks[name]))
+    summarise(kernels, calls, args.top, title=f"{name} call")
+    if calls:  # what the host does during the last call (nested events: each row is one span, longest first)
+      lo, hi = calls[-1]
+      spans = sorted((e for e in host if lo <= e["ts"] < hi), key=lambda e: -e["dur"])[:args.top]
+      print(f"\n| host event in {name} call {len(calls) - 1} (longest {args.top}) | starts at ms | ms |")
+      print("|---|---:|---:|")
+      for e in spans:
+        print(f"| {str(e['name'])[:90]} | {(e['ts'] - lo) / 1e3:.2f} | {e['dur'] / 1e3:.2f} |")
 
 
 if __name__ == "__main__":

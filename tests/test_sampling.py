@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import torch
+from flax import nnx
 from transformers import Qwen2VLConfig as HFConfig
 from transformers import Qwen2VLForConditionalGeneration
 from transformers.generation.logits_process import (TemperatureLogitsWarper, TopKLogitsWarper,
@@ -15,7 +16,10 @@ from endovla_jax.data.prompts import PROMPT_TYPES, prompt_text
 from endovla_jax.model import processor as proc
 from endovla_jax.model import sampling
 from endovla_jax.model.batch import model_batch
+from endovla_jax.model.config import SINGLE_ROW_MATMULS, Qwen2VLConfig
 from endovla_jax.model.hf_io import load_pretrained
+from endovla_jax.model.layers import single_row_matmul
+from endovla_jax.model.qwen2vl import Qwen2VL
 from endovla_jax.model.tokenizer import TINY_VOCAB_SIZE, build_tiny_tokenizer, save_tiny_tokenizer
 from endovla_jax.policy import Policy
 from endovla_jax.rl import grammar
@@ -111,6 +115,37 @@ def test_greedy_matches_transformers_generate(checkpoint, model, processor):
   np.testing.assert_array_equal(ours[:, :ref.shape[1]], ref)
   assert (ours[:, ref.shape[1]:] == cfg.pad_token_id).all()  # transformers stops once every row is done
   assert len(np.unique(ours)) > 5  # the random model is not degenerate
+
+
+@pytest.mark.parametrize("form", SINGLE_ROW_MATMULS)
+def test_batch_one_greedy_matches_transformers_for_each_single_row_matmul(checkpoint, model, processor, form):
+  """At batch 1 every decode-step projection takes `single_row_matmul` (layers.single_row_matmul)."""
+  _, hf = checkpoint
+  cfg = model.cfg.replace(single_row_matmul=form)
+  rs = np.random.RandomState(1)
+  collated = processor.collate([processor.encode([rs.randint(0, 256, (56, 84, 3), dtype=np.uint8)],
+                                                 INSTRUCTIONS[1])], padding_side="left")
+  graphdef = nnx.split(nnx.eval_shape(lambda: Qwen2VL(cfg, rngs=nnx.Rngs(0))))[0]
+  out = sampling.generate((graphdef, nnx.state(model)), model_batch(collated, cfg), jax.random.key(0),
+                          sampling.SamplingConfig(max_new_tokens=NEW_TOKENS, temperature=0.0))
+  with torch.no_grad():
+    ref = hf.generate(**_torch_inputs(collated, cfg.image_token_id), max_new_tokens=NEW_TOKENS, do_sample=False,
+                      eos_token_id=list(cfg.eos_token_ids), pad_token_id=cfg.pad_token_id)
+  ref = ref[:, collated["input_ids"].shape[1]:].numpy()
+  np.testing.assert_array_equal(np.asarray(out.tokens_bn)[:, :ref.shape[1]], ref)
+
+
+def test_single_row_matmul_forms_agree():
+  rng = np.random.default_rng(0)
+  w = jnp.asarray(rng.standard_normal((48, 24)), jnp.float32)
+  for shape in ((48,), (1, 48), (1, 1, 48)):
+    x = jnp.asarray(rng.standard_normal(shape), jnp.float32)
+    for form in SINGLE_ROW_MATMULS:
+      y = jax.jit(single_row_matmul, static_argnums=2)(x, w, form)
+      assert y.shape == shape[:-1] + (24,)
+      np.testing.assert_allclose(np.asarray(y), np.asarray(x) @ np.asarray(w), rtol=1e-5, atol=1e-5)
+  with pytest.raises(ValueError, match="single_row_matmul='rows3'"):
+    Qwen2VLConfig(single_row_matmul="rows3")
 
 
 def _reference_logits(hf, collated, tokens_bn, mask_bn, image_token_id):

@@ -14,6 +14,7 @@ from typing import Any
 import jax.numpy as jnp
 
 ATTENTION_IMPLS = ("xla", "cudnn")
+SINGLE_ROW_MATMULS = ("plain", "rows2", "rows2_opaque")  # how Linear multiplies one row: layers.single_row_matmul
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
 
@@ -91,12 +92,17 @@ class Qwen2VLConfig:
   # softmax, any backend) or "cudnn" (fused flash attention, NVIDIA GPUs, bf16/fp16). Single-token decode steps
   # always use the XLA form: one query row gains nothing from a fused kernel.
   attention: str = "xla"
+  # How the decoder's projections multiply a single row (batch-1 decode): SINGLE_ROW_MATMULS. "rows2"
+  # keeps XLA GPU from strength-reducing them into a materialised product (benchmarks/gemv_forms.py).
+  single_row_matmul: str = "rows2"
 
   def __post_init__(self):
     as_jnp_dtype(self.dtype)
     as_jnp_dtype(self.param_dtype)
     if self.attention not in ATTENTION_IMPLS:
       raise ValueError(f"attention={self.attention!r}; expected one of {ATTENTION_IMPLS}")
+    if self.single_row_matmul not in SINGLE_ROW_MATMULS:
+      raise ValueError(f"single_row_matmul={self.single_row_matmul!r}; expected one of {SINGLE_ROW_MATMULS}")
     if self.attention == "cudnn" and self.dtype == "float32":
       raise ValueError("attention='cudnn' needs a bfloat16 or float16 compute dtype (cuDNN's fused attention has "
                        "no fp32 kernel); got dtype='float32'")

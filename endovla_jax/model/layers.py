@@ -8,10 +8,13 @@ LoRA is switched on, and base weights stay `nnx.Param` while adapters are `nnx.L
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from endovla_jax.model.config import SINGLE_ROW_MATMULS
 from endovla_jax.sharding import constrain
 
 Array = jax.Array
@@ -42,14 +45,38 @@ class LoRA(nnx.Module):
     return (x @ a) @ b * jnp.asarray(self.scale, x.dtype)
 
 
+# How `Linear` writes a product whose input is a single row (a batch-1 decode step), `Qwen2VLConfig.single_row_matmul`:
+#   plain         x @ W. On GPUs XLA's dot strength reduction rewrites a vector x matrix dot under ~1e7 elements into
+#                 a broadcast multiply that materialises the whole (in, out) product in HBM plus a reduction.
+#   rows2         x padded with a zero row: a (2, in) operand is no vector, so the dot stays a GEMM; row 0 is kept.
+#   rows2_opaque  the same behind an optimization barrier, so no simplification can see the zero row.
+# Measured in benchmarks/gemv_forms.py and benchmarks/latency.py (--single-row-matmul).
+
+
+def single_row_matmul(x: Array, w: Array, form: str) -> Array:
+  """x (..., in) @ w (in, out) for an x of one row in total, written as `form` (SINGLE_ROW_MATMULS)."""
+  if form == "plain":
+    return x @ w
+  x_2i = jnp.concatenate([x.reshape(1, -1), jnp.zeros((1, x.shape[-1]), x.dtype)], axis=0)
+  if form == "rows2_opaque":
+    x_2i = jax.lax.optimization_barrier(x_2i)
+  elif form != "rows2":
+    raise ValueError(f"single-row matmul form {form!r}; expected one of {SINGLE_ROW_MATMULS}")
+  return (x_2i @ w)[0].reshape(*x.shape[:-1], w.shape[-1])
+
+
 class Linear(nnx.Module):
-  """y = x W + b with kernel (in, out); compute in `dtype`, store in `param_dtype`; optional LoRA adapter."""
+  """y = x W + b with kernel (in, out); compute in `dtype`, store in `param_dtype`; optional LoRA adapter.
+  `single_row`: how a one-row input is multiplied (SINGLE_ROW_MATMULS; static, part of the graph definition)."""
 
   def __init__(self, in_features: int, out_features: int, *, use_bias: bool = True, dtype=jnp.float32,
-               param_dtype=jnp.float32, rngs: nnx.Rngs, init_std: float = 0.02):
+               param_dtype=jnp.float32, rngs: nnx.Rngs, init_std: float = 0.02, single_row: str = "plain"):
+    if single_row not in SINGLE_ROW_MATMULS:
+      raise ValueError(f"Linear: single_row={single_row!r}; expected one of {SINGLE_ROW_MATMULS}")
     self.in_features = in_features
     self.out_features = out_features
     self.dtype = dtype
+    self.single_row = single_row
     self.kernel = nnx.Param(init_std * jax.random.normal(rngs.params(), (in_features, out_features), param_dtype))
     self.bias = nnx.Param(jnp.zeros((out_features,), param_dtype)) if use_bias else None
     # Declared data (not static) so `endovla_jax.model.lora.apply_lora` can attach a LoRA module later.
@@ -57,7 +84,8 @@ class Linear(nnx.Module):
 
   def __call__(self, x: Array) -> Array:
     x = x.astype(self.dtype)
-    y = x @ self.kernel[...].astype(self.dtype)
+    w = self.kernel[...].astype(self.dtype)
+    y = single_row_matmul(x, w, self.single_row) if math.prod(x.shape[:-1]) == 1 else x @ w
     if self.bias is not None:
       y = y + self.bias[...].astype(self.dtype)
     if self.lora is not None and self.lora.enabled:

@@ -65,9 +65,10 @@ class Qwen2VL(nnx.Module):
     dtype, param_dtype = cfg.compute_dtype, cfg.weight_dtype
     self.visual = VisionTower(cfg.vision, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=cfg.attention)
     self.language_model = TextModel(cfg.text, dtype=dtype, param_dtype=param_dtype, rngs=rngs,
-                                   attention=cfg.attention)
+                                   attention=cfg.attention, single_row=cfg.single_row_matmul)
     self.lm_head = None if cfg.tie_word_embeddings else Linear(
-        cfg.text.hidden_size, cfg.text.vocab_size, use_bias=False, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+        cfg.text.hidden_size, cfg.text.vocab_size, use_bias=False, dtype=dtype, param_dtype=param_dtype, rngs=rngs,
+        single_row=cfg.single_row_matmul)
 
   def encode_images(self, pixel_values_np: Array, image_pos_hw_n2: Array, image_segment_n: Array) -> Array:
     """Patches (N, 1176) or (I, P, 1176) -> merged visual tokens (N / merge^2, D) in the compute dtype."""

@@ -324,9 +324,10 @@ def _uniform_image_count(batch: dict[str, Any]) -> int:
   return len(sizes)
 
 
-def _encode_images(model: nnx.Module, arrays: dict[str, Array], n_images: int) -> Array:
+def encode_images(model: nnx.Module, arrays: dict[str, Array], n_images: int) -> Array:
   """Visual tokens (M, D). Same-size images run as a batch of per-image towers (attention cost N_i^2 each)
-  rather than one block-diagonal N^2 attention over the whole batch, which is quadratic in the batch size."""
+  rather than one block-diagonal N^2 attention over the whole batch, which is quadratic in the batch size.
+  `n_images`: how many images of one size the patches hold (0: sizes differ, the packed layout)."""
   px_nf, pos_n2, seg_n = arrays["pixel_values_np"], arrays["image_pos_hw_n2"], arrays["image_segment_n"]
   if not n_images:
     return model.encode_images(px_nf, pos_n2, seg_n)
@@ -351,7 +352,7 @@ def _generate_fn(graphdef: nnx.GraphDef, treedef: Any, config: SamplingConfig,
     # Later tokens continue after the prompt's largest position: pos = n_valid + delta + j (transformers).
     delta_b = jnp.max(pos_3bt, axis=(0, 2)) + 1 - jnp.sum(mask_bt, axis=1)
     cache = init_cache(cfg.text, b, t + decode_steps(config), dtype=cfg.compute_dtype, rope_delta_b=delta_b)
-    image_embeds_md = _encode_images(model, arrays, n_images) if "pixel_values_np" in arrays else None
+    image_embeds_md = encode_images(model, arrays, n_images) if "pixel_values_np" in arrays else None
     x_btd = model.embed(ids_bt, image_embeds_md)
     hidden_btd, cache = model.decode(x_btd, mask_bt, pos_3bt, kv_cache=cache, cache_index=0)
     logits0_bv = model.logits(hidden_btd[:, -1])

@@ -51,11 +51,12 @@ def attend(q_btnk: Array, k_bsmk: Array, v_bsmk: Array, allowed_bts: Array, impl
 
 class Attention(nnx.Module):
 
-  def __init__(self, cfg: TextConfig, *, dtype, param_dtype, rngs: nnx.Rngs, attention: str = "xla"):
+  def __init__(self, cfg: TextConfig, *, dtype, param_dtype, rngs: nnx.Rngs, attention: str = "xla",
+               single_row: str = "plain"):
     d, hd = cfg.hidden_size, cfg.head_dim
     self.attention = attention
     self.num_heads, self.num_kv_heads, self.head_dim = cfg.num_heads, cfg.num_kv_heads, hd
-    kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+    kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs, single_row=single_row)
     self.q_proj = Linear(d, cfg.num_heads * hd, **kw)
     self.k_proj = Linear(d, cfg.num_kv_heads * hd, **kw)
     self.v_proj = Linear(d, cfg.num_kv_heads * hd, **kw)
@@ -75,8 +76,8 @@ class Attention(nnx.Module):
 
 class Mlp(nnx.Module):
 
-  def __init__(self, cfg: TextConfig, *, dtype, param_dtype, rngs: nnx.Rngs):
-    kw = dict(use_bias=False, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+  def __init__(self, cfg: TextConfig, *, dtype, param_dtype, rngs: nnx.Rngs, single_row: str = "plain"):
+    kw = dict(use_bias=False, dtype=dtype, param_dtype=param_dtype, rngs=rngs, single_row=single_row)
     self.gate_proj = Linear(cfg.hidden_size, cfg.intermediate_size, **kw)
     self.up_proj = Linear(cfg.hidden_size, cfg.intermediate_size, **kw)
     self.down_proj = Linear(cfg.intermediate_size, cfg.hidden_size, **kw)
@@ -88,23 +89,26 @@ class Mlp(nnx.Module):
 
 class DecoderLayer(nnx.Module):
 
-  def __init__(self, cfg: TextConfig, *, dtype, param_dtype, rngs: nnx.Rngs, attention: str = "xla"):
+  def __init__(self, cfg: TextConfig, *, dtype, param_dtype, rngs: nnx.Rngs, attention: str = "xla",
+               single_row: str = "plain"):
     self.input_layernorm = RMSNorm(cfg.hidden_size, eps=cfg.rms_norm_eps, param_dtype=param_dtype)
     self.post_attention_layernorm = RMSNorm(cfg.hidden_size, eps=cfg.rms_norm_eps, param_dtype=param_dtype)
-    self.self_attn = Attention(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=attention)
-    self.mlp = Mlp(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+    self.self_attn = Attention(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=attention,
+                               single_row=single_row)
+    self.mlp = Mlp(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, single_row=single_row)
 
 
 class TextModel(nnx.Module):
   """Token embedding, decoder layers and final norm (transformers' `Qwen2VLTextModel`)."""
 
   def __init__(self, cfg: TextConfig, *, dtype=jnp.float32, param_dtype=jnp.float32, rngs: nnx.Rngs,
-               attention: str = "xla"):
+               attention: str = "xla", single_row: str = "plain"):
+    """`single_row`: how the projections multiply a one-row input (`Qwen2VLConfig.single_row_matmul`)."""
     self.cfg = cfg
     self.dtype = dtype
     self.embed_tokens = Embed(cfg.vocab_size, cfg.hidden_size, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
-    self.layers = nnx.List([DecoderLayer(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=attention)
-                            for _ in range(cfg.num_layers)])
+    self.layers = nnx.List([DecoderLayer(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=attention,
+                                         single_row=single_row) for _ in range(cfg.num_layers)])
     self.norm = RMSNorm(cfg.hidden_size, eps=cfg.rms_norm_eps, param_dtype=param_dtype)
 
   def __call__(self, x_btd: Array, position_ids_3bt: Array, attention_mask_bt: Array,
