@@ -283,7 +283,8 @@ def put(tree: Any, shardings: Any) -> Any:
 
 def put_batch(batch: Mapping[str, Any], plan: ShardingPlan | None) -> dict[str, jax.Array]:
   """A host batch as committed device arrays: split by rows over `plan`'s mesh, or on the default device."""
-  return plan.put_batch(batch) if plan is not None else {k: jax.device_put(v) for k, v in batch.items()}
+  # One device_put for the whole dict: the host-to-device copies are issued together, not one call each.
+  return plan.put_batch(batch) if plan is not None else jax.device_put(dict(batch))
 
 
 def to_host(x: Any) -> Any:
