@@ -13,6 +13,9 @@
 # / 0.018, ViT 128 wide 48.0 / 30.5 / 0.055, 112 px frames 52.7 / 48.8 / 0.094, against 67.0 / 60.9 / 0.138. With the
 # GT box drawn on the frames the 1e-3 recipe reached 89.3 / 87.8 / 0.516: the box read-out is learned, finding the polyp
 # is not.
+# At 5e-4 (session 7, default init): 5000 steps 55.6 / 38.7 / 0.074 (the longer cosine is worse, not better); 3 decoder
+# layers (model.tiny_layers=3, 8.6 vs 11.9 it/s, ~10 min from empty caches) 76.0 / 71.7 / 0.232, i.e. no gain;
+# data.augment=flips 71.3 / 68.1 / 0.241, and with model.tiny_seed=1 65.6 / 57.4 / 0.104 (without: 73.1 / 68.5 / 0.181).
 # Its processor feeds the model 224x224 frames (max_pixels), so its simulator data is rendered at 224x224 (3x less
 # generation time than the paper's 400x400; labels, FR and boxes scale).
 sft: {lr: 5.0e-4, schedule: cosine, warmup_steps: 100, batch_size: 2, epochs: 1.0, max_steps: 4000, weight_decay: 0.01, trainable: full}
