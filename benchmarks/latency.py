@@ -44,7 +44,7 @@ from endovla_jax.data.prompts import prompt_text  # noqa: E402
 from endovla_jax.model import config as model_config  # noqa: E402
 from endovla_jax.model import processor as proc  # noqa: E402
 from endovla_jax.model import sampling  # noqa: E402
-from endovla_jax.model.qwen2vl import Qwen2VL, image_inputs, random_model  # noqa: E402
+from endovla_jax.model.qwen2vl import graph_def, image_inputs, random_model  # noqa: E402
 from endovla_jax.model.rope import get_rope_index  # noqa: E402
 
 FRAME = 400
@@ -147,10 +147,6 @@ def jax_model(cfg: model_config.Qwen2VLConfig):
   return nnx.split(random_model(cfg))
 
 
-def graphdef_for(cfg: model_config.Qwen2VLConfig) -> nnx.GraphDef:
-  return nnx.split(nnx.eval_shape(lambda: Qwen2VL(cfg, rngs=nnx.Rngs(0))))[0]
-
-
 def exact_tokens_config(new_tokens: int, interval: int) -> sampling.SamplingConfig:
   """Greedy, exactly `new_tokens` per row (EOS banned before), as every timed case runs."""
   return sampling.SamplingConfig(max_new_tokens=new_tokens, min_new_tokens=new_tokens, temperature=0.0,
@@ -190,7 +186,7 @@ def phase_fns(model, batch_np: dict) -> tuple[dict, object]:
   frame) and the decoder prefill alone (no cache, last hidden state), each jitted and taking the model state."""
   graphdef, state = model
   b = {k: jax.device_put(v) for k, v in batch_np.items()}
-  n_images = len(batch_np["image_grid_thw"])
+  n_images = sampling.uniform_image_count(batch_np)
   vision = jax.jit(lambda st: sampling.encode_images(nnx.merge(graphdef, st), b, n_images))
   embeds = vision(state)
 
@@ -337,7 +333,7 @@ def main(argv: list[str] | None = None) -> None:
     batches = {case: build_batch(cfg, ids_t, frame_grid, case.batch) for case in cases}  # host arrays, built once
     for variant in variants:
       # Same weights under another graph definition: only the attention kernel / single-row matmul differ.
-      vmodel = (graphdef_for(cfg.replace(attention=variant.attention, single_row_matmul=variant.single_row)),
+      vmodel = (graph_def(cfg.replace(attention=variant.attention, single_row_matmul=variant.single_row)),
                 model[1])
       for case in cases:
         try:

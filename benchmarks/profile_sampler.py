@@ -35,6 +35,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import latency as L  # noqa: E402
 
 from endovla_jax.model import processor as proc  # noqa: E402
+from endovla_jax.model.config import SINGLE_ROW_MATMULS, Qwen2VLConfig  # noqa: E402
 from endovla_jax.model import sampling  # noqa: E402
 
 
@@ -59,29 +60,20 @@ def device_kernel_events(events: list[dict]) -> list[dict]:
   return [e for e in events if e.get("ph") == "X" and e.get("pid") in device_pids and e.get("dur", 0) > 0]
 
 
-def busy_us(intervals: list[tuple[float, float]]) -> float:
-  """Length of the union of [start, end) intervals."""
-  total, end = 0.0, -np.inf
-  for s, e in sorted(intervals):
+def timeline(intervals: list[tuple[float, float]], lo: float) -> tuple[float, float, list[tuple[float, float]]]:
+  """One walk over [start, end) kernel intervals of a call starting at `lo`: (device busy time = length of their
+  union, idle time from `lo` to the first kernel, [(offset from lo, length)] of the idle gaps between kernels,
+  longest first), all in us."""
+  if not intervals:
+    return 0.0, 0.0, []
+  intervals = sorted(intervals)
+  gaps, end = [], intervals[0][1]
+  for s, e in intervals[1:]:
     if s > end:
-      total += e - s
-      end = e
-    elif e > end:
-      total += e - end
-      end = e
-  return total
-
-
-def idle_gaps(intervals: list[tuple[float, float]], lo: float) -> tuple[float, list[tuple[float, float]]]:
-  """(device idle time from `lo` to the first kernel, [(offset from lo, length)] of the idle gaps between
-  kernels, longest first), all in us."""
-  gaps, end = [], None
-  for s, e in sorted(intervals):
-    if end is not None and s > end:
       gaps.append((end - lo, s - end))
-    end = e if end is None else max(end, e)
-  lead = min(s for s, _ in intervals) - lo if intervals else 0.0
-  return lead, sorted(gaps, key=lambda g: -g[1])
+    end = max(end, e)
+  busy = end - intervals[0][0] - sum(g for _, g in gaps)
+  return busy, intervals[0][0] - lo, sorted(gaps, key=lambda g: -g[1])
 
 
 def summarise(kernels: list[dict], calls: list[tuple[float, float]], top: int, title: str = "call") -> None:
@@ -89,8 +81,8 @@ def summarise(kernels: list[dict], calls: list[tuple[float, float]], top: int, t
   for lo, hi in calls:
     ks = [e for e in kernels if lo <= e["ts"] < hi]
     spans = [(e["ts"], e["ts"] + e["dur"]) for e in ks]
-    lead, gaps = idle_gaps(spans, lo)
-    per_call.append((hi - lo, busy_us(spans), len(ks), lead, gaps))
+    busy, lead, gaps = timeline(spans, lo)
+    per_call.append((hi - lo, busy, len(ks), lead, gaps))
   print(f"\n| {title} | wall ms | device busy ms | busy / wall | kernels | idle before 1st kernel ms | "
         "idle between kernels ms | longest gaps (at ms: ms) |")
   print("|---:|---:|---:|---:|---:|---:|---:|---|")
@@ -117,7 +109,8 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--new-tokens", type=int, default=20)
   ap.add_argument("--attention", default="xla")
   ap.add_argument("--exit-check-interval", type=int, default=0)
-  ap.add_argument("--single-row-matmul", default="rows2", help="Qwen2VLConfig.single_row_matmul")
+  ap.add_argument("--single-row-matmul", default=Qwen2VLConfig.single_row_matmul,
+                  help=f"Qwen2VLConfig.single_row_matmul: {', '.join(SINGLE_ROW_MATMULS)}")
   ap.add_argument("--phases", action="store_true", help="also trace the vision tower and the prefill alone")
   ap.add_argument("--calls", type=int, default=3)
   ap.add_argument("--top", type=int, default=25)

@@ -19,7 +19,7 @@ from endovla_jax.model.batch import model_batch
 from endovla_jax.model.config import SINGLE_ROW_MATMULS, Qwen2VLConfig
 from endovla_jax.model.hf_io import load_pretrained
 from endovla_jax.model.layers import single_row_matmul
-from endovla_jax.model.qwen2vl import Qwen2VL
+from endovla_jax.model.qwen2vl import graph_def
 from endovla_jax.model.tokenizer import TINY_VOCAB_SIZE, build_tiny_tokenizer, save_tiny_tokenizer
 from endovla_jax.policy import Policy
 from endovla_jax.rl import grammar
@@ -125,8 +125,7 @@ def test_batch_one_greedy_matches_transformers_for_each_single_row_matmul(checkp
   rs = np.random.RandomState(1)
   collated = processor.collate([processor.encode([rs.randint(0, 256, (56, 84, 3), dtype=np.uint8)],
                                                  INSTRUCTIONS[1])], padding_side="left")
-  graphdef = nnx.split(nnx.eval_shape(lambda: Qwen2VL(cfg, rngs=nnx.Rngs(0))))[0]
-  out = sampling.generate((graphdef, nnx.state(model)), model_batch(collated, cfg), jax.random.key(0),
+  out = sampling.generate((graph_def(cfg), nnx.state(model)), model_batch(collated, cfg), jax.random.key(0),
                           sampling.SamplingConfig(max_new_tokens=NEW_TOKENS, temperature=0.0))
   with torch.no_grad():
     ref = hf.generate(**_torch_inputs(collated, cfg.image_token_id), max_new_tokens=NEW_TOKENS, do_sample=False,

@@ -45,16 +45,14 @@ class LoRA(nnx.Module):
     return (x @ a) @ b * jnp.asarray(self.scale, x.dtype)
 
 
-# How `Linear` writes a product whose input is a single row (a batch-1 decode step), `Qwen2VLConfig.single_row_matmul`:
-#   plain         x @ W. On GPUs XLA's dot strength reduction rewrites a vector x matrix dot under ~1e7 elements into
-#                 a broadcast multiply that materialises the whole (in, out) product in HBM plus a reduction.
-#   rows2         x padded with a zero row: a (2, in) operand is no vector, so the dot stays a GEMM; row 0 is kept.
-#   rows2_opaque  the same behind an optimization barrier, so no simplification can see the zero row.
-# Measured in benchmarks/gemv_forms.py and benchmarks/latency.py (--single-row-matmul).
-
-
 def single_row_matmul(x: Array, w: Array, form: str) -> Array:
-  """x (..., in) @ w (in, out) for an x of one row in total, written as `form` (SINGLE_ROW_MATMULS)."""
+  """x (..., in) @ w (in, out) for an x of one row in total (a batch-1 decode step), written as `form`
+  (`Qwen2VLConfig.single_row_matmul`; measured in benchmarks/gemv_forms.py and latency.py --single-row-matmul):
+    plain         x @ w. On GPUs XLA's dot strength reduction rewrites a vector x matrix dot under ~1e7 elements
+                  into a broadcast multiply that materialises the whole (in, out) product in HBM plus a reduction.
+    rows2         x padded with a zero row: a (2, in) operand is no vector, so the dot stays a GEMM; row 0 is kept.
+    rows2_opaque  the same behind an optimization barrier, so no simplification can see the zero row.
+  """
   if form == "plain":
     return x @ w
   x_2i = jnp.concatenate([x.reshape(1, -1), jnp.zeros((1, x.shape[-1]), x.dtype)], axis=0)

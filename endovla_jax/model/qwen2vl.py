@@ -143,6 +143,12 @@ def image_inputs(image_grid_thw: np.ndarray, spatial_merge_size: int = 2, num_pa
   return {"image_pos_hw_n2": pos, "image_segment_n": seg}
 
 
+def graph_def(cfg: Qwen2VLConfig) -> nnx.GraphDef:
+  """The graph definition of a `Qwen2VL` for `cfg`, built without weights: merge it with the state of another
+  model of the same shapes to run those weights under other static settings (attention, single-row matmul)."""
+  return nnx.split(nnx.eval_shape(lambda: Qwen2VL(cfg, rngs=nnx.Rngs(0))))[0]
+
+
 def random_model(cfg: Qwen2VLConfig, *, seed: int = 0, std: float = 0.02) -> Qwen2VL:
   """A `Qwen2VL` whose every parameter is drawn N(0, std) on the device, one jitted draw per distinct shape: the
   fast way to get real-shape weights for speed measurements (the module's own init, jitted, compiles for minutes

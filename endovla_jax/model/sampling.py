@@ -284,7 +284,7 @@ class Sampler:
       leaves, treedef = jax.tree.flatten(state)
       if treedef != self._treedef:
         raise ValueError("Sampler: `state` does not have the structure of the model the sampler was built with")
-    return self._fn(leaves, _device_arrays(batch, self.plan), key, constraint, _uniform_image_count(batch))
+    return self._fn(leaves, _device_arrays(batch, self.plan), key, constraint, uniform_image_count(batch))
 
 
 def generate(model: nnx.Module | tuple[nnx.GraphDef, nnx.State], batch: dict[str, Any], key: Array,
@@ -306,7 +306,7 @@ def _device_arrays(batch: dict[str, Any], plan: sharding.ShardingPlan | None = N
   return sharding.put_batch({k: batch[k] for k in _BATCH_KEYS if batch.get(k) is not None}, plan)
 
 
-def _uniform_image_count(batch: dict[str, Any]) -> int:
+def uniform_image_count(batch: dict[str, Any]) -> int:
   """Number of images when all have the same patch count and none are padding, else 0 (static, host side).
 
   Read from the host `image_grid_thw` when given, else from `image_segment_n` (a device array is fetched)."""
