@@ -7,7 +7,7 @@
 #   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|3|4|5 # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
-#            5: XLA's GEMM choice (cuBLAS fallback on / off) at 2B batch 64 and 1
+#            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -62,14 +62,20 @@ case $part in
     run profile_2b_b1 200 python benchmarks/profile_sampler.py --size 2b --batch 1 --new-tokens 20 \
       --attention cudnn --phases --tokenizer "$tok" --out /tmp/trace_2b_b1 ;;
   5)
-    # Session 7's next experiment (not yet run): at batch 64 ~45 ms of the 2B call are elementwise passes over the
-    # prefill activations that cuBLAS GEMMs cannot fuse (quick_gelu, silu(gate) * up). Triton GEMMs fuse such
-    # producers; `--xla_gpu_cublas_fallback=false` keeps XLA from swapping them back for cuBLAS. Default first.
-    run latency_2b_default 120 python benchmarks/latency.py --sizes 2b --skip-torch --cases 64x20,1x20 \
-      --attention cudnn --exit-check-interval 0 --repeats 3 --tokenizer "$tok"
-    XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_cublas_fallback=false" \
-      run latency_2b_no_cublas_fallback 120 python benchmarks/latency.py --sizes 2b --skip-torch --cases 64x20,1x20 \
-      --attention cudnn --exit-check-interval 0 --repeats 3 --tokenizer "$tok" ;;
+    # Session 8 (H100): the Triton variants are slower at batch 64 (183 vs 207 frames/s) and equal at batch 1, so
+    # XLA's default stays. Why it was tried: at batch 64 ~45 ms of the 2B call are elementwise passes over the prefill
+    # activations that cuBLAS GEMMs cannot fuse (quick_gelu, silu(gate) * up). Triton GEMMs fuse such producers;
+    # `--xla_gpu_cublas_fallback=false` keeps XLA from swapping them back for cuBLAS, `--xla_gpu_triton_gemm_any`
+    # lets every GEMM be a Triton candidate.
+    for variant in ${PART5_VARIANTS:-default no_cublas_fallback triton_gemm_any}; do
+      case $variant in
+        default) flags="" ;;
+        no_cublas_fallback) flags="--xla_gpu_cublas_fallback=false" ;;
+        triton_gemm_any) flags="--xla_gpu_cublas_fallback=false --xla_gpu_triton_gemm_any=true" ;;
+      esac
+      XLA_FLAGS="${XLA_FLAGS:-}${flags:+ $flags}" run latency_2b_$variant 130 python benchmarks/latency.py --sizes 2b \
+        --skip-torch --cases 64x20,1x20,1x6 --attention cudnn --exit-check-interval 0 --repeats 3 --tokenizer "$tok"
+    done ;;
   *) echo "part must be 1, 2, 3, 4 or 5"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
