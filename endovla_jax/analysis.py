@@ -12,6 +12,7 @@ from endovla_jax.train.run_dir import read_metrics
 
 RL_CURVES = ("reward/total", "reward/iou", "reward/ma", "reward/format", "kl", "completion_length")
 SFT_CURVES = ("loss", "lr", "grad_norm")
+VISION_WARMUP_CURVES = ("loss", "iou", "lr")
 
 
 def load_runs(paths: Iterable[str | os.PathLike]) -> dict[str, list[dict]]:

@@ -124,6 +124,7 @@ def test_sweep_of_two_tiny_runs_produces_the_table(dataset_dir, tmp_path):
   env = dict(os.environ, PYTHONUNBUFFERED="1")
   cmd = [sys.executable, "-m", "endovla_jax.train", "-m", "--config-dir", str(REPO / "sweeps"),
          "+experiment=tiny_smoke", "data=jsonl", f"data.path={dataset_dir}", "sft.max_steps=1", "sft.batch_size=2",
+         "vision_warmup.steps=1", "vision_warmup.batch_size=2",
          "eval_batch_size=8", "progress=false", f"hydra.sweep.dir={tmp_path / 'sweep'}"]
   subprocess.run(cmd, check=True, cwd=tmp_path, env=env, timeout=900)
   subprocess.run([sys.executable, "-m", "endovla_jax.train.collect", str(tmp_path / "sweep"), "--table", "table2"],

@@ -16,8 +16,21 @@
 # At 5e-4 (session 7, default init): 5000 steps 55.6 / 38.7 / 0.074 (the longer cosine is worse, not better); 3 decoder
 # layers (model.tiny_layers=3, 8.6 vs 11.9 it/s, ~10 min from empty caches) 76.0 / 71.7 / 0.232, i.e. no gain;
 # data.augment=flips 71.3 / 68.1 / 0.241, and with model.tiny_seed=1 65.6 / 57.4 / 0.104 (without: 73.1 / 68.5 / 0.181).
+# Session 8: where the box error comes from. The model above fits its own training frames no better than the held-out
+# ones (IoU 0.26 vs 0.21): it underfits. Its vision tower is not the limit by capacity: the same 2-layer 64-wide
+# tower with a soft-argmax box head and an MSE loss (endovla_jax/train/grounding.py) localises the polyp to 6.5 px
+# (head IoU 0.53-0.57 held out) in 1000 steps of 8 frames, where SFT alone leaves the whole model at 24 px. Hence the
+# vision warm-up below (the stand-in for the pretrained tower the paper starts from), with the tower then frozen in
+# SFT (faster steps: 13.7 vs 9.1 it/s at 3 layers). Single runs, I_a PR / I_b PR / IoU: 2 decoder layers + warm-up
+# 86.0 / 76.7 / 0.227; 3 layers + warm-up 79.2 / 72.8 / 0.355 (tower trained on in SFT: 0.327; a 2000-step warm-up
+# 0.381). Tried without the warm-up and dropped: merge size 1 (256 visual tokens of 14 px) 75.6 / 70.6 / 0.182, a
+# 4-layer tower 71.7 / 72.4 / 0.164. With the tower solved, the decoder's read-out of positions as digits is the gap
+# to IoU 0.5 (per-token cross-entropy of the boxes' second digits is still ~2 nats, near uniform). The default as
+# committed (3 layers, 800 warm-up steps, lr 5e-4) from empty caches: 81.4 / 77.8 / 0.388 in 8 min 55 s; at lr 1e-3
+# (1000 warm-up steps) 84.6 / 79.9 / 0.295.
 # Its processor feeds the model 224x224 frames (max_pixels), so its simulator data is rendered at 224x224 (3x less
 # generation time than the paper's 400x400; labels, FR and boxes scale).
+vision_warmup: {steps: 800, lr: 1.0e-3, batch_size: 8, freeze: true}
 sft: {lr: 5.0e-4, schedule: cosine, warmup_steps: 100, batch_size: 2, epochs: 1.0, max_steps: 4000, weight_decay: 0.01, trainable: full}
 rft: {lr: 2.0e-4, schedule: constant, batch_size: 8, epochs: 1.0, max_steps: 60}
 data: {frame_size: 224}

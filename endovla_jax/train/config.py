@@ -10,6 +10,7 @@ start-up rather than a silent default. The tree:
   prompt     ia | ib | id | mix (ia + ib, as the paper trains)
   lora       adapter rank / alpha / targets
   sft, rft   optimiser and schedule of each phase (paper values for real checkpoints; the tiny preset overrides them)
+  vision_warmup  box-regression warm-up of the vision tower before SFT (tiny preset: from-scratch towers)
   rl         GRPO: group size, sampling, clipping, KL, loss aggregation, reward weights
   mesh       device mesh (data / fsdp / tensor), logical-axis sharding rules, multi-host start-up
              (schema: `endovla_jax.sharding.MeshConfig`)
@@ -81,6 +82,17 @@ class OptimConfig:
 
 
 @dataclasses.dataclass
+class VisionWarmupConfig:
+  """Box-regression warm-up of the vision tower before SFT (endovla_jax.train.grounding): for models trained from
+  scratch (the tiny preset); real checkpoints arrive pretrained, so it is off by default."""
+  steps: int = 0                          # 0 = off
+  lr: float = 1e-3                        # AdamW, cosine decay
+  batch_size: int = 8                     # distinct training frames per step
+  weight_decay: float = 0.01
+  freeze: bool = True                     # sft.trainable=full: keep the warmed-up tower (not the merger) fixed
+
+
+@dataclasses.dataclass
 class RewardWeightsConfig:
   iou: float = 1.0
   ma: float = 1.0
@@ -126,6 +138,7 @@ class TrainConfig:
   data: DataConfig = field(default_factory=DataConfig)
   lora: LoRASettings = field(default_factory=LoRASettings)
   sft: OptimConfig = field(default_factory=OptimConfig)
+  vision_warmup: VisionWarmupConfig = field(default_factory=VisionWarmupConfig)
   rft: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-5, batch_size=4))
   rl: RLConfig = field(default_factory=RLConfig)
   mesh: MeshConfig = field(default_factory=MeshConfig)

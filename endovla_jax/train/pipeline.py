@@ -41,6 +41,7 @@ from endovla_jax.rl import grpo
 from endovla_jax.rl.grammar import build_grammar
 from endovla_jax.rl.rewards import RewardWeights, build_parser_tables, compute_rewards, parse_tokens
 from endovla_jax.sim.render import RENDER_VERSION
+from endovla_jax.train import grounding as G
 from endovla_jax.train import steps as S
 from endovla_jax.train.checkpoint import Checkpointer, key_from_json, key_to_json
 from endovla_jax.train.config import OptimConfig, TrainConfig
@@ -251,9 +252,119 @@ def _host_metrics(metrics: dict[str, jax.Array]) -> dict[str, float]:
 # SFT
 # ----------------------------------------------------------------------------------------------------------------
 
+def _supervised_loop(ctx: Context, phase: str, update, state: tuple, step: int, n_steps: int, it: EpochIterator,
+                     make_batch, ckpt: Checkpointer, row_of) -> tuple:
+  """The step loop SFT and the vision warm-up share: prefetched batches from `it`, one jitted `update` per step,
+  non-finite steps skipped and logged, a metrics row per `log_every` steps (`row_of(step, mean metrics, steps in
+  the window, seconds, skipped so far, iterator state)`), periodic and final checkpoints of (trainable, optimizer
+  state, RNG, iterator position). `state` = (trainable, opt_state, rng, frozen); returns its first three."""
+  cfg = ctx.cfg
+  trainable, opt_state, rng, frozen = state
+
+  def indices():
+    while True:
+      idx = next(it)
+      yield idx, dataclasses.replace(it.state)
+
+  progress = Progress(n_steps, step, phase.replace("_", " "), cfg.progress)
+  window: list[dict[str, float]] = []
+  t_last, skipped_total = time.time(), 0
+  stream = prefetch(lambda x: make_batch(x[0]), indices(), depth=4, workers=PREFETCH_WORKERS) \
+      if step < n_steps else iter(())
+  for (idx, state_after), batch in stream:
+    if step >= n_steps:
+      break
+    trainable, opt_state, rng, m = update(trainable, opt_state, rng, frozen, batch)
+    step += 1
+    m = _host_metrics(m)
+    if m["skipped"]:
+      skipped_total += 1
+      log.warning("%s step %d: non-finite loss/gradient (loss=%s, grad_norm=%s): update skipped, examples %s",
+                  phase, step, m["loss"], m["grad_norm"], idx.tolist())
+    window.append(m)
+    if step % cfg.log_every == 0 or step == n_steps:
+      dt, t_last = time.time() - t_last, time.time()
+      mean = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
+      ctx.metrics.write(phase, step, row_of(step, mean, len(window), dt, skipped_total, state_after))
+      window = []
+    progress.update({"loss": m["loss"]})
+    if cfg.checkpoint_every and step % cfg.checkpoint_every == 0:
+      _save(ckpt, step, trainable, opt_state, rng, state_after, jax.random.key(cfg.seed))
+  progress.close()
+  _save(ckpt, step, trainable, opt_state, rng, it.state, jax.random.key(cfg.seed), force=True)
+  ckpt.close()
+  return trainable, opt_state, rng
+
+
+def warm_up_vision(ctx: Context, model, examples: list[TrainExample]) -> None:
+  """`vision_warmup.steps` steps of the box-regression warm-up (endovla_jax.train.grounding) on the distinct
+  training frames; updates `model.visual` in place. Checkpointed and resumed like SFT (its own directory); a run
+  that resumes after the warm-up finished restores the warmed-up tower without training again."""
+  cfg, wcfg = ctx.cfg, ctx.cfg.vision_warmup
+  frames = G.FrameSet.from_examples(examples)
+  if len(frames) < wcfg.batch_size:
+    raise ValueError(f"vision_warmup: {len(frames)} training frames with a box, fewer than one batch of "
+                     f"{wcfg.batch_size}")
+  batcher = Batcher(ctx.processor, model.cfg, [examples[int(i)] for i in frames.example_index], with_answer=False,
+                    cache_bytes=_cache_bytes(cfg))
+  merge = model.cfg.vision.spatial_merge_size
+  make_batch = lambda idx: G.grounding_batch(batcher.batch(idx), batcher.examples, ctx.processor, merge)
+  grounding = G.GroundingModel(model.visual, model.cfg.vision.out_hidden_size, rngs=nnx.Rngs(cfg.seed))
+  graphdef, trainable, rng, frozen = nnx.split(grounding, nnx.Param, nnx.RngState, ...)
+  trainable, rng, frozen = ctx.plan.put_state((trainable, rng, frozen))
+  tx, sched = S.make_optimizer(wcfg.lr, "cosine", wcfg.steps, weight_decay=wcfg.weight_decay, grad_clip=0.0)
+  opt_state = ctx.plan.put_state(tx.init(trainable))
+  ckpt = Checkpointer(ctx.run_dir / "checkpoints" / "vision_warmup", keep=cfg.keep_checkpoints)
+  step, it_state = 0, IteratorState()
+  if cfg.resume and ckpt.latest_step() is not None:
+    trainable, opt_state, rng, meta = _restore(ckpt, trainable, opt_state, rng, ctx.plan)
+    step, it_state = int(meta["step"]), IteratorState(**meta["iterator"])
+    log.info("vision warm-up: resumed from step %d of %d", step, wcfg.steps)
+  if step < wcfg.steps:
+    log.info("vision warm-up: %d steps of %d frames (%d distinct training frames with a box)", wcfg.steps,
+             wcfg.batch_size, len(frames))
+  update = S.make_update_step(graphdef, tx, G.grounding_loss, ctx.plan)
+  it = EpochIterator(len(frames), wcfg.batch_size, cfg.seed, it_state)
+  row_of = lambda step, mean, n, dt, skipped, _: {
+      "loss": mean["loss"], "iou": mean["iou"], "grad_norm": mean["grad_norm"], "lr": float(sched(step - 1)),
+      "skipped": skipped, "samples_per_s": n * wcfg.batch_size / dt}
+  trainable, opt_state, rng = _supervised_loop(
+      ctx, "vision_warmup", update, (trainable, opt_state, rng, frozen), step, wcfg.steps, it,
+      lambda idx: to_device(make_batch(idx), keys=G.BATCH_KEYS, plan=ctx.plan), ckpt, row_of)
+  grounding = nnx.merge(graphdef, trainable, rng, frozen)
+  nnx.update(model.visual, nnx.state(grounding.visual))
+  held_out = held_out_grounding_iou(ctx, grounding, batcher.cfg, merge, wcfg.batch_size)
+  if held_out is not None:
+    ctx.metrics.write("vision_warmup_eval", wcfg.steps, {"iou": held_out})
+    log.info("vision warm-up: held-out box IoU of the warm-up head %.3f", held_out)
+
+
+def held_out_grounding_iou(ctx: Context, grounding, model_cfg, merge: int, batch_size: int) -> float | None:
+  """Mean IoU of the warm-up head's boxes on the eval split's frames (None without eval frames with a box)."""
+  examples = make_examples(ctx.eval.samples, "ia", target_names=ctx.cfg.target_names)
+  frames = G.FrameSet.from_examples(examples)
+  if not len(frames):
+    return None
+  batcher = Batcher(ctx.processor, model_cfg, [examples[int(i)] for i in frames.example_index], with_answer=False,
+                    cache_bytes=0)
+  graphdef, state = nnx.split(grounding)
+  predict = jax.jit(lambda st, b: G.centre_box_iou(nnx.merge(graphdef, st)(b), b["gt_box_b4"]))
+  ious = []
+  for start in range(0, len(frames), batch_size):
+    idx = np.arange(start, start + batch_size) % len(frames)  # wrap around: one static shape
+    n_real = min(batch_size, len(frames) - start)
+    batch = to_device(G.grounding_batch(batcher.batch(idx), batcher.examples, ctx.processor, merge),
+                      keys=G.BATCH_KEYS)
+    ious.append(np.asarray(predict(state, batch))[:n_real])
+  return float(np.mean(np.concatenate(ious)))
+
+
 def run_sft(ctx: Context, model) -> Any:
   cfg, opt = ctx.cfg, ctx.cfg.sft
   examples = train_examples(ctx)
+  warmed_up = cfg.vision_warmup.steps > 0
+  if warmed_up:
+    warm_up_vision(ctx, model, examples)
   batcher = Batcher(ctx.processor, model.cfg, examples, cache_bytes=_cache_bytes(cfg))
   n_steps = total_steps(opt, len(examples))
   if opt.trainable == "lora":
@@ -262,7 +373,7 @@ def run_sft(ctx: Context, model) -> Any:
       L.apply_lora(model, lcfg, nnx.Rngs(cfg.seed))
     filt = L.trainable_filter(lcfg)
   elif opt.trainable == "full":
-    filt = nnx.Param
+    filt = nnx.All(nnx.Param, nnx.Not(G.TOWER_FILTER)) if warmed_up and cfg.vision_warmup.freeze else nnx.Param
   else:
     raise ValueError(f"sft.trainable={opt.trainable!r}: expected 'lora' or 'full'")
   graphdef, trainable, rng, frozen = nnx.split(model, filt, nnx.RngState, ...)
@@ -282,42 +393,13 @@ def run_sft(ctx: Context, model) -> Any:
   update = S.make_update_step(graphdef, tx, S.sft_loss, ctx.plan)
   it = EpochIterator(len(examples), opt.batch_size, cfg.seed, it_state)
 
-  def indices():
-    while True:
-      idx = next(it)
-      yield idx, dataclasses.replace(it.state)
-
-  progress = Progress(n_steps, step, "sft", cfg.progress)
-  window: list[dict[str, float]] = []
-  t_last, skipped_total = time.time(), 0
-  stream = prefetch(lambda x: to_device(batcher.batch(x[0]), plan=ctx.plan), indices(), depth=4,
-                    workers=PREFETCH_WORKERS)
-  for (idx, state_after), batch in stream:
-    if step >= n_steps:
-      break
-    trainable, opt_state, rng, m = update(trainable, opt_state, rng, frozen, batch)
-    step += 1
-    m = _host_metrics(m)
-    if m["skipped"]:
-      skipped_total += 1
-      log.warning("sft step %d: non-finite loss/gradient (loss=%s, grad_norm=%s): update skipped, "
-                  "examples %s", step, m["loss"], m["grad_norm"], idx.tolist())
-    window.append(m)
-    if step % cfg.log_every == 0 or step == n_steps:
-      dt = time.time() - t_last
-      t_last = time.time()
-      mean = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
-      row = {"loss": mean["loss"], "grad_norm": mean["grad_norm"], "lr": float(sched(step - 1)),
-             "skipped": skipped_total, "samples_per_s": len(window) * opt.batch_size / dt,
-             "tokens_per_s": len(window) * opt.batch_size * batcher.seq_len / dt, "epoch": state_after.epoch}
-      ctx.metrics.write("sft", step, row)
-      window = []
-    progress.update({"loss": m["loss"]})
-    if cfg.checkpoint_every and step % cfg.checkpoint_every == 0:
-      _save(ckpt, step, trainable, opt_state, rng, state_after, jax.random.key(cfg.seed))
-  progress.close()
-  _save(ckpt, step, trainable, opt_state, rng, it.state, jax.random.key(cfg.seed), force=True)
-  ckpt.close()
+  def row_of(step, mean, n, dt, skipped, state_after):
+    return {"loss": mean["loss"], "grad_norm": mean["grad_norm"], "lr": float(sched(step - 1)),
+            "skipped": skipped, "samples_per_s": n * opt.batch_size / dt,
+            "tokens_per_s": n * opt.batch_size * batcher.seq_len / dt, "epoch": state_after.epoch}
+  trainable, opt_state, rng = _supervised_loop(
+      ctx, "sft", update, (trainable, opt_state, rng, frozen), step, n_steps, it,
+      lambda idx: to_device(batcher.batch(idx), plan=ctx.plan), ckpt, row_of)
   model = nnx.merge(graphdef, trainable, rng, frozen)
   export(ctx, model, "sft", opt.trainable)
   return model
@@ -576,12 +658,12 @@ def run(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
 
 
 def save_plots(ctx: Context, result: dict[str, Any]) -> None:
-  """Curves of the run as PNGs next to its metrics (reward curves for rft, loss for sft)."""
-  from endovla_jax.analysis import RL_CURVES, SFT_CURVES, load_runs, plot_curves
+  """Curves of the run as PNGs next to its metrics (reward curves for rft, loss for sft and the warm-up)."""
+  from endovla_jax.analysis import RL_CURVES, SFT_CURVES, VISION_WARMUP_CURVES, load_runs, plot_curves
   import matplotlib.pyplot as plt
   runs = load_runs([ctx.run_dir])
   phases = {r["phase"] for rows in runs.values() for r in rows}
-  for phase, keys in (("sft", SFT_CURVES), ("rft", RL_CURVES)):
+  for phase, keys in (("vision_warmup", VISION_WARMUP_CURVES), ("sft", SFT_CURVES), ("rft", RL_CURVES)):
     if phase in phases:
       fig = plot_curves(runs, keys, phase=phase, window=5)
       fig.savefig(ctx.run_dir / f"curves_{phase}.png", dpi=100)

@@ -1,0 +1,161 @@
+"""Vision warm-up: before SFT, a model trained from scratch teaches its vision tower to find the target with a
+box-regression head on the training frames' GT boxes.
+
+Why: the paper fine-tunes Qwen2-VL, whose vision tower arrives pretrained (grounding data included); the `tiny`
+preset starts from random weights, and SFT's cross-entropy on digit tokens reaches the tower only through the
+decoder. Measured in session 8 (PP, 224 px, the tiny preset's 2-layer 64-wide tower): trained through SFT alone the
+whole model localises the polyp to a median centre error of 24 px (I_b IoU 0.21); the same tower with this head
+reaches 6.5 px on the held-out frames in 1000 steps of 8 frames, and SFT from it (tower frozen, 3 decoder layers)
+reaches IoU 0.36-0.39 (conf/optim/tiny.yaml).
+
+The head is training-only: per merged visual token a score, a centre offset and a size; the box is the
+score-softmax-weighted mean over each image's tokens (a soft arg-max, so the tower has to say *which* token holds
+the target and where in it). Exported checkpoints are plain Qwen2-VL. Coordinates are fractions of the frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from endovla_jax.model.processor import Processor, image_grid_thw
+
+Array = jax.Array
+
+# The arrays a warm-up step takes (`grounding_batch`).
+BATCH_KEYS = ("pixel_values_np", "image_pos_hw_n2", "image_segment_n", "token_image_m", "token_xy_m2",
+              "token_cell_m2", "gt_box_b4")
+
+
+def TOWER_FILTER(path, _value) -> bool:  # noqa: N802 (an nnx filter, used like nnx.Param)
+  """The vision tower's own weights (patch embedding and ViT blocks), not the merger: what the warm-up trains and
+  `vision_warmup.freeze` keeps fixed in SFT."""
+  return len(path) > 1 and path[0] == "visual" and path[1] in ("patch_embed", "blocks")
+
+
+# Initial box of a token (offset 0) in grid cells: 1.6 cells wide/high, scaled by 0.8 cells per unit of the head.
+SIZE_BIAS_CELLS, SIZE_SCALE_CELLS = 1.6, 0.8
+
+
+class BoxHead(nnx.Module):
+  """Merged visual tokens (M, D) -> per token (score, dx, dy, w, h), in grid-cell units."""
+
+  def __init__(self, dim: int, *, rngs: nnx.Rngs):
+    self.proj = nnx.Linear(dim, 5, rngs=rngs)
+
+  def __call__(self, tokens_md: Array) -> Array:
+    return self.proj(tokens_md.astype(jnp.float32))
+
+
+class GroundingModel(nnx.Module):
+  """A model's vision tower (shared, not copied) and a box head: the module the warm-up trains."""
+
+  def __init__(self, visual: nnx.Module, dim: int, *, rngs: nnx.Rngs):
+    self.visual = visual
+    self.head = BoxHead(dim, rngs=rngs)
+
+  def __call__(self, batch: dict[str, Array]) -> Array:
+    """-> boxes (B, 4) as (cx, cy, w, h) fractions of each frame."""
+    tokens_md = self.visual(batch["pixel_values_np"], batch["image_pos_hw_n2"], batch["image_segment_n"])
+    return soft_argmax_boxes(self.head(tokens_md), batch["token_image_m"], batch["token_xy_m2"],
+                             batch["token_cell_m2"], batch["gt_box_b4"].shape[0])
+
+
+def soft_argmax_boxes(out_m5: Array, image_m: Array, xy_m2: Array, cell_m2: Array, n_images: int) -> Array:
+  """Per-token head outputs -> one box per image: the softmax over the image's tokens of their scores weights
+  each token's box (its centre plus offset, its size). Tokens of image id -1 (padding) get no weight."""
+  valid_m = image_m >= 0
+  seg_m = jnp.where(valid_m, image_m, n_images)  # padding into an extra segment, dropped below
+  score_m = jnp.where(valid_m, out_m5[:, 0], -jnp.inf)
+  top = jax.ops.segment_max(score_m, seg_m, num_segments=n_images + 1)
+  w_m = jnp.where(valid_m, jnp.exp(score_m - top[seg_m]), 0.0)
+  norm = jax.ops.segment_sum(w_m, seg_m, num_segments=n_images + 1)
+  p_m = w_m / jnp.maximum(norm[seg_m], 1e-30)
+  centre_m2 = xy_m2 + out_m5[:, 1:3] * cell_m2
+  size_m2 = (SIZE_BIAS_CELLS + SIZE_SCALE_CELLS * out_m5[:, 3:5]) * cell_m2
+  box_m4 = jnp.concatenate([centre_m2, size_m2], axis=-1) * p_m[:, None]
+  return jax.ops.segment_sum(box_m4, seg_m, num_segments=n_images + 1)[:n_images]
+
+
+def token_layout(grids_i3: np.ndarray, merge: int, n_tokens: int) -> dict[str, np.ndarray]:
+  """Host side: for the M merged tokens of a batch's images (processor order: images in turn, each raster over its
+  merged grid), the image each belongs to (-1 past the last image), its cell centre and cell size as fractions."""
+  image_m = np.full((n_tokens,), -1, np.int32)
+  xy_m2 = np.zeros((n_tokens, 2), np.float32)
+  cell_m2 = np.ones((n_tokens, 2), np.float32)
+  start = 0
+  for i, (t, h, w) in enumerate(np.asarray(grids_i3).reshape(-1, 3)):
+    gh, gw = h // merge, w // merge
+    row, col = np.divmod(np.arange(t * gh * gw) % (gh * gw), gw)
+    end = start + len(row)
+    if end > n_tokens:
+      raise ValueError(f"the images' grids {grids_i3.tolist()} hold more than the {n_tokens} merged tokens given")
+    image_m[start:end] = i
+    xy_m2[start:end] = np.stack([(col + 0.5) / gw, (row + 0.5) / gh], axis=1)
+    cell_m2[start:end] = (1.0 / gw, 1.0 / gh)
+    start = end
+  return {"token_image_m": image_m, "token_xy_m2": xy_m2, "token_cell_m2": cell_m2}
+
+
+def box_targets(bbox_b4: np.ndarray, width_b: Sequence[int], height_b: Sequence[int]) -> np.ndarray:
+  """Pixel boxes (x, y, w, h) -> (cx, cy, w, h) as fractions of each frame."""
+  b = np.asarray(bbox_b4, np.float32)
+  scale = np.stack([width_b, height_b, width_b, height_b], axis=1).astype(np.float32)
+  return np.concatenate([b[:, :2] + b[:, 2:] / 2, b[:, 2:]], axis=1) / scale
+
+
+def grounding_loss(model: GroundingModel, batch: dict[str, Array]) -> tuple[Array, dict[str, Array]]:
+  """Mean squared error of the (cx, cy, w, h) fractions, plus the batch's mean IoU (logged)."""
+  pred_b4 = model(batch)
+  loss = jnp.mean(jnp.square(pred_b4 - batch["gt_box_b4"]))
+  return loss, {"iou": jnp.mean(centre_box_iou(pred_b4, batch["gt_box_b4"]))}
+
+
+def centre_box_iou(a_b4: Array, b_b4: Array) -> Array:
+  """IoU of (cx, cy, w, h) boxes (negative sizes count as empty)."""
+  def corners(x):
+    half = jnp.maximum(x[:, 2:], 0.0) / 2
+    return x[:, :2] - half, x[:, :2] + half
+  (a0, a1), (b0, b1) = corners(a_b4), corners(b_b4)
+  inter = jnp.prod(jnp.clip(jnp.minimum(a1, b1) - jnp.maximum(a0, b0), 0.0, None), axis=1)
+  union = jnp.prod(a1 - a0, axis=1) + jnp.prod(b1 - b0, axis=1) - inter
+  return inter / jnp.maximum(union, 1e-12)
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameSet:
+  """The distinct frames (with a GT box) of some examples: one example index per frame, for a Batcher."""
+  example_index: np.ndarray
+
+  @classmethod
+  def from_examples(cls, examples: Sequence[Any]) -> "FrameSet":
+    seen, keep = set(), []
+    for i, e in enumerate(examples):
+      key = (e.image_path, e.flip)
+      if key in seen or e.sample.bbox is None:
+        continue
+      seen.add(key)
+      keep.append(i)
+    return cls(np.asarray(keep, np.int64))
+
+  def __len__(self) -> int:
+    return len(self.example_index)
+
+
+def grounding_batch(batch: dict[str, np.ndarray], examples: Sequence[Any], processor: Processor, merge: int
+                    ) -> dict[str, np.ndarray]:
+  """A Batcher batch (pixels of its rows' frames) -> the warm-up's arrays: pixels, per-patch ids, per-token
+  layout and the frames' target boxes."""
+  ex = [examples[int(i)] for i in batch["example_index_b"]]
+  grids = np.stack([np.asarray(image_grid_thw(e.sample.height, e.sample.width, processor.image_config))
+                    for e in ex])
+  out = {k: batch[k] for k in ("pixel_values_np", "image_pos_hw_n2", "image_segment_n")}
+  n_patches = int(np.prod(batch["image_segment_n"].shape))
+  out.update(token_layout(grids, merge, n_patches // (merge * merge)))
+  out["gt_box_b4"] = box_targets(batch["gt_bbox_b4"], [e.sample.width for e in ex], [e.sample.height for e in ex])
+  return out
