@@ -70,3 +70,26 @@ def tiny_sft_run(disc_dataset_dir, tmp_path_factory):
   from endovla_jax.train import pipeline
   run_dir = tmp_path_factory.mktemp("sft_run")
   return run_dir, pipeline.run(tiny_train_config(disc_dataset_dir), run_dir)
+
+
+def run_killed_at_step(monkeypatch, run, kill_at: int) -> None:
+  """Calls `run()` with every jitted update step (`train.steps.make_update_step`) raising KeyboardInterrupt on its
+  `kill_at`-th call, i.e. a run killed during that step of its first phase; expects the interrupt."""
+  from endovla_jax.train import steps as S
+  real = S.make_update_step
+
+  def dying_update_step(*args, **kwargs):
+    step = real(*args, **kwargs)
+    calls = []
+
+    def wrapped(*a):
+      calls.append(1)
+      if len(calls) == kill_at:
+        raise KeyboardInterrupt("simulated kill")
+      return step(*a)
+    return wrapped
+
+  monkeypatch.setattr(S, "make_update_step", dying_update_step)
+  with pytest.raises(KeyboardInterrupt):
+    run()
+  monkeypatch.setattr(S, "make_update_step", real)

@@ -12,11 +12,10 @@ from safetensors.numpy import load_file
 from endovla_jax.model.rope import get_rope_index
 from endovla_jax.train import grounding as G
 from endovla_jax.train import pipeline
-from endovla_jax.train import steps as S
 from endovla_jax.train.config import OptimConfig, VisionWarmupConfig
 from endovla_jax.train.run_dir import read_metrics
 
-from conftest import tiny_train_config
+from conftest import run_killed_at_step, tiny_train_config
 
 
 def _numpy_boxes(out_m5, image_m, xy_m2, cell_m2, n_images):
@@ -117,23 +116,7 @@ def test_warm_up_trains_the_tower_and_sft_keeps_it(warmup_run, disc_dataset_dir,
 
 def test_killed_warm_up_resumes_bit_identically(warmup_run, disc_dataset_dir, tmp_path, monkeypatch):
   cfg = dataclasses.replace(_warmup_cfg(disc_dataset_dir), checkpoint_every=2)
-  real = S.make_update_step
-
-  def dying_update_step(*args, **kwargs):
-    step = real(*args, **kwargs)
-    calls = []
-
-    def wrapped(*a):
-      calls.append(1)
-      if len(calls) == 3:  # warm-up step 3, after its step-2 checkpoint
-        raise KeyboardInterrupt("simulated kill")
-      return step(*a)
-    return wrapped
-
-  monkeypatch.setattr(S, "make_update_step", dying_update_step)
-  with pytest.raises(KeyboardInterrupt):
-    pipeline.run(cfg, tmp_path)
-  monkeypatch.setattr(S, "make_update_step", real)
+  run_killed_at_step(monkeypatch, lambda: pipeline.run(cfg, tmp_path), 3)  # warm-up step 3, after its step-2 save
   assert (tmp_path / "checkpoints" / "vision_warmup" / "2").exists()
   assert not (tmp_path / "checkpoints" / "sft").exists()
   pipeline.run(dataclasses.replace(cfg, resume=True), tmp_path)

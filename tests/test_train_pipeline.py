@@ -12,11 +12,10 @@ import numpy as np
 import pytest
 
 from endovla_jax.train import pipeline
-from endovla_jax.train import steps as S
 from endovla_jax.train.config import TrainConfig
 from endovla_jax.train.run_dir import read_metrics
 
-from conftest import tiny_train_config
+from conftest import run_killed_at_step, tiny_train_config
 
 REPO = Path(__file__).resolve().parents[1]
 TIMING_KEYS = {"samples_per_s", "tokens_per_s", "rollout_s", "step_s"}
@@ -69,23 +68,7 @@ def test_same_seed_gives_identical_metrics(sft_run, dataset_dir, tmp_path):
 def test_killed_run_resumes_bit_identically(sft_run, dataset_dir, tmp_path, monkeypatch):
   run_dir, _ = sft_run
   cfg = dataclasses.replace(_cfg(dataset_dir), eval_at_end=False)
-  real = S.make_update_step
-
-  def dying_update_step(*args, **kwargs):
-    step = real(*args, **kwargs)
-    calls = []
-
-    def wrapped(*a):
-      calls.append(1)
-      if len(calls) == 3:  # after the step-2 checkpoint, during step 3
-        raise KeyboardInterrupt("simulated kill")
-      return step(*a)
-    return wrapped
-
-  monkeypatch.setattr(S, "make_update_step", dying_update_step)
-  with pytest.raises(KeyboardInterrupt):
-    pipeline.run(cfg, tmp_path)
-  monkeypatch.setattr(S, "make_update_step", real)
+  run_killed_at_step(monkeypatch, lambda: pipeline.run(cfg, tmp_path), 3)  # step 3, after the step-2 save
   assert (tmp_path / "checkpoints" / "sft" / "2").exists()
   pipeline.run(dataclasses.replace(cfg, resume=True), tmp_path)
   a, b = _adapter_tensors(run_dir), _adapter_tensors(tmp_path)
