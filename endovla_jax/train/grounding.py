@@ -32,9 +32,9 @@ BATCH_KEYS = ("pixel_values_np", "image_pos_hw_n2", "image_segment_n", "token_im
               "token_cell_m2", "gt_box_b4")
 
 
-def TOWER_FILTER(path, _value) -> bool:  # noqa: N802 (an nnx filter, used like nnx.Param)
-  """The vision tower's own weights (patch embedding and ViT blocks), not the merger: what the warm-up trains and
-  `vision_warmup.freeze` keeps fixed in SFT."""
+def is_tower_weight(path, _value) -> bool:
+  """An nnx filter: the vision tower's own weights (patch embedding and ViT blocks), not the merger. The warm-up
+  trains these and the merger; `vision_warmup.freeze` keeps these fixed in SFT."""
   return len(path) > 1 and path[0] == "visual" and path[1] in ("patch_embed", "blocks")
 
 

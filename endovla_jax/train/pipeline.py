@@ -373,7 +373,7 @@ def run_sft(ctx: Context, model) -> Any:
       L.apply_lora(model, lcfg, nnx.Rngs(cfg.seed))
     filt = L.trainable_filter(lcfg)
   elif opt.trainable == "full":
-    filt = nnx.All(nnx.Param, nnx.Not(G.TOWER_FILTER)) if warmed_up and cfg.vision_warmup.freeze else nnx.Param
+    filt = nnx.All(nnx.Param, nnx.Not(G.is_tower_weight)) if warmed_up and cfg.vision_warmup.freeze else nnx.Param
   else:
     raise ValueError(f"sft.trainable={opt.trainable!r}: expected 'lora' or 'full'")
   graphdef, trainable, rng, frozen = nnx.split(model, filt, nnx.RngState, ...)
