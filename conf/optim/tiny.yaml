@@ -27,7 +27,8 @@
 # 4-layer tower 71.7 / 72.4 / 0.164. With the tower solved, the decoder's read-out of positions as digits is the gap
 # to IoU 0.5 (per-token cross-entropy of the boxes' second digits is still ~2 nats, near uniform). The default as
 # committed (3 layers, 800 warm-up steps, lr 5e-4) from empty caches: 81.4 / 77.8 / 0.388 in 8 min 55 s; at lr 1e-3
-# (1000 warm-up steps) 84.6 / 79.9 / 0.295.
+# (1000 warm-up steps) 84.6 / 79.9 / 0.295; with 4 decoder layers 83.2 / 77.4 / 0.397 (9.5 min with the dataset
+# cached: within the spread of 3 layers and over the time budget).
 # Its processor feeds the model 224x224 frames (max_pixels), so its simulator data is rendered at 224x224 (3x less
 # generation time than the paper's 400x400; labels, FR and boxes scale).
 vision_warmup: {steps: 800, lr: 1.0e-3, batch_size: 8, freeze: true}
