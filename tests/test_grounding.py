@@ -10,6 +10,7 @@ import pytest
 from safetensors.numpy import load_file
 
 from endovla_jax.model.rope import get_rope_index
+from endovla_jax.rl.rewards import box_iou
 from endovla_jax.train import grounding as G
 from endovla_jax.train import pipeline
 from endovla_jax.train.config import OptimConfig, VisionWarmupConfig
@@ -60,17 +61,12 @@ def test_token_layout_matches_the_decoders_image_positions():
 
 
 def test_centre_box_iou_against_corner_reference():
-  def ref(a, b):  # (x, y, w, h) corner boxes
-    ix = max(0.0, min(a[0] + a[2], b[0] + b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[1] + a[3], b[1] + b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    return inter / (a[2] * a[3] + b[2] * b[3] - inter)
   rng = np.random.default_rng(1)
   a = rng.uniform(0, 300, (50, 4)) + [0, 0, 5, 5]
   b = rng.uniform(0, 300, (50, 4)) + [0, 0, 5, 5]
   ta, tb = G.box_targets(a, [400] * 50, [300] * 50), G.box_targets(b, [400] * 50, [300] * 50)
   got = np.asarray(G.centre_box_iou(jnp.asarray(ta), jnp.asarray(tb)))
-  np.testing.assert_allclose(got, [ref(x, y) for x, y in zip(a, b)], rtol=1e-4, atol=1e-6)
+  np.testing.assert_allclose(got, [box_iou(x, y) for x, y in zip(a, b)], rtol=1e-4, atol=1e-6)
 
 
 def _warmup_cfg(dataset_dir, **kw):

@@ -24,6 +24,7 @@ import numpy as np
 from flax import nnx
 
 from endovla_jax.model.processor import Processor, image_grid_thw
+from endovla_jax.rl.rewards import iou_xywh
 
 Array = jax.Array
 
@@ -117,14 +118,9 @@ def grounding_loss(model: GroundingModel, batch: dict[str, Array]) -> tuple[Arra
 
 
 def centre_box_iou(a_b4: Array, b_b4: Array) -> Array:
-  """IoU of (cx, cy, w, h) boxes (negative sizes count as empty)."""
-  def corners(x):
-    half = jnp.maximum(x[:, 2:], 0.0) / 2
-    return x[:, :2] - half, x[:, :2] + half
-  (a0, a1), (b0, b1) = corners(a_b4), corners(b_b4)
-  inter = jnp.prod(jnp.clip(jnp.minimum(a1, b1) - jnp.maximum(a0, b0), 0.0, None), axis=1)
-  union = jnp.prod(a1 - a0, axis=1) + jnp.prod(b1 - b0, axis=1) - inter
-  return inter / jnp.maximum(union, 1e-12)
+  """IoU of (cx, cy, w, h) boxes: rewards.iou_xywh on their corner form (0 for a box without area)."""
+  corner = lambda x: jnp.concatenate([x[:, :2] - x[:, 2:] / 2, x[:, 2:]], axis=-1)
+  return iou_xywh(corner(a_b4), corner(b_b4))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -244,6 +244,16 @@ def _save(ckpt: Checkpointer, step: int, trainable, opt_state, rng, it_state: It
   ckpt.save(step, (trainable, opt_state), meta, force=force)
 
 
+def _open_checkpoints(ctx: Context, phase: str, trainable, opt_state, rng):
+  """The phase's checkpoint directory and its starting point: the latest checkpoint with `resume=true`, else step 0.
+  -> (checkpointer, trainable, opt_state, rng, step, iterator state, checkpoint meta or None)."""
+  ckpt = Checkpointer(ctx.run_dir / "checkpoints" / phase, keep=ctx.cfg.keep_checkpoints)
+  if not (ctx.cfg.resume and ckpt.latest_step() is not None):
+    return ckpt, trainable, opt_state, rng, 0, IteratorState(), None
+  trainable, opt_state, rng, meta = _restore(ckpt, trainable, opt_state, rng, ctx.plan)
+  return ckpt, trainable, opt_state, rng, int(meta["step"]), IteratorState(**meta["iterator"]), meta
+
+
 def _host_metrics(metrics: dict[str, jax.Array]) -> dict[str, float]:
   return {k: float(v) for k, v in jax.device_get(metrics).items()}
 
@@ -314,11 +324,9 @@ def warm_up_vision(ctx: Context, model, examples: list[TrainExample]) -> None:
   trainable, rng, frozen = ctx.plan.put_state((trainable, rng, frozen))
   tx, sched = S.make_optimizer(wcfg.lr, "cosine", wcfg.steps, weight_decay=wcfg.weight_decay, grad_clip=0.0)
   opt_state = ctx.plan.put_state(tx.init(trainable))
-  ckpt = Checkpointer(ctx.run_dir / "checkpoints" / "vision_warmup", keep=cfg.keep_checkpoints)
-  step, it_state = 0, IteratorState()
-  if cfg.resume and ckpt.latest_step() is not None:
-    trainable, opt_state, rng, meta = _restore(ckpt, trainable, opt_state, rng, ctx.plan)
-    step, it_state = int(meta["step"]), IteratorState(**meta["iterator"])
+  ckpt, trainable, opt_state, rng, step, it_state, meta = _open_checkpoints(ctx, "vision_warmup", trainable,
+                                                                            opt_state, rng)
+  if meta is not None:
     log.info("vision warm-up: resumed from step %d of %d", step, wcfg.steps)
   if step < wcfg.steps:
     log.info("vision warm-up: %d steps of %d frames (%d distinct training frames with a box)", wcfg.steps,
@@ -381,11 +389,8 @@ def run_sft(ctx: Context, model) -> Any:
   tx, sched = S.make_optimizer(opt.lr, opt.schedule, n_steps, warmup_steps=opt.warmup_steps,
                                weight_decay=opt.weight_decay, b1=opt.b1, b2=opt.b2, grad_clip=opt.grad_clip)
   opt_state = ctx.plan.put_state(tx.init(trainable))
-  ckpt = Checkpointer(ctx.run_dir / "checkpoints" / "sft", keep=cfg.keep_checkpoints)
-  step, it_state = 0, IteratorState()
-  if cfg.resume and ckpt.latest_step() is not None:
-    trainable, opt_state, rng, meta = _restore(ckpt, trainable, opt_state, rng, ctx.plan)
-    step, it_state = int(meta["step"]), IteratorState(**meta["iterator"])
+  ckpt, trainable, opt_state, rng, step, it_state, meta = _open_checkpoints(ctx, "sft", trainable, opt_state, rng)
+  if meta is not None:
     log.info("sft: resumed from step %d (epoch %d, example %d)", step, it_state.epoch, it_state.cursor)
   n_params = sum(x.size for x in jax.tree.leaves(trainable))
   log.info("sft: %d examples, %d steps of batch %d, sequence length %d, %d trainable parameters (%s)",
@@ -475,11 +480,10 @@ def run_rft(ctx: Context, model) -> Any:
   tx, sched = S.make_optimizer(opt.lr, opt.schedule, n_steps, warmup_steps=opt.warmup_steps,
                                weight_decay=opt.weight_decay, b1=opt.b1, b2=opt.b2, grad_clip=opt.grad_clip)
   opt_state = ctx.plan.put_state(tx.init(trainable))
-  ckpt = Checkpointer(ctx.run_dir / "checkpoints" / "rft", keep=cfg.keep_checkpoints)
-  step, it_state, key = 0, IteratorState(), jax.random.key(cfg.seed)
-  if cfg.resume and ckpt.latest_step() is not None:
-    trainable, opt_state, rng, meta = _restore(ckpt, trainable, opt_state, rng, ctx.plan)
-    step, it_state, key = int(meta["step"]), IteratorState(**meta["iterator"]), key_from_json(meta["key"])
+  ckpt, trainable, opt_state, rng, step, it_state, meta = _open_checkpoints(ctx, "rft", trainable, opt_state, rng)
+  key = jax.random.key(cfg.seed)
+  if meta is not None:
+    key = key_from_json(meta["key"])
     log.info("rft: resumed from step %d", step)
   tables = build_parser_tables(ctx.processor.tokenizer, vocab_size=model.cfg.text.vocab_size,
                                stop_ids=model.cfg.eos_token_ids)
