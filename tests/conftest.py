@@ -22,9 +22,9 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 
-def write_disc_dataset(root, n_train: int = 12, n_eval: int = 4, seed: int = 0):
+def write_disc_dataset(root, n_train: int = 12, n_eval: int = 4, seed: int = 0, sizes=((400, 400),)):
   """A tiny JSONL dataset: pink discs on a dark-red background, labelled with the paper's rules (a stand-in for
-  simulator frames where a test needs a dataset but not the simulator)."""
+  simulator frames where a test needs a dataset but not the simulator). Frame i is sizes[i % len(sizes)] (h, w)."""
   import cv2
   from endovla_jax.data import dataset as D
   from endovla_jax.data.labels import action_for_box
@@ -33,15 +33,16 @@ def write_disc_dataset(root, n_train: int = 12, n_eval: int = 4, seed: int = 0):
   for split, n in (("train", n_train), ("eval", n_eval)):
     rows = []
     for i in range(n):
-      img = np.full((400, 400, 3), (40, 20, 90), np.uint8)  # BGR
+      h, w = sizes[i % len(sizes)]
+      img = np.full((h, w, 3), (40, 20, 90), np.uint8)  # BGR
       r = int(rng.integers(20, 40))
-      cx, cy = (int(v) for v in rng.integers(60, 340, 2))
+      cx, cy = int(rng.integers(60, w - 60)), int(rng.integers(60, h - 60))
       cv2.circle(img, (cx, cy), r, (150, 120, 230), -1)
       name = f"frames/{split}_{i:03d}.png"
       cv2.imwrite(str(root / name), img)
       box = [cx - r, cy - r, 2 * r + 1, 2 * r + 1]
-      rows.append(D.make_row(image=name, task="pp", bbox=box, action=action_for_box(box, (400, 400)), width=400,
-                             height=400, episode=f"{split}{i}"))
+      rows.append(D.make_row(image=name, task="pp", bbox=box, action=action_for_box(box, (h, w)), width=w,
+                             height=h, episode=f"{split}{i}"))
     D.write_jsonl(str(root / f"{split}.jsonl"), rows)
   return root
 

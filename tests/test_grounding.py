@@ -1,22 +1,29 @@
-"""The vision warm-up (endovla_jax.train.grounding): the soft arg-max box against numpy, the token layout against
-the M-RoPE positions the decoder gives the same image tokens, and the warm-up inside an SFT run (the tower trained,
-then kept frozen, and a kill during the warm-up resumed bit-identically)."""
+"""The grounding aids for from-scratch models (endovla_jax.train.grounding): the warm-up's soft arg-max box against
+numpy, the token layout against the M-RoPE positions the decoder gives the same image tokens, SFT's box read-out
+loss against a numpy composition, and both inside an SFT run (the tower trained, then kept frozen; the read-out not
+exported; a kill during the warm-up resumed bit-identically)."""
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import nnx
 from safetensors.numpy import load_file
 
 from endovla_jax.model.rope import get_rope_index
 from endovla_jax.rl.rewards import box_iou
+from endovla_jax.model.batch import model_batch
+from endovla_jax.model.qwen2vl import Qwen2VL
 from endovla_jax.train import grounding as G
-from endovla_jax.train import pipeline
-from endovla_jax.train.config import OptimConfig, VisionWarmupConfig
+from endovla_jax.train import pipeline, steps as S
+from endovla_jax.train.config import BoxReadoutConfig, DataConfig, OptimConfig, VisionWarmupConfig
+from endovla_jax.train.data import target_positions
 from endovla_jax.train.run_dir import read_metrics
 
 from conftest import run_killed_at_step, tiny_train_config
+from test_train_steps import _cfg as _tiny_model_cfg, _collated
 
 
 def _numpy_boxes(out_m5, image_m, xy_m2, cell_m2, n_images):
@@ -69,10 +76,34 @@ def test_centre_box_iou_against_corner_reference():
   np.testing.assert_allclose(got, [box_iou(x, y) for x, y in zip(a, b)], rtol=1e-4, atol=1e-6)
 
 
+def test_readout_loss_is_answer_cross_entropy_plus_weighted_box_mse():
+  cfg = _tiny_model_cfg()
+  wrapper = G.ReadoutModel(Qwen2VL(cfg, rngs=nnx.Rngs(0)), cfg.text.hidden_size, rngs=nnx.Rngs(1))
+  kernel = np.asarray(jax.random.normal(jax.random.key(2), (cfg.text.hidden_size, 4))) * 0.1
+  bias = np.array([0.5, 0.4, 0.2, 0.1], np.float32)
+  wrapper.box_readout.kernel[...], wrapper.box_readout.bias[...] = jnp.asarray(kernel), jnp.asarray(bias)
+  host = model_batch(_collated(np.random.default_rng(0)), cfg)
+  pos_bk, mask_bk = target_positions(host["loss_mask_bt"], 8)
+  box_b4 = np.array([[0.3, 0.6, 0.2, 0.25], [0.7, 0.2, 0.1, 0.15]], np.float32)
+  batch = {k: jnp.asarray(v) for k, v in host.items() if k != "rope_deltas_b"}
+  batch.update(target_pos_bk=jnp.asarray(pos_bk), target_mask_bk=jnp.asarray(mask_bk), gt_box_b4=jnp.asarray(box_b4))
+  loss, aux = G.readout_sft_loss(7.0)(wrapper, batch)
+  ce, _ = S.sft_loss(wrapper.model, batch)
+  hidden_bkd = np.asarray(S.target_hidden(wrapper.model, batch, batch["target_pos_bk"]))
+  sq = [((hidden_bkd[r, k] @ kernel + bias - box_b4[r]) ** 2).mean()
+        for r in range(2) for k in range(pos_bk.shape[1]) if mask_bk[r, k]]
+  np.testing.assert_allclose(float(aux["ce"]), float(ce), rtol=1e-6)
+  np.testing.assert_allclose(float(aux["box_mse"]), np.mean(sq), rtol=1e-5)
+  np.testing.assert_allclose(float(loss), float(ce) + 7.0 * np.mean(sq), rtol=1e-5)
+  assert float(aux["answer_tokens"]) == mask_bk.sum()
+
+
 def _warmup_cfg(dataset_dir, **kw):
   return tiny_train_config(dataset_dir, eval_at_end=False,
                            sft=OptimConfig(lr=1e-3, schedule="cosine", batch_size=4, max_steps=2, trainable="full"),
-                           vision_warmup=VisionWarmupConfig(steps=3, batch_size=4), **kw)
+                           data=DataConfig(source="jsonl", path=str(dataset_dir), cache_tower_features=True),
+                           vision_warmup=VisionWarmupConfig(steps=3, batch_size=4),
+                           box_readout=BoxReadoutConfig(weight=10.0), **kw)
 
 
 def _tower(tensors):
@@ -108,6 +139,10 @@ def test_warm_up_trains_the_tower_and_sft_keeps_it(warmup_run, disc_dataset_dir,
   assert any(not np.array_equal(v, initial[k]) for k, v in _tower(warmed).items())
   merger = [k for k in exported if "merger" in k]
   assert merger and any(not np.array_equal(exported[k], warmed[k]) for k in merger)
+  # The read-out trained alongside (its loss logged) and stayed out of the export: a plain Qwen2-VL checkpoint.
+  sft_rows = read_metrics(warmup_run, "sft")
+  assert all(r["box_mse"] > 0 and r["loss"] > r["ce"] for r in sft_rows)
+  assert not [k for k in exported if "readout" in k] and exported.keys() == initial.keys()
 
 
 def test_killed_warm_up_resumes_bit_identically(warmup_run, disc_dataset_dir, tmp_path, monkeypatch):

@@ -155,3 +155,26 @@ def test_runs_table_averages_over_seeds(tmp_path):
   assert by_name["+phase=sft,model.tiny_layers=4"] == ["30.0", "50.0", "70.0", "1"]
   assert collect.main([str(tmp_path / "sweep"), "--table", "runs"]) == 0
   assert (tmp_path / "sweep" / "runs.md").read_text().count("\n") == 2 + 3
+
+
+@pytest.mark.parametrize("sizes", [((400, 400),), ((400, 400), (280, 420))], ids=["stacked", "packed"])
+def test_tower_feature_cache_gives_the_loss_of_the_pixels(tmp_path, sizes):
+  """SFT on the cached tower features (merger + decoder only) computes the loss it computes from the pixels, for
+  frames of one size (stacked patches) and of two (packed, zero-padded)."""
+  from conftest import write_disc_dataset
+  from endovla_jax.train import steps as S
+  from endovla_jax.train.data import Batcher
+  ds = write_disc_dataset(tmp_path / "ds", n_train=6, n_eval=2, sizes=sizes)
+  ctx = pipeline.build(_cfg(ds), tmp_path / "run")
+  model = pipeline.load_model(ctx)
+  examples = pipeline.train_examples(ctx)
+  batcher = Batcher(ctx.processor, model.cfg, examples)
+  cache = pipeline.TowerFeatureCache(model.visual, batcher, chunk=4)  # 6 frames: a wrapped second chunk
+  idx = np.array([5, 0, 7, 2])  # I_a and I_b rows of several frames
+  pixels = batcher.batch(idx)
+  features = cache.batch(batcher.batch(idx), examples)
+  assert "pixel_values_np" not in features and features["vision_features_np"].ndim == pixels["pixel_values_np"].ndim
+  keys = pipeline.DEVICE_KEYS + ("vision_features_np",)
+  from_pixels, _ = S.sft_loss(model, pipeline.to_device(pixels))
+  from_features, _ = S.sft_loss(model, pipeline.to_device(features, keys=keys))
+  np.testing.assert_allclose(float(from_features), float(from_pixels), rtol=1e-5)

@@ -32,6 +32,8 @@ Entry points:
   model.decode(inputs_embeds_btd, attention_mask_bt, position_ids_3bt, kv_cache=None, cache_index=None)
       -> (hidden_btd after the final norm, kv_cache or None)
   model.hidden_states(...same arguments as __call__...) -> (hidden_btd, kv_cache or None)
+  (both also take `vision_features_np`, the tower's `visual.features` of the patches, in place of the pixels:
+  training with a frozen tower computes those once per frame)
   model.logits(hidden_btd) -> logits_btv  (apply to a slice of hidden states for a memory-light loss)
 KV cache: `text.init_cache(cfg.text, B, S_max, dtype=..., rope_delta_b=rope_deltas)`; prefill at cache_index 0
 with the prompt's position ids, then decode steps with `position_ids_3bt=None`: positions are computed on
@@ -112,9 +114,16 @@ class Qwen2VL(nnx.Module):
   def hidden_states(self, input_ids_bt: Array, attention_mask_bt: Array, pixel_values_np: Array | None = None,
                     image_pos_hw_n2: Array | None = None, image_segment_n: Array | None = None,
                     position_ids_3bt: Array | None = None, kv_cache: KVCache | None = None,
-                    cache_index: Array | int | None = None) -> tuple[Array, KVCache | None]:
+                    cache_index: Array | int | None = None, vision_features_np: Array | None = None
+                    ) -> tuple[Array, KVCache | None]:
+    """`vision_features_np` (instead of pixels): the tower's `features` of the batch's patches, precomputed while
+    the tower is frozen (training), so only the merger runs here."""
     image_embeds_md = None
-    if pixel_values_np is not None:
+    if vision_features_np is not None:
+      if position_ids_3bt is None:
+        raise ValueError("with vision_features_np, pass position_ids_3bt (rope.get_rope_index)")
+      image_embeds_md = self.visual.merger(vision_features_np).astype(self.cfg.compute_dtype)
+    elif pixel_values_np is not None:
       if image_pos_hw_n2 is None or image_segment_n is None or position_ids_3bt is None:
         raise ValueError("with pixel_values, pass image_pos_hw_n2 and image_segment_n (rope.vision_patch_inputs) "
                          "and position_ids_3bt (rope.get_rope_index)")
@@ -125,9 +134,10 @@ class Qwen2VL(nnx.Module):
   def __call__(self, input_ids_bt: Array, attention_mask_bt: Array, pixel_values_np: Array | None = None,
                image_pos_hw_n2: Array | None = None, image_segment_n: Array | None = None,
                position_ids_3bt: Array | None = None, kv_cache: KVCache | None = None,
-               cache_index: Array | int | None = None):
+               cache_index: Array | int | None = None, vision_features_np: Array | None = None):
     hidden_btd, cache = self.hidden_states(input_ids_bt, attention_mask_bt, pixel_values_np, image_pos_hw_n2,
-                                           image_segment_n, position_ids_3bt, kv_cache, cache_index)
+                                           image_segment_n, position_ids_3bt, kv_cache, cache_index,
+                                           vision_features_np)
     logits_btv = self.logits(hidden_btd)
     return logits_btv if kv_cache is None else (logits_btv, cache)
 

@@ -11,6 +11,7 @@ start-up rather than a silent default. The tree:
   lora       adapter rank / alpha / targets
   sft, rft   optimiser and schedule of each phase (paper values for real checkpoints; the tiny preset overrides them)
   vision_warmup  box-regression warm-up of the vision tower before SFT (tiny preset: from-scratch towers)
+  box_readout    SFT's auxiliary box regression from the decoder's answer states (tiny preset: from-scratch decoders)
   rl         GRPO: group size, sampling, clipping, KL, loss aggregation, reward weights
   mesh       device mesh (data / fsdp / tensor), logical-axis sharding rules, multi-host start-up
              (schema: `endovla_jax.sharding.MeshConfig`)
@@ -54,6 +55,7 @@ class DataConfig:
   max_eval_examples: Optional[int] = None
   draw_box: bool = False                  # train on frames with the GT box drawn (paper Table 1's Img_gt)
   cache_gb: float = 2.0                   # frames' patches kept in host memory after first use (0 = off)
+  cache_tower_features: bool = False      # SFT with a frozen vision tower: its features per frame computed once
   augment: str = "none"                   # none | flips: also train on mirrored PP/AR frames (data/augment.py)
 
 
@@ -90,6 +92,13 @@ class VisionWarmupConfig:
   batch_size: int = 8                     # distinct training frames per step
   weight_decay: float = 0.01
   freeze: bool = True                     # sft.trainable=full: keep the warmed-up tower (not the merger) fixed
+
+
+@dataclasses.dataclass
+class BoxReadoutConfig:
+  """SFT's auxiliary box regression from the decoder's answer states (endovla_jax.train.grounding.ReadoutModel):
+  for decoders trained from scratch (the tiny preset); off by default."""
+  weight: float = 0.0                     # 0 = off; loss = answer cross-entropy + weight * box MSE (frame fractions)
 
 
 @dataclasses.dataclass
@@ -139,6 +148,7 @@ class TrainConfig:
   lora: LoRASettings = field(default_factory=LoRASettings)
   sft: OptimConfig = field(default_factory=OptimConfig)
   vision_warmup: VisionWarmupConfig = field(default_factory=VisionWarmupConfig)
+  box_readout: BoxReadoutConfig = field(default_factory=BoxReadoutConfig)
   rft: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-5, batch_size=4))
   rl: RLConfig = field(default_factory=RLConfig)
   mesh: MeshConfig = field(default_factory=MeshConfig)

@@ -25,6 +25,7 @@ from flax import nnx
 
 from endovla_jax.model.processor import Processor, image_grid_thw
 from endovla_jax.rl.rewards import iou_xywh
+from endovla_jax.train import steps as S
 
 Array = jax.Array
 
@@ -34,9 +35,11 @@ BATCH_KEYS = ("pixel_values_np", "image_pos_hw_n2", "image_segment_n", "token_im
 
 
 def is_tower_weight(path, _value) -> bool:
-  """An nnx filter: the vision tower's own weights (patch embedding and ViT blocks), not the merger. The warm-up
-  trains these and the merger; `vision_warmup.freeze` keeps these fixed in SFT."""
-  return len(path) > 1 and path[0] == "visual" and path[1] in ("patch_embed", "blocks")
+  """An nnx filter: the vision tower's own weights (patch embedding and ViT blocks), not the merger, of a Qwen2VL
+  or of a module holding one (`ReadoutModel.model`). The warm-up trains these and the merger;
+  `vision_warmup.freeze` keeps these fixed in SFT."""
+  start = 1 if path and path[0] == "model" else 0
+  return len(path) > start + 1 and path[start] == "visual" and path[start + 1] in ("patch_embed", "blocks")
 
 
 # Initial box of a token (offset 0) in grid cells: 1.6 cells wide/high, scaled by 0.8 cells per unit of the head.
@@ -155,3 +158,37 @@ def grounding_batch(batch: dict[str, np.ndarray], examples: Sequence[Any], proce
   out.update(token_layout(grids, merge, n_patches // (merge * merge)))
   out["gt_box_b4"] = box_targets(batch["gt_bbox_b4"], [e.sample.width for e in ex], [e.sample.height for e in ex])
   return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# SFT's box read-out: an auxiliary regression from the decoder's answer states
+# ----------------------------------------------------------------------------------------------------------------
+
+class ReadoutModel(nnx.Module):
+  """A Qwen2VL (shared, not copied) and a linear box read-out of its last hidden states: what SFT trains when
+  `box_readout.weight` > 0. Training-only, like the warm-up head: SFT exports `.model`."""
+
+  def __init__(self, model: nnx.Module, dim: int, *, rngs: nnx.Rngs):
+    self.model = model
+    # Zero kernel: the read-out starts as a constant box, so its first gradients go to itself, not into the decoder.
+    self.box_readout = nnx.Linear(dim, 4, kernel_init=nnx.initializers.zeros_init(), rngs=rngs)
+
+
+def readout_sft_loss(weight: float):
+  """SFT's loss with the read-out: answer cross-entropy plus `weight` x the mean squared error of the (cx, cy, w,
+  h) fractions (`gt_box_b4`) the read-out predicts from the hidden state at *every* scored answer position.
+
+  Why: digits are a discrete, non-linear code of a coordinate, so cross-entropy tells a decoder trained from scratch
+  little about how far off a box is; the regression gives its answer states a dense, metric target (the box must be
+  linearly present from the first answer token on), which the digit logits then read."""
+
+  def loss_fn(wrapper: ReadoutModel, batch: dict[str, Array]) -> tuple[Array, dict[str, Array]]:
+    pos_bk, mask_bk = batch["target_pos_bk"], batch["target_mask_bk"]
+    hidden_bkd = S.target_hidden(wrapper.model, batch, pos_bk)
+    ce = S.answer_cross_entropy(S.hidden_logprobs(wrapper.model, hidden_bkd, batch, pos_bk), mask_bk)
+    pred_bk4 = wrapper.box_readout(hidden_bkd.astype(jnp.float32))
+    m_bk1 = mask_bk.astype(jnp.float32)[..., None]
+    mse = (jnp.square(pred_bk4 - batch["gt_box_b4"][:, None]) * m_bk1).sum() / jnp.maximum(4.0 * m_bk1.sum(), 1.0)
+    return ce + weight * mse, {"answer_tokens": m_bk1.sum(), "ce": ce, "box_mse": mse}
+
+  return loss_fn

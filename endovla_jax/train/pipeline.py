@@ -367,6 +367,50 @@ def held_out_grounding_iou(ctx: Context, grounding, model_cfg, merge: int, batch
   return float(np.mean(np.concatenate(ious)))
 
 
+class TowerFeatureCache:
+  """The vision tower's `features` of every distinct training frame, computed once before SFT when the tower is
+  frozen there: each step then runs only the merger and the decoder on them (the tower's forward is ~15% of a tiny
+  model's SFT step on a CPU). Host memory: frames x patches x embed_dim floats (69 MB for the tiny preset's 1053
+  frames); `data.cache_tower_features` turns it on."""
+
+  def __init__(self, visual, batcher: Batcher, chunk: int = 16):
+    graphdef, state = nnx.split(visual)
+    features = jax.jit(lambda st, b: nnx.merge(graphdef, st).features(
+        b["pixel_values_np"], b["image_pos_hw_n2"], b["image_segment_n"]))
+    self._by_frame: dict[tuple[str, str], np.ndarray] = {}
+    first = {}
+    for i, e in enumerate(batcher.examples):
+      first.setdefault((e.image_path, e.flip), i)
+    order = list(first.values())
+    for start in range(0, len(order), chunk):
+      idx = np.asarray(order[start:start + chunk] + order[:max(0, start + chunk - len(order))])  # one shape
+      b = batcher.batch(idx)
+      f = np.asarray(features(state, to_device(b, keys=("pixel_values_np", "image_pos_hw_n2", "image_segment_n"))))
+      for row, i in enumerate(idx[:min(chunk, len(order) - start)]):
+        e = batcher.examples[int(i)]
+        self._by_frame[(e.image_path, e.flip)] = f[row] if f.ndim == 3 else f[b["image_segment_n"] == row]
+
+  def batch(self, batch: dict[str, np.ndarray], examples) -> dict[str, np.ndarray]:
+    """A Batcher batch with `vision_features_np` (same layout as its pixels: stacked rows or packed patches,
+    zero padding) in place of `pixel_values_np`."""
+    rows = [self._by_frame[(e.image_path, e.flip)] for e in (examples[int(i)] for i in batch["example_index_b"])]
+    pixels = batch.pop("pixel_values_np")
+    if pixels.ndim == 3:
+      batch["vision_features_np"] = np.stack(rows)
+    else:
+      packed = np.zeros((pixels.shape[0], rows[0].shape[-1]), rows[0].dtype)
+      seg = batch["image_segment_n"]
+      for r, f in enumerate(rows):
+        packed[seg == r] = f
+      batch["vision_features_np"] = packed
+    return batch
+
+
+def tower_is_frozen(trainable) -> bool:
+  """No trainable leaf (weight or adapter) inside the vision tower's patch embedding or blocks."""
+  return not any(G.is_tower_weight(path, None) for path, _ in nnx.to_flat_state(trainable))
+
+
 def run_sft(ctx: Context, model) -> Any:
   cfg, opt = ctx.cfg, ctx.cfg.sft
   examples = train_examples(ctx)
@@ -384,7 +428,15 @@ def run_sft(ctx: Context, model) -> Any:
     filt = nnx.All(nnx.Param, nnx.Not(G.is_tower_weight)) if warmed_up and cfg.vision_warmup.freeze else nnx.Param
   else:
     raise ValueError(f"sft.trainable={opt.trainable!r}: expected 'lora' or 'full'")
-  graphdef, trainable, rng, frozen = nnx.split(model, filt, nnx.RngState, ...)
+  readout_weight = cfg.box_readout.weight
+  if readout_weight < 0:
+    raise ValueError(f"box_readout.weight={readout_weight}: expected >= 0")
+  module, loss_fn, batch_keys = model, S.sft_loss, DEVICE_KEYS
+  if readout_weight > 0:
+    module = G.ReadoutModel(model, model.cfg.text.hidden_size, rngs=nnx.Rngs(cfg.seed))
+    filt, loss_fn = nnx.Any(filt, nnx.PathContains("box_readout")), G.readout_sft_loss(readout_weight)
+    batch_keys = DEVICE_KEYS + ("gt_box_b4",)
+  graphdef, trainable, rng, frozen = nnx.split(module, filt, nnx.RngState, ...)
   trainable, rng, frozen = ctx.plan.put_state((trainable, rng, frozen))
   tx, sched = S.make_optimizer(opt.lr, opt.schedule, n_steps, warmup_steps=opt.warmup_steps,
                                weight_decay=opt.weight_decay, b1=opt.b1, b2=opt.b2, grad_clip=opt.grad_clip)
@@ -395,17 +447,37 @@ def run_sft(ctx: Context, model) -> Any:
   n_params = sum(x.size for x in jax.tree.leaves(trainable))
   log.info("sft: %d examples, %d steps of batch %d, sequence length %d, %d trainable parameters (%s)",
            len(examples), n_steps, opt.batch_size, batcher.seq_len, n_params, opt.trainable)
-  update = S.make_update_step(graphdef, tx, S.sft_loss, ctx.plan)
+  update = S.make_update_step(graphdef, tx, loss_fn, ctx.plan)
   it = EpochIterator(len(examples), opt.batch_size, cfg.seed, it_state)
 
   def row_of(step, mean, n, dt, skipped, state_after):
-    return {"loss": mean["loss"], "grad_norm": mean["grad_norm"], "lr": float(sched(step - 1)),
+    return {"loss": mean["loss"], **{k: mean[k] for k in ("ce", "box_mse") if k in mean},
+            "grad_norm": mean["grad_norm"], "lr": float(sched(step - 1)),
             "skipped": skipped, "samples_per_s": n * opt.batch_size / dt,
             "tokens_per_s": n * opt.batch_size * batcher.seq_len / dt, "epoch": state_after.epoch}
+
+  features = None
+  if cfg.data.cache_tower_features:
+    if tower_is_frozen(trainable):
+      log.info("sft: the vision tower is frozen: computing its features of the training frames once")
+      features = TowerFeatureCache(model.visual, batcher)
+      batch_keys = batch_keys + ("vision_features_np",)
+    else:
+      log.info("sft: data.cache_tower_features is on but the vision tower trains: features computed every step")
+
+  def make_batch(idx):
+    batch = batcher.batch(idx)
+    if features is not None:
+      batch = features.batch(batch, batcher.examples)
+    if readout_weight > 0:
+      ex = [batcher.examples[int(i)] for i in idx]
+      batch["gt_box_b4"] = G.box_targets(batch["gt_bbox_b4"], [e.sample.width for e in ex],
+                                         [e.sample.height for e in ex])
+    return to_device(batch, keys=batch_keys, plan=ctx.plan)
   trainable, opt_state, rng = _supervised_loop(
-      ctx, "sft", update, (trainable, opt_state, rng, frozen), step, n_steps, it,
-      lambda idx: to_device(batcher.batch(idx), plan=ctx.plan), ckpt, row_of)
-  model = nnx.merge(graphdef, trainable, rng, frozen)
+      ctx, "sft", update, (trainable, opt_state, rng, frozen), step, n_steps, it, make_batch, ckpt, row_of)
+  module = nnx.merge(graphdef, trainable, rng, frozen)
+  model = module.model if readout_weight > 0 else module
   export(ctx, model, "sft", opt.trainable)
   return model
 

@@ -27,7 +27,7 @@ from endovla_jax.rl import grpo
 
 Array = jax.Array
 MODEL_KEYS = ("input_ids_bt", "attention_mask_bt", "pixel_values_np", "image_pos_hw_n2", "image_segment_n",
-              "position_ids_3bt")
+              "position_ids_3bt", "vision_features_np")
 
 
 def next_token_logprobs(model, batch: dict[str, Array]) -> Array:
@@ -45,13 +45,28 @@ def next_token_logprobs(model, batch: dict[str, Array]) -> Array:
   return jnp.take_along_axis(logp_btv, batch["input_ids_bt"][:, 1:, None], axis=-1)[..., 0]
 
 
-def target_logprobs(model, batch: dict[str, Array], pos_bk: Array) -> Array:
-  """log p(x_{t+1} | x_<=t) at the positions t of `pos_bk` (B, K), in fp32: logits only where they are scored."""
+def target_hidden(model, batch: dict[str, Array], pos_bk: Array) -> Array:
+  """The last decoder layer's (normed) hidden states (B, K, D) at the positions t of `pos_bk`."""
   hidden_btd, _ = model.hidden_states(**{k: batch[k] for k in MODEL_KEYS if k in batch})
-  hidden_bkd = jnp.take_along_axis(hidden_btd, pos_bk[..., None], axis=1)
+  return jnp.take_along_axis(hidden_btd, pos_bk[..., None], axis=1)
+
+
+def hidden_logprobs(model, hidden_bkd: Array, batch: dict[str, Array], pos_bk: Array) -> Array:
+  """log p(x_{t+1} | x_<=t) from the hidden states at the positions t of `pos_bk`, in fp32."""
   logp_bkv = jax.nn.log_softmax(model.logits(hidden_bkd).astype(jnp.float32), axis=-1)
   next_bk = jnp.take_along_axis(batch["input_ids_bt"], pos_bk + 1, axis=1)
   return jnp.take_along_axis(logp_bkv, next_bk[..., None], axis=-1)[..., 0]
+
+
+def target_logprobs(model, batch: dict[str, Array], pos_bk: Array) -> Array:
+  """log p(x_{t+1} | x_<=t) at the positions t of `pos_bk` (B, K), in fp32: logits only where they are scored."""
+  return hidden_logprobs(model, target_hidden(model, batch, pos_bk), batch, pos_bk)
+
+
+def answer_cross_entropy(logp_bk: Array, mask_bk: Array) -> Array:
+  """Mean negative log-likelihood over the scored answer tokens."""
+  mask = mask_bk.astype(jnp.float32)
+  return -(logp_bk * mask).sum() / jnp.maximum(mask.sum(), 1.0)
 
 
 def sft_loss(model, batch: dict[str, Array]) -> tuple[Array, dict[str, Array]]:
@@ -63,9 +78,7 @@ def sft_loss(model, batch: dict[str, Array]) -> tuple[Array, dict[str, Array]]:
     logp, mask = target_logprobs(model, batch, batch["target_pos_bk"]), batch["target_mask_bk"]
   else:
     logp, mask = next_token_logprobs(model, batch), batch["loss_mask_bt"][:, 1:]
-  mask = mask.astype(jnp.float32)
-  loss = -(logp * mask).sum() / jnp.maximum(mask.sum(), 1.0)
-  return loss, {"answer_tokens": mask.sum()}
+  return answer_cross_entropy(logp, mask), {"answer_tokens": mask.astype(jnp.float32).sum()}
 
 
 def grpo_loss(model, batch: dict[str, Array], *, beta: float, eps_low: float, eps_high: float | None,
