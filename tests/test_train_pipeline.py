@@ -178,3 +178,34 @@ def test_tower_feature_cache_gives_the_loss_of_the_pixels(tmp_path, sizes):
   from_pixels, _ = S.sft_loss(model, pipeline.to_device(pixels))
   from_features, _ = S.sft_loss(model, pipeline.to_device(features, keys=keys))
   np.testing.assert_allclose(float(from_features), float(from_pixels), rtol=1e-5)
+
+
+def test_prompt_repeats_weight_a_prompt_type(dataset_dir, tmp_path):
+  from endovla_jax.train.config import PromptRepeatsConfig
+  cfg = _cfg(dataset_dir)
+  plain = pipeline.train_examples(pipeline.build(cfg, tmp_path / "a"))
+  weighted_cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, prompt_repeats=PromptRepeatsConfig(ib=3)))
+  weighted = pipeline.train_examples(pipeline.build(weighted_cfg, tmp_path / "b"))
+  count = lambda ex, t: sum(e.prompt_type == t for e in ex)
+  assert count(plain, "ia") == count(plain, "ib") == 12
+  assert count(weighted, "ia") == 12 and count(weighted, "ib") == 36
+  assert {(e.image_path, e.answer) for e in weighted} == {(e.image_path, e.answer) for e in plain}
+  bad = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, prompt_repeats=PromptRepeatsConfig(ia=0)))
+  with pytest.raises(ValueError, match="prompt_repeats.ia=0"):
+    pipeline.train_examples(pipeline.build(bad, tmp_path / "c"))
+
+
+def test_batchers_sharing_a_pixel_cache_decode_each_frame_once(dataset_dir, tmp_path, monkeypatch):
+  from endovla_jax.train import data as data_mod
+  ctx = pipeline.build(_cfg(dataset_dir), tmp_path)
+  model_cfg = pipeline.load_model(ctx).cfg
+  examples = pipeline.train_examples(ctx)  # every frame twice (I_a, I_b)
+  reads = []
+  real = data_mod.load_frame
+  monkeypatch.setattr(data_mod, "load_frame", lambda path: reads.append(path) or real(path))
+  first = data_mod.Batcher(ctx.processor, model_cfg, examples, pixel_cache=ctx.pixels)
+  second = data_mod.Batcher(ctx.processor, model_cfg, examples, with_answer=False, pixel_cache=ctx.pixels)
+  a = first.batch(np.arange(len(examples)))
+  b = second.batch(np.arange(len(examples))[::-1])
+  assert sorted(reads) == sorted({e.image_path for e in examples})
+  np.testing.assert_array_equal(a["pixel_values_np"], b["pixel_values_np"][::-1])

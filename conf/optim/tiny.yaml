@@ -29,9 +29,21 @@
 # committed (3 layers, 800 warm-up steps, lr 5e-4) from empty caches: 81.4 / 77.8 / 0.388 in 8 min 55 s; at lr 1e-3
 # (1000 warm-up steps) 84.6 / 79.9 / 0.295; with 4 decoder layers 83.2 / 77.4 / 0.397 (9.5 min with the dataset
 # cached: within the spread of 3 layers and over the time budget).
+# Session 9: with the tower frozen, IoU grows with the number of I_b samples SFT sees (warm-up fixed, I_a PR / I_b PR /
+# IoU): 4000 steps of the plain mix 81.4 / 77.8 / 0.388 (4000 I_b samples), 6000 steps 84.2 / 82.1 / 0.455, 8000
+# steps 86.0 / 84.2 / 0.514 (16.5 min); I_b alone for 4000 steps (8000 I_b samples) - / 83.5 / 0.485; batch 1 x 8000
+# 83.2 / 81.0 / 0.413. Hence: each I_b example three times per epoch (data.prompt_repeats), and the frozen tower's
+# features computed once (data.cache_tower_features: 74.6 -> 60.8 ms per step), which pays for 5000 steps. I_b x 3,
+# 5000 steps: 82.4 / 89.3 / 0.495 (median centre error 7 px, was 13); with the auxiliary box regression from the
+# decoder's answer states (box_readout, endovla_jax/train/grounding.py) 85.7 / 86.0 / 0.526 (at 4000 steps of the
+# plain mix it changed nothing: 0.389). Tried and dropped: digit embeddings initialised on a half circle (ordinal
+# logits: 0.362 at 4000 steps), XLA CPU flags (ynn fusions off, xnnpack off, oneDNN: <= 9% per step), 2 host devices
+# data-parallel (54.5 vs 55.5 ms per step).
 # Its processor feeds the model 224x224 frames (max_pixels), so its simulator data is rendered at 224x224 (3x less
 # generation time than the paper's 400x400; labels, FR and boxes scale).
 vision_warmup: {steps: 800, lr: 1.0e-3, batch_size: 8, freeze: true}
-sft: {lr: 5.0e-4, schedule: cosine, warmup_steps: 100, batch_size: 2, epochs: 1.0, max_steps: 4000, weight_decay: 0.01, trainable: full}
+box_readout: {weight: 10.0}
+checkpoint_every: 500                   # ~0.35 s a save: 25 saves were 3% of the SFT phase
+sft: {lr: 5.0e-4, schedule: cosine, warmup_steps: 100, batch_size: 2, epochs: 1.0, max_steps: 5000, weight_decay: 0.01, trainable: full}
 rft: {lr: 2.0e-4, schedule: constant, batch_size: 8, epochs: 1.0, max_steps: 60}
-data: {frame_size: 224}
+data: {frame_size: 224, cache_tower_features: true, prompt_repeats: {ib: 3}}

@@ -43,6 +43,15 @@ class ModelConfig:
 
 
 @dataclasses.dataclass
+class PromptRepeatsConfig:
+  """Times each training example of a prompt type appears per epoch (1 each: the paper's mix). The tiny preset
+  weights I_b, whose box digits need the most samples (conf/optim/tiny.yaml)."""
+  ia: int = 1
+  ib: int = 1
+  id: int = 1
+
+
+@dataclasses.dataclass
 class DataConfig:
   source: str = "sim"                     # sim | jsonl
   path: Optional[str] = None              # jsonl: dataset dir; sim: where to write (None = cache dir by config)
@@ -57,6 +66,7 @@ class DataConfig:
   cache_gb: float = 2.0                   # frames' patches kept in host memory after first use (0 = off)
   cache_tower_features: bool = False      # SFT with a frozen vision tower: its features per frame computed once
   augment: str = "none"                   # none | flips: also train on mirrored PP/AR frames (data/augment.py)
+  prompt_repeats: PromptRepeatsConfig = field(default_factory=lambda: PromptRepeatsConfig())
 
 
 @dataclasses.dataclass

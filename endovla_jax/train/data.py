@@ -74,6 +74,26 @@ def load_frame(path: str) -> np.ndarray:
   return bgr[..., ::-1].copy()
 
 
+class PixelCache:
+  """Preprocessed frames (patches) by (path, flip), kept up to a byte budget after first use; thread-safe. The
+  batchers of one run (one processor) share one, so a frame is decoded once for the warm-up, SFT and RFT."""
+
+  def __init__(self, max_bytes: int):
+    self.max_bytes, self.bytes = max_bytes, 0
+    self._arrays: dict[tuple[str, str], np.ndarray] = {}
+    self._lock = threading.Lock()
+
+  def get(self, key: tuple[str, str]) -> np.ndarray | None:
+    return self._arrays.get(key)
+
+  def put(self, key: tuple[str, str], pixel_values: np.ndarray) -> None:
+    with self._lock:
+      if self.bytes + pixel_values.nbytes <= self.max_bytes and key not in self._arrays:
+        pixel_values.setflags(write=False)
+        self._arrays[key] = pixel_values
+        self.bytes += pixel_values.nbytes
+
+
 class Batcher:
   """Turns examples into model batches for one processor / model config, at one fixed sequence length.
 
@@ -83,7 +103,8 @@ class Batcher:
   """
 
   def __init__(self, processor: Processor, cfg: Qwen2VLConfig, examples: Sequence[TrainExample], *,
-               with_answer: bool = True, multiple: int = 16, cache_bytes: int = 2 << 30):
+               with_answer: bool = True, multiple: int = 16, cache_bytes: int = 2 << 30,
+               pixel_cache: PixelCache | None = None):
     self.processor, self.cfg, self.examples = processor, cfg, list(examples)
     self.with_answer = with_answer
     self._tokens = [self._tokenize(e) for e in self.examples]
@@ -91,10 +112,7 @@ class Batcher:
     self.seq_len = -(-longest // multiple) * multiple
     answer = max((int(np.asarray(t.loss_mask).sum()) for t in self._tokens), default=1) if with_answer else 0
     self.answer_len = max(-(-answer // 8) * 8, 8)
-    self.cache_bytes = cache_bytes
-    self._pixels: dict[tuple[str, str], np.ndarray] = {}
-    self._cached_bytes = 0
-    self._lock = threading.Lock()
+    self.pixel_cache = pixel_cache if pixel_cache is not None else PixelCache(cache_bytes)
 
   def _tokenize(self, e: TrainExample):
     grid = image_grid_thw(e.sample.height, e.sample.width, self.processor.image_config)
@@ -103,7 +121,7 @@ class Batcher:
   def pixels(self, index: int) -> np.ndarray:
     """The frame's patches (N, patch_dim), from the cache when there."""
     path, flip = self.examples[index].image_path, self.examples[index].flip
-    cached = self._pixels.get((path, flip))
+    cached = self.pixel_cache.get((path, flip))
     if cached is not None:
       return cached
     pixel_values, grid = preprocess_images([flip_frame(load_frame(path), flip)], self.processor.image_config)
@@ -112,11 +130,7 @@ class Batcher:
       s = self.examples[index].sample
       raise ValueError(f"{path}: image grid {grid.tolist()} but the dataset row at line {s.line} declares "
                        f"{s.height}x{s.width} (grid {expected.tolist()})")
-    with self._lock:
-      if self._cached_bytes + pixel_values.nbytes <= self.cache_bytes and (path, flip) not in self._pixels:
-        pixel_values.setflags(write=False)
-        self._pixels[(path, flip)] = pixel_values
-        self._cached_bytes += pixel_values.nbytes
+    self.pixel_cache.put((path, flip), pixel_values)
     return pixel_values
 
   def encode(self, index: int) -> Example:

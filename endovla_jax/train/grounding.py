@@ -1,16 +1,18 @@
-"""Vision warm-up: before SFT, a model trained from scratch teaches its vision tower to find the target with a
-box-regression head on the training frames' GT boxes.
+"""Grounding aids for models trained from scratch (the `tiny` preset): the vision warm-up (before SFT, the vision
+tower learns to find the target with a box-regression head on the training frames' GT boxes) and SFT's box read-out
+(an auxiliary regression of the box from the decoder's answer states, `ReadoutModel`).
 
 Why: the paper fine-tunes Qwen2-VL, whose vision tower arrives pretrained (grounding data included); the `tiny`
 preset starts from random weights, and SFT's cross-entropy on digit tokens reaches the tower only through the
 decoder. Measured in session 8 (PP, 224 px, the tiny preset's 2-layer 64-wide tower): trained through SFT alone the
 whole model localises the polyp to a median centre error of 24 px (I_b IoU 0.21); the same tower with this head
 reaches 6.5 px on the held-out frames in 1000 steps of 8 frames, and SFT from it (tower frozen, 3 decoder layers)
-reaches IoU 0.36-0.39 (conf/optim/tiny.yaml).
+reaches IoU 0.36-0.39 (conf/optim/tiny.yaml); with I_b weighted and 5000 steps, 0.50, and with the read-out 0.53.
 
 The head is training-only: per merged visual token a score, a centre offset and a size; the box is the
 score-softmax-weighted mean over each image's tokens (a soft arg-max, so the tower has to say *which* token holds
-the target and where in it). Exported checkpoints are plain Qwen2-VL. Coordinates are fractions of the frame.
+the target and where in it). The read-out is a linear map of the last hidden state at every answer position. Both
+are training-only: exported checkpoints are plain Qwen2-VL. Coordinates are fractions of the frame.
 """
 
 from __future__ import annotations

@@ -45,8 +45,8 @@ from endovla_jax.train import grounding as G
 from endovla_jax.train import steps as S
 from endovla_jax.train.checkpoint import Checkpointer, key_from_json, key_to_json
 from endovla_jax.train.config import OptimConfig, TrainConfig
-from endovla_jax.train.data import (Batcher, EpochIterator, IteratorState, TrainExample, make_examples, prefetch,
-                                    prompt_types)
+from endovla_jax.train.data import (Batcher, EpochIterator, IteratorState, PixelCache, TrainExample, make_examples,
+                                    prefetch, prompt_types)
 from endovla_jax.train.run_dir import MetricsWriter, write_provenance
 
 log = logging.getLogger("endovla_jax.train")
@@ -66,6 +66,7 @@ class Context:
   eval: D.Split
   metrics: MetricsWriter
   plan: sharding.ShardingPlan   # the device mesh and rules: weights, optimizer state, batches, activations
+  pixels: PixelCache            # decoded frames, shared by the run's batchers (data.cache_gb)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -128,7 +129,7 @@ def build(cfg: TrainConfig, run_dir: Path) -> Context:
   plan = sharding.plan_from_config(cfg.mesh)
   log.info("mesh %s over %d devices (%d processes)", dict(plan.mesh.shape), plan.mesh.size, jax.process_count())
   return Context(cfg, run_dir, model_dir, processor, splits["train"], splits["eval"],
-                 MetricsWriter(run_dir, enabled=is_primary()), plan)
+                 MetricsWriter(run_dir, enabled=is_primary()), plan, PixelCache(_cache_bytes(cfg)))
 
 
 def _bad(field: str, value: Any, allowed) -> Any:
@@ -161,15 +162,25 @@ def total_steps(opt: OptimConfig, n_examples: int) -> int:
 
 
 def train_examples(ctx: Context) -> list[TrainExample]:
-  """The training split's examples (frames x prompt types), plus mirrored frames with `data.augment=flips`."""
+  """The training split's examples (frames x prompt types), plus mirrored frames with `data.augment=flips`, each
+  prompt type's examples `data.prompt_repeats[type]` times (in order: an epoch's permutation mixes them)."""
   cfg = ctx.cfg
   pairs = [(s, "") for s in ctx.train.samples]
   if cfg.data.augment == "flips":
     extra = flip_augment(ctx.train.samples)
     log.info("%s", extra.summary(len(ctx.train.samples)))
     pairs += extra.pairs
-  return make_examples([s for s, _ in pairs], cfg.prompt, draw_box=cfg.data.draw_box,
-                       target_names=cfg.target_names, paper_wording=cfg.paper_wording, flips=[f for _, f in pairs])
+  examples = make_examples([s for s, _ in pairs], cfg.prompt, draw_box=cfg.data.draw_box,
+                           target_names=cfg.target_names, paper_wording=cfg.paper_wording,
+                           flips=[f for _, f in pairs])
+  repeats = dataclasses.asdict(cfg.data.prompt_repeats)
+  for name, n in repeats.items():
+    if n < 1:
+      raise ValueError(f"data.prompt_repeats.{name}={n}: expected a whole number >= 1")
+  if any(repeats[t] > 1 for t in prompt_types(cfg.prompt)):
+    examples = [e for e in examples for _ in range(repeats[e.prompt_type])]
+    log.info("data.prompt_repeats %s: %d training examples per epoch", repeats, len(examples))
+  return examples
 
 
 def _cache_bytes(cfg: TrainConfig) -> int:
@@ -316,7 +327,7 @@ def warm_up_vision(ctx: Context, model, examples: list[TrainExample]) -> None:
     raise ValueError(f"vision_warmup: {len(frames)} training frames with a box, fewer than one batch of "
                      f"{wcfg.batch_size}")
   batcher = Batcher(ctx.processor, model.cfg, [examples[int(i)] for i in frames.example_index], with_answer=False,
-                    cache_bytes=_cache_bytes(cfg))
+                    pixel_cache=ctx.pixels)
   merge = model.cfg.vision.spatial_merge_size
   make_batch = lambda idx: G.grounding_batch(batcher.batch(idx), batcher.examples, ctx.processor, merge)
   grounding = G.GroundingModel(model.visual, model.cfg.vision.out_hidden_size, rngs=nnx.Rngs(cfg.seed))
@@ -354,7 +365,7 @@ def held_out_grounding_iou(ctx: Context, grounding, model_cfg, merge: int, batch
   if not len(frames):
     return None
   batcher = Batcher(ctx.processor, model_cfg, [examples[int(i)] for i in frames.example_index], with_answer=False,
-                    cache_bytes=0)
+                    pixel_cache=ctx.pixels)
   graphdef, state = nnx.split(grounding)
   predict = jax.jit(lambda st, b: G.centre_box_iou(nnx.merge(graphdef, st)(b), b["gt_box_b4"]))
   ious = []
@@ -417,7 +428,7 @@ def run_sft(ctx: Context, model) -> Any:
   warmed_up = cfg.vision_warmup.steps > 0
   if warmed_up:
     warm_up_vision(ctx, model, examples)
-  batcher = Batcher(ctx.processor, model.cfg, examples, cache_bytes=_cache_bytes(cfg))
+  batcher = Batcher(ctx.processor, model.cfg, examples, pixel_cache=ctx.pixels)
   n_steps = total_steps(opt, len(examples))
   if opt.trainable == "lora":
     lcfg = lora_config(cfg)
@@ -537,7 +548,7 @@ def assemble_sequences(prompt: dict[str, np.ndarray], tokens_bn: np.ndarray, mas
 def run_rft(ctx: Context, model) -> Any:
   cfg, opt, rl = ctx.cfg, ctx.cfg.rft, ctx.cfg.rl
   examples = train_examples(ctx)
-  batcher = Batcher(ctx.processor, model.cfg, examples, with_answer=False, cache_bytes=_cache_bytes(cfg))
+  batcher = Batcher(ctx.processor, model.cfg, examples, with_answer=False, pixel_cache=ctx.pixels)
   n_steps = total_steps(opt, len(examples))
   lcfg = lora_config(cfg)
   if not has_lora(model):
@@ -656,7 +667,7 @@ def evaluate_split(ctx: Context, model, *, max_new_tokens: int = 24) -> dict[str
                                                target_names=cfg.target_names, paper_wording=cfg.paper_wording)
   if not examples:
     raise ValueError("the eval split is empty: nothing to evaluate")
-  batcher = Batcher(ctx.processor, model.cfg, examples, with_answer=False, cache_bytes=_cache_bytes(cfg))
+  batcher = Batcher(ctx.processor, model.cfg, examples, with_answer=False, pixel_cache=ctx.pixels)
   tables = build_parser_tables(ctx.processor.tokenizer, vocab_size=model.cfg.text.vocab_size,
                                stop_ids=model.cfg.eos_token_ids)
   parse = jax.jit(lambda t, m, p: parse_tokens(t, m, p, tables))
