@@ -36,7 +36,9 @@
 # features computed once (data.cache_tower_features: 74.6 -> 60.8 ms per step), which pays for 5000 steps. I_b x 3,
 # 5000 steps: 82.4 / 89.3 / 0.495 (median centre error 7 px, was 13); with the auxiliary box regression from the
 # decoder's answer states (box_readout, endovla_jax/train/grounding.py) 85.7 / 86.0 / 0.526 (at 4000 steps of the
-# plain mix it changed nothing: 0.389). Tried and dropped: digit embeddings initialised on a half circle (ordinal
+# plain mix it changed nothing: 0.389). As committed, from empty caches: 9 min 38 s, 85.7 / 86.0 / 0.526; with
+# model.tiny_seed=1 81.0 / 84.2 / 0.498 (8 min 1 s, dataset cached). I_b x 4: 86.4 / 83.9 / 0.512 and, seed 1,
+# 81.0 / 79.9 / 0.462 (no better than x 3). Tried and dropped: digit embeddings initialised on a half circle (ordinal
 # logits: 0.362 at 4000 steps), XLA CPU flags (ynn fusions off, xnnpack off, oneDNN: <= 9% per step), 2 host devices
 # data-parallel (54.5 vs 55.5 ms per step).
 # Its processor feeds the model 224x224 frames (max_pixels), so its simulator data is rendered at 224x224 (3x less
