@@ -66,7 +66,7 @@ class DataConfig:
   cache_gb: float = 2.0                   # frames' patches kept in host memory after first use (0 = off)
   cache_tower_features: bool = False      # SFT with a frozen vision tower: its features per frame computed once
   augment: str = "none"                   # none | flips: also train on mirrored PP/AR frames (data/augment.py)
-  prompt_repeats: PromptRepeatsConfig = field(default_factory=lambda: PromptRepeatsConfig())
+  prompt_repeats: PromptRepeatsConfig = field(default_factory=PromptRepeatsConfig)
 
 
 @dataclasses.dataclass

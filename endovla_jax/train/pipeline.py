@@ -265,6 +265,19 @@ def _open_checkpoints(ctx: Context, phase: str, trainable, opt_state, rng):
   return ckpt, trainable, opt_state, rng, int(meta["step"]), IteratorState(**meta["iterator"]), meta
 
 
+def _phase_state(ctx: Context, phase: str, module, filt, opt: OptimConfig, n_steps: int):
+  """Split `module` into (graphdef, trainable by `filt`, RNG, frozen), placed by the plan, with the phase's AdamW
+  and its checkpoints opened (resumed with `resume=true`).
+  -> (graphdef, trainable, rng, frozen, tx, schedule, opt_state, checkpointer, step, iterator state, meta or None)."""
+  graphdef, trainable, rng, frozen = nnx.split(module, filt, nnx.RngState, ...)
+  trainable, rng, frozen = ctx.plan.put_state((trainable, rng, frozen))
+  tx, sched = S.make_optimizer(opt.lr, opt.schedule, n_steps, warmup_steps=opt.warmup_steps,
+                               weight_decay=opt.weight_decay, b1=opt.b1, b2=opt.b2, grad_clip=opt.grad_clip)
+  opt_state = ctx.plan.put_state(tx.init(trainable))
+  ckpt, trainable, opt_state, rng, step, it_state, meta = _open_checkpoints(ctx, phase, trainable, opt_state, rng)
+  return graphdef, trainable, rng, frozen, tx, sched, opt_state, ckpt, step, it_state, meta
+
+
 def _host_metrics(metrics: dict[str, jax.Array]) -> dict[str, float]:
   return {k: float(v) for k, v in jax.device_get(metrics).items()}
 
@@ -389,10 +402,7 @@ class TowerFeatureCache:
     features = jax.jit(lambda st, b: nnx.merge(graphdef, st).features(
         b["pixel_values_np"], b["image_pos_hw_n2"], b["image_segment_n"]))
     self._by_frame: dict[tuple[str, str], np.ndarray] = {}
-    first = {}
-    for i, e in enumerate(batcher.examples):
-      first.setdefault((e.image_path, e.flip), i)
-    order = list(first.values())
+    order = G.FrameSet.from_examples(batcher.examples).example_index.tolist()
     for start in range(0, len(order), chunk):
       idx = np.asarray(order[start:start + chunk] + order[:max(0, start + chunk - len(order))])  # one shape
       b = batcher.batch(idx)
@@ -447,12 +457,8 @@ def run_sft(ctx: Context, model) -> Any:
     module = G.ReadoutModel(model, model.cfg.text.hidden_size, rngs=nnx.Rngs(cfg.seed))
     filt, loss_fn = nnx.Any(filt, nnx.PathContains("box_readout")), G.readout_sft_loss(readout_weight)
     batch_keys = DEVICE_KEYS + ("gt_box_b4",)
-  graphdef, trainable, rng, frozen = nnx.split(module, filt, nnx.RngState, ...)
-  trainable, rng, frozen = ctx.plan.put_state((trainable, rng, frozen))
-  tx, sched = S.make_optimizer(opt.lr, opt.schedule, n_steps, warmup_steps=opt.warmup_steps,
-                               weight_decay=opt.weight_decay, b1=opt.b1, b2=opt.b2, grad_clip=opt.grad_clip)
-  opt_state = ctx.plan.put_state(tx.init(trainable))
-  ckpt, trainable, opt_state, rng, step, it_state, meta = _open_checkpoints(ctx, "sft", trainable, opt_state, rng)
+  graphdef, trainable, rng, frozen, tx, sched, opt_state, ckpt, step, it_state, meta = _phase_state(
+      ctx, "sft", module, filt, opt, n_steps)
   if meta is not None:
     log.info("sft: resumed from step %d (epoch %d, example %d)", step, it_state.epoch, it_state.cursor)
   n_params = sum(x.size for x in jax.tree.leaves(trainable))
@@ -468,7 +474,7 @@ def run_sft(ctx: Context, model) -> Any:
             "tokens_per_s": n * opt.batch_size * batcher.seq_len / dt, "epoch": state_after.epoch}
 
   features = None
-  if cfg.data.cache_tower_features:
+  if cfg.data.cache_tower_features and step < n_steps:
     if tower_is_frozen(trainable):
       log.info("sft: the vision tower is frozen: computing its features of the training frames once")
       features = TowerFeatureCache(model.visual, batcher)
@@ -558,12 +564,8 @@ def run_rft(ctx: Context, model) -> Any:
   L.set_lora_enabled(model, False)
   graphdef_ref = nnx.split(model, filt, nnx.RngState, ...)[0]
   L.set_lora_enabled(model, True)
-  graphdef, trainable, rng, frozen = nnx.split(model, filt, nnx.RngState, ...)
-  trainable, rng, frozen = ctx.plan.put_state((trainable, rng, frozen))
-  tx, sched = S.make_optimizer(opt.lr, opt.schedule, n_steps, warmup_steps=opt.warmup_steps,
-                               weight_decay=opt.weight_decay, b1=opt.b1, b2=opt.b2, grad_clip=opt.grad_clip)
-  opt_state = ctx.plan.put_state(tx.init(trainable))
-  ckpt, trainable, opt_state, rng, step, it_state, meta = _open_checkpoints(ctx, "rft", trainable, opt_state, rng)
+  graphdef, trainable, rng, frozen, tx, sched, opt_state, ckpt, step, it_state, meta = _phase_state(
+      ctx, "rft", model, filt, opt, n_steps)
   key = jax.random.key(cfg.seed)
   if meta is not None:
     key = key_from_json(meta["key"])
