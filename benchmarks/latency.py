@@ -64,9 +64,10 @@ class Variant:
   attention: str
   interval: int
   single_row: str = "rows2"
+  decode_kernels: str = "xla"
 
   def __str__(self) -> str:
-    return f"{self.attention}/exit{self.interval}/{self.single_row}"
+    return f"{self.attention}/exit{self.interval}/{self.single_row}/{self.decode_kernels}"
 
 
 def default_cases(batches: list[int]) -> list[Case]:
@@ -296,6 +297,9 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--single-row-matmul", default=model_config.Qwen2VLConfig.single_row_matmul,
                   help="comma list of Qwen2VLConfig.single_row_matmul: how batch-1 decode projections multiply "
                        f"({', '.join(model_config.SINGLE_ROW_MATMULS)})")
+  ap.add_argument("--decode-kernels", default=model_config.Qwen2VLConfig.decode_kernels,
+                  help="comma list of Qwen2VLConfig.decode_kernels: how a batch-1 decode step runs "
+                       f"({', '.join(model_config.DECODE_KERNELS)})")
   ap.add_argument("--phases", action="store_true", help="also time the vision tower and the prefill alone")
   ap.add_argument("--tiny", action="store_true", help="tiny fp32 model on CPU (smoke test)")
   ap.add_argument("--repeats", type=int, default=5)
@@ -317,8 +321,9 @@ def main(argv: list[str] | None = None) -> None:
   print(f"device: {name} ({dev.platform}); peaks used for floors: {bandwidth / 1e12:.2f} TB/s, "
         f"{flops / 1e12:.0f} TFLOP/s; jax {jax.__version__}")
 
-  variants = [Variant(a, int(i), f) for a in args.attention.split(",") for i in args.exit_check_interval.split(",")
-              for f in args.single_row_matmul.split(",")]
+  variants = [Variant(a, int(i), f, d) for a in args.attention.split(",")
+              for i in args.exit_check_interval.split(",") for f in args.single_row_matmul.split(",")
+              for d in args.decode_kernels.split(",")]
   rows = []
   for size, cfg in model_configs(args.sizes.split(","), args.tiny).items():
     ids_t, source = prompt_ids(cfg, tokenizer, frame_grid)
@@ -332,9 +337,9 @@ def main(argv: list[str] | None = None) -> None:
     first_logits = {}
     batches = {case: build_batch(cfg, ids_t, frame_grid, case.batch) for case in cases}  # host arrays, built once
     for variant in variants:
-      # Same weights under another graph definition: only the attention kernel / single-row matmul differ.
-      vmodel = (graph_def(cfg.replace(attention=variant.attention, single_row_matmul=variant.single_row)),
-                model[1])
+      # Same weights under another graph definition: only the attention kernel / decode-step forms differ.
+      vmodel = (graph_def(cfg.replace(attention=variant.attention, single_row_matmul=variant.single_row,
+                                      decode_kernels=variant.decode_kernels)), model[1])
       for case in cases:
         try:
           sec, first, dispatch, logits = time_jax(vmodel, cfg, batches[case], case, args.repeats, variant.interval)
@@ -381,14 +386,15 @@ def main(argv: list[str] | None = None) -> None:
   flags = os.environ.get("XLA_FLAGS", "")
   print(f"\n### Policy latency on {name} (random weights, bf16 unless --tiny, greedy, exactly N new tokens"
         f"{'; XLA_FLAGS=' + flags if flags else ''})\n")
-  print("| model | attention | exit check | single-row matmul | batch | new tokens | JAX frames/s | JAX ms | "
-        "floor frames/s | JAX / floor | torch frames/s | JAX / torch |")
-  print("|---|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+  print("| model | attention | exit check | single-row matmul | decode kernels | batch | new tokens | JAX frames/s | "
+        "JAX ms | floor frames/s | JAX / floor | torch frames/s | JAX / torch |")
+  print("|---|---|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
   for size, case, variant, r in sorted(rows, key=lambda x: (x[0], x[1].batch, -x[1].new_tokens)):
     fps = case.batch / r["jax"]
     floor_fps = case.batch / r["floor"]
     tfps = case.batch / r["torch"] if "torch" in r else None
-    print(f"| {size} | {variant.attention} | {variant.interval} | {variant.single_row} | {case.batch} | "
+    print(f"| {size} | {variant.attention} | {variant.interval} | {variant.single_row} | {variant.decode_kernels} | "
+          f"{case.batch} | "
           f"{case.new_tokens} | {fps:.1f} | "
           f"{r['jax'] * 1e3:.1f} | {floor_fps:.1f} | {fps / floor_fps:.2f} | "
           f"{'-' if tfps is None else f'{tfps:.2f}'} | {'-' if tfps is None else f'{fps / tfps:.1f}x'} |")

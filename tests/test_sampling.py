@@ -117,11 +117,12 @@ def test_greedy_matches_transformers_generate(checkpoint, model, processor):
   assert len(np.unique(ours)) > 5  # the random model is not degenerate
 
 
-@pytest.mark.parametrize("form", SINGLE_ROW_MATMULS)
-def test_batch_one_greedy_matches_transformers_for_each_single_row_matmul(checkpoint, model, processor, form):
-  """At batch 1 every decode-step projection takes `single_row_matmul` (layers.single_row_matmul)."""
+@pytest.mark.parametrize("form,kernels", [(f, "xla") for f in SINGLE_ROW_MATMULS] + [("rows2", "pallas")])
+def test_batch_one_greedy_matches_transformers_for_each_decode_step_form(checkpoint, model, processor, form, kernels):
+  """At batch 1 every decode-step projection takes `single_row_matmul` (layers.single_row_matmul), or the whole
+  step runs as the fused Pallas kernels (`decode_kernels="pallas"`, interpreted here)."""
   _, hf = checkpoint
-  cfg = model.cfg.replace(single_row_matmul=form)
+  cfg = model.cfg.replace(single_row_matmul=form, decode_kernels=kernels)
   rs = np.random.RandomState(1)
   collated = processor.collate([processor.encode([rs.randint(0, 256, (56, 84, 3), dtype=np.uint8)],
                                                  INSTRUCTIONS[1])], padding_side="left")

@@ -14,6 +14,7 @@ from typing import Any
 import jax.numpy as jnp
 
 ATTENTION_IMPLS = ("xla", "cudnn")
+DECODE_KERNELS = ("xla", "pallas")  # how a one-row decode step runs: XLA's ops, or model/decode_kernels.py
 SINGLE_ROW_MATMULS = ("plain", "rows2", "rows2_opaque")  # how Linear multiplies one row: layers.single_row_matmul
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
@@ -95,6 +96,9 @@ class Qwen2VLConfig:
   # How the decoder's projections multiply a single row (batch-1 decode): SINGLE_ROW_MATMULS. "rows2"
   # keeps XLA GPU from strength-reducing them into a materialised product (benchmarks/gemv_forms.py).
   single_row_matmul: str = "rows2"
+  # A decode step of one row (batch 1, the real-time policy): "xla", or "pallas" = 7 fused kernels per decoder
+  # layer (endovla_jax/model/decode_kernels.py; Triton on a GPU, interpreted elsewhere). Other calls keep XLA's.
+  decode_kernels: str = "xla"
 
   def __post_init__(self):
     as_jnp_dtype(self.dtype)
@@ -103,6 +107,8 @@ class Qwen2VLConfig:
       raise ValueError(f"attention={self.attention!r}; expected one of {ATTENTION_IMPLS}")
     if self.single_row_matmul not in SINGLE_ROW_MATMULS:
       raise ValueError(f"single_row_matmul={self.single_row_matmul!r}; expected one of {SINGLE_ROW_MATMULS}")
+    if self.decode_kernels not in DECODE_KERNELS:
+      raise ValueError(f"decode_kernels={self.decode_kernels!r}; expected one of {DECODE_KERNELS}")
     if self.attention == "cudnn" and self.dtype == "float32":
       raise ValueError("attention='cudnn' needs a bfloat16 or float16 compute dtype (cuDNN's fused attention has "
                        "no fp32 kernel); got dtype='float32'")

@@ -67,7 +67,8 @@ class Qwen2VL(nnx.Module):
     dtype, param_dtype = cfg.compute_dtype, cfg.weight_dtype
     self.visual = VisionTower(cfg.vision, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=cfg.attention)
     self.language_model = TextModel(cfg.text, dtype=dtype, param_dtype=param_dtype, rngs=rngs,
-                                   attention=cfg.attention, single_row=cfg.single_row_matmul)
+                                   attention=cfg.attention, single_row=cfg.single_row_matmul,
+                                   decode_kernels=cfg.decode_kernels)
     self.lm_head = None if cfg.tie_word_embeddings else Linear(
         cfg.text.hidden_size, cfg.text.vocab_size, use_bias=False, dtype=dtype, param_dtype=param_dtype, rngs=rngs,
         single_row=cfg.single_row_matmul)

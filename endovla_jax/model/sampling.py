@@ -41,6 +41,7 @@ from flax import nnx, struct
 
 from endovla_jax import sharding
 from endovla_jax.data.prompts import PROMPT_TYPES
+from endovla_jax.model import decode_kernels
 from endovla_jax.model.rope import text_position_ids
 from endovla_jax.model.text import init_cache
 from endovla_jax.rl import grammar
@@ -351,7 +352,10 @@ def _generate_fn(graphdef: nnx.GraphDef, treedef: Any, config: SamplingConfig,
     pos_3bt = text_position_ids(mask_bt) if pos_3bt is None else pos_3bt.astype(jnp.int32)
     # Later tokens continue after the prompt's largest position: pos = n_valid + delta + j (transformers).
     delta_b = jnp.max(pos_3bt, axis=(0, 2)) + 1 - jnp.sum(mask_bt, axis=1)
-    cache = init_cache(cfg.text, b, t + decode_steps(config), dtype=cfg.compute_dtype, rope_delta_b=delta_b)
+    slots = t + decode_steps(config)
+    if cfg.decode_kernels == "pallas" and b == 1:
+      slots = decode_kernels.cache_length(slots)  # whole attention chunks; the extra slots stay invalid
+    cache = init_cache(cfg.text, b, slots, dtype=cfg.compute_dtype, rope_delta_b=delta_b)
     image_embeds_md = encode_images(model, arrays, n_images) if "pixel_values_np" in arrays else None
     x_btd = model.embed(ids_bt, image_embeds_md)
     hidden_btd, cache = model.decode(x_btd, mask_bt, pos_3bt, kv_cache=cache, cache_index=0)

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from endovla_jax.model import decode_kernels as pallas_decode
 from endovla_jax.model.config import TextConfig
 from endovla_jax.model.layers import Embed, Linear, RMSNorm, dot_product_attention
 from endovla_jax.model.rope import apply_rotary, mrope_cos_sin
@@ -102,10 +103,12 @@ class TextModel(nnx.Module):
   """Token embedding, decoder layers and final norm (transformers' `Qwen2VLTextModel`)."""
 
   def __init__(self, cfg: TextConfig, *, dtype=jnp.float32, param_dtype=jnp.float32, rngs: nnx.Rngs,
-               attention: str = "xla", single_row: str = "plain"):
-    """`single_row`: how the projections multiply a one-row input (`Qwen2VLConfig.single_row_matmul`)."""
+               attention: str = "xla", single_row: str = "plain", decode_kernels: str = "xla"):
+    """`single_row`: how the projections multiply a one-row input (`Qwen2VLConfig.single_row_matmul`);
+    `decode_kernels`: how a one-row decode step runs (`Qwen2VLConfig.decode_kernels`)."""
     self.cfg = cfg
     self.dtype = dtype
+    self.decode_kernels = decode_kernels
     self.embed_tokens = Embed(cfg.vocab_size, cfg.hidden_size, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
     self.layers = nnx.List([DecoderLayer(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=attention,
                                          single_row=single_row) for _ in range(cfg.num_layers)])
@@ -121,6 +124,8 @@ class TextModel(nnx.Module):
     # width, this makes XLA all-gather each layer's weights rather than shard the activations along the width.
     x_btd = constrain(x_btd.astype(self.dtype), ("batch", "length", "act_embed"))
     cos, sin = mrope_cos_sin(position_ids_3bt, cfg.head_dim, cfg.rope_theta, cfg.mrope_section)
+    if kv_cache is not None and self.decode_kernels == "pallas" and pallas_decode.supports(self, b, t):
+      return self._pallas_step(x_btd, cos, sin, attention_mask_bt, kv_cache, cache_index)
     cos, sin = cos.astype(self.dtype), sin.astype(self.dtype)  # as transformers: rotary in the compute dtype
     mask_bt = attention_mask_bt.astype(bool)
     if kv_cache is None:
@@ -146,3 +151,12 @@ class TextModel(nnx.Module):
       x_btd = constrain(x_btd, ("batch", "length", "act_embed"))
     out_cache = None if kv_cache is None else KVCache(new_k, new_v, valid_bs, kv_cache.rope_delta_b)
     return self.norm(x_btd), out_cache
+
+  def _pallas_step(self, x_btd: Array, cos_btk: Array, sin_btk: Array, attention_mask_bt: Array, kv_cache: KVCache,
+                   cache_index: Array | int) -> tuple[Array, KVCache]:
+    """The one-row, one-token call through `decode_kernels.decode_step` (same result as the loop above)."""
+    index = jnp.asarray(cache_index, jnp.int32)
+    valid_bs = jax.lax.dynamic_update_slice(kv_cache.valid_bs, attention_mask_bt.astype(bool), (0, index))
+    k, v = kv_cache.k_lbsnh[:, 0], kv_cache.v_lbsnh[:, 0]  # (L, S, m, head_dim): the one row
+    h_d, k, v = pallas_decode.decode_step(self, x_btd[0, 0], cos_btk[0, 0], sin_btk[0, 0], k, v, valid_bs[0], index)
+    return h_d[None, None], KVCache(k[:, None], v[:, None], valid_bs, kv_cache.rope_delta_b)

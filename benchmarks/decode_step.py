@@ -1,0 +1,229 @@
+"""One batch-1 decode step: XLA's ops vs the fused Pallas kernels (`endovla_jax/model/decode_kernels.py`).
+
+At the real Qwen2-VL-2B / -7B shapes (random bf16 weights), from one prefilled cache (a 327-token text prompt):
+  1. agreement: one step under each `Qwen2VLConfig.decode_kernels`, relative error of the logits and of the
+     new cache row (Pallas vs XLA; both bf16, so ~1e-2 is rounding);
+  2. step time: 16 greedy decode steps in one jitted loop, per variant -> ms per step and the floor
+     (decoder + LM-head weight bytes / HBM bandwidth);
+  3. kernels: device time of each fused kernel at the model's shapes (from a profiler trace), its GB/s and share of
+     the HBM peak, with a sweep of launch parameters (columns per program, K splits, warps, pipeline stages) for
+     the weight-streaming kernels; the best of each is printed last.
+
+  python benchmarks/decode_step.py --sizes 2b            # GPU
+  python benchmarks/decode_step.py --tiny --no-sweep     # CPU smoke test (interpreted kernels; times meaningless)
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import os
+import statistics
+import sys
+import time
+
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from flax import nnx  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import latency as L  # noqa: E402
+import profile_sampler as P  # noqa: E402
+
+from endovla_jax.model import decode_kernels as dk  # noqa: E402
+from endovla_jax.model.qwen2vl import graph_def, random_model  # noqa: E402
+from endovla_jax.model.text import init_cache  # noqa: E402
+
+PROMPT = 327
+STEPS = 16
+
+
+def prefilled(model, cfg, prompt: int):
+  """(cache after a random text prompt of `prompt` tokens, its last token) via the XLA path."""
+  slots = dk.cache_length(prompt + 2 * STEPS)
+  ids = jax.random.randint(jax.random.key(1), (1, prompt), 0, min(cfg.text.vocab_size, 100_000))
+  cache = init_cache(cfg.text, 1, slots, dtype=cfg.compute_dtype)
+
+  @jax.jit
+  def run(state, ids, cache):
+    m = nnx.merge(model[0], state)
+    _, cache = m.decode(m.embed(ids), jnp.ones_like(ids), kv_cache=cache, cache_index=0)
+    return cache
+
+  return run(model[1], ids, cache), ids[:, -1:]
+
+
+def steps_fn(graphdef, n: int):
+  """n greedy decode steps from slot PROMPT in one jitted loop -> (cache, last token, first step's logits)."""
+  @jax.jit
+  def run(state, cache, tok):
+    m = nnx.merge(graphdef, state)
+    ones = jnp.ones((1, 1), jnp.int32)
+
+    def body(i, carry):
+      cache, tok, first = carry
+      h, cache = m.decode(m.embed(tok), ones, kv_cache=cache, cache_index=PROMPT + i)
+      logits = m.logits(h[:, 0]).astype(jnp.float32)
+      first = jnp.where(i == 0, logits, first)
+      return cache, jnp.argmax(logits, -1).astype(jnp.int32)[:, None], first
+
+    first = jnp.zeros((1, m.cfg.text.vocab_size), jnp.float32)
+    return jax.lax.fori_loop(0, n, body, (cache, tok, first))
+  return run
+
+
+def median_seconds(fn, repeats: int = 5) -> float:
+  jax.block_until_ready(fn())
+  times = []
+  for _ in range(repeats):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    times.append(time.perf_counter() - t0)
+  return statistics.median(times)
+
+
+def rel(a, b) -> float:
+  a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+  return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30))
+
+
+def kernel_cases(cfg, sweep: bool):
+  """(kernel, config label, bytes streamed, thunk) for every kernel configuration to trace."""
+  t = cfg.text
+  d, n, m, hd, inter = t.hidden_size, t.num_heads, t.num_kv_heads, t.head_dim, t.intermediate_size
+  dtype = cfg.compute_dtype
+  keys = iter(jax.random.split(jax.random.key(2), 32))
+  rnd = lambda *shape: (0.02 * jax.random.normal(next(keys), shape, jnp.float32)).astype(dtype)  # noqa: E731
+  x_d, act_i = rnd(d), rnd(inter)
+  wq, wk, wv, wo = rnd(d, n * hd), rnd(d, m * hd), rnd(d, m * hd), rnd(n * hd, d)
+  wg, wu, wd = rnd(d, inter), rnd(d, inter), rnd(inter, d)
+  bn_list, target_list = ((32, 64, 128), (128, 256, 512)) if sweep else ((64,), (dk._TARGET_PROGRAMS,))
+  launch = [(4, 1), (4, 3), (8, 3), (2, 3), (4, 5)] if sweep else [(4, 3)]
+  cases, seen = [], set()
+
+  def add(kernel, label, nbytes, thunk):
+    if (kernel, label) not in seen:  # several targets can give one plan
+      seen.add((kernel, label))
+      cases.append((kernel, label, nbytes, thunk))
+
+  for (name, x, ws), bn, target, (warps, stages) in itertools.product(
+      (("qkv", x_d, (wq, wk, wv)), ("down", act_i, (wd,))), bn_list, target_list, launch):
+    plan = dk.gemv_plan(x.shape[0], sum(w.shape[1] for w in ws), bn=min(bn, min(w.shape[1] for w in ws)),
+                        target=target)
+    fn = jax.jit(lambda x, ws=ws, plan=plan, w_=warps, s_=stages: dk.gemv_partials(x, ws, plan, warps=w_, stages=s_))
+    label = f"bn {plan.bn} splits {plan.splits} bk {plan.bk} warps {warps} stages {stages}"
+    add(f"gemv {name}", label, sum(w.size for w in ws) * 2, lambda fn=fn, x=x: fn(x))
+  for bn, (warps, stages) in itertools.product(bn_list if sweep else (32,), launch):
+    fn = jax.jit(lambda x, b=bn, w_=warps, s_=stages: dk.swiglu(x, wg, wu, bn=b, warps=w_, stages=s_))
+    add("swiglu", f"bn {bn} warps {warps} stages {stages}", 2 * wg.size * 2, lambda fn=fn: fn(x_d))
+  slots = dk.cache_length(PROMPT + STEPS)
+  chunks = slots // dk.ATTEND_CHUNK
+  o = jax.random.normal(next(keys), (m, chunks, n // m, hd), jnp.float32)
+  top = jax.random.normal(next(keys), (m, chunks, n // m), jnp.float32)
+  total = 1.0 + jax.random.uniform(next(keys), (m, chunks, n // m), jnp.float32)
+  for bn, target, (warps, stages) in itertools.product(bn_list, target_list, launch):
+    plan = dk.gemv_plan(n * hd, d, bn=bn, split_unit=hd, target=target)
+    fn = jax.jit(lambda o, p=plan, w_=warps, s_=stages: dk.o_proj_partials(o, top, total, wo, dtype=dtype, plan=p,
+                                                                          warps=w_, stages=s_))
+    label = f"bn {plan.bn} splits {plan.splits} warps {warps} stages {stages}"
+    add("o_proj", label, wo.size * 2, lambda fn=fn: fn(o))
+  parts = jax.random.normal(next(keys), (8, d), jnp.float32)
+  norm = jax.jit(lambda x, p: dk.residual_rmsnorm(x, p, jnp.ones((d,), dtype), 1e-6))
+  add("norm", "8 partials", d * 4 * 9, lambda: norm(x_d, parts))
+  kc = rnd(t.num_layers, slots, m, hd)
+  vc = rnd(t.num_layers, slots, m, hd)
+  qkv_parts = jax.random.normal(next(keys), (8, n + 2 * m, hd), jnp.float32)
+  bq, bk, bv = rnd(n, hd), rnd(m, hd), rnd(m, hd)
+  cos, sin = jnp.ones((hd,), jnp.float32), jnp.zeros((hd,), jnp.float32)
+  valid = jnp.ones((slots,), jnp.int32)
+  attend = jax.jit(lambda kc, vc: dk.attend_chunks(qkv_parts, bq, bk, bv, cos, sin, valid, jnp.int32(PROMPT), kc, vc,
+                                                    layer=3, n_heads=n))
+  add("attend", f"{slots} slots", 2 * slots * m * hd * 2, lambda: attend(kc, vc))
+  return cases
+
+
+def trace_kernels(cases, bandwidth: float, out_dir: str, calls: int = 20):
+  """Device time of each case's kernels (profiler trace; `calls` calls each) -> rows (kernel, label, us, GB/s)."""
+  for *_, fn in cases:  # compile + warm up outside the trace
+    jax.block_until_ready(fn())
+  with jax.profiler.trace(out_dir):
+    for i, (*_, fn) in enumerate(cases):
+      with jax.profiler.TraceAnnotation(f"case_{i}"):
+        for _ in range(calls):
+          jax.block_until_ready(fn())
+  events = P.load_trace(out_dir)
+  kernels = P.device_kernel_events(events)
+  rows = []
+  for i, (kernel, label, nbytes, _) in enumerate(cases):
+    spans = [(e["ts"], e["ts"] + e["dur"]) for e in events
+             if e.get("ph") == "X" and e.get("name") == f"case_{i}"]
+    durs = [k["dur"] for k in kernels if any(lo <= k["ts"] < hi for lo, hi in spans)]
+    us = statistics.median(durs) if durs else float("nan")
+    rows.append((kernel, label, us, nbytes / (us * 1e-6) / 1e9, nbytes / (us * 1e-6) / bandwidth))
+  return rows
+
+
+def main(argv: list[str] | None = None) -> None:
+  ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  ap.add_argument("--sizes", default="2b")
+  ap.add_argument("--tiny", action="store_true")
+  ap.add_argument("--no-sweep", action="store_true", help="kernels at their default launch parameters only")
+  ap.add_argument("--no-kernels", action="store_true", help="skip the per-kernel trace")
+  ap.add_argument("--out", default=os.path.join(os.environ.get("OUT", "/tmp"), "decode_step_trace"))
+  args = ap.parse_args(argv)
+  dev = jax.devices()[0]
+  name = getattr(dev, "device_kind", str(dev))
+  bandwidth, _ = next((p for k, p in L.DEVICE_PEAKS.items() if k in name), L.DEVICE_PEAKS["H100"])
+  print(f"device: {name}; jax {jax.__version__}; HBM peak used {bandwidth / 1e12:.2f} TB/s")
+  summary = []
+  for size, cfg in L.model_configs(args.sizes.split(","), args.tiny).items():
+    model = nnx.split(random_model(cfg))
+    counts = L.param_counts(model[1])
+    floor = (counts["decoder"] + (counts["lm_head"] or counts["embed"])) * 2 / bandwidth
+    cache, tok = prefilled(model, cfg, PROMPT)
+    results = {}
+    for variant in ("xla", "pallas"):
+      gd = graph_def(cfg.replace(decode_kernels=variant))
+      one, many = steps_fn(gd, 1), steps_fn(gd, STEPS)
+      c1, _, logits = one(model[1], cache, tok)
+      t1 = median_seconds(lambda: one(model[1], cache, tok))
+      tn = median_seconds(lambda: many(model[1], cache, tok))
+      results[variant] = (c1, logits, (tn - t1) / (STEPS - 1))
+      print(f"[{size}] {variant}: {STEPS} steps {tn * 1e3:.2f} ms, 1 step {t1 * 1e3:.2f} ms -> "
+            f"{results[variant][2] * 1e3:.3f} ms per step (floor {floor * 1e3:.3f})", flush=True)
+    (cx, lx, sx), (cp, lp, sp) = results["xla"], results["pallas"]
+    err_logits = rel(lp, lx)
+    err_k = rel(cp.k_lbsnh[:, :, PROMPT], cx.k_lbsnh[:, :, PROMPT])
+    err_v = rel(cp.v_lbsnh[:, :, PROMPT], cx.v_lbsnh[:, :, PROMPT])
+    same_token = bool(jnp.argmax(lp) == jnp.argmax(lx))
+    print(f"[{size}] pallas vs xla, one step: logits rel err {err_logits:.3g}, new k row {err_k:.3g}, "
+          f"v row {err_v:.3g}, same greedy token {same_token}")
+    summary.append((size, sx, sp, floor, err_logits, same_token))
+    if not args.no_kernels:
+      rows = trace_kernels(kernel_cases(cfg, not args.no_sweep and not args.tiny), bandwidth,
+                           os.path.join(args.out, size))
+      print(f"\n### [{size}] fused kernels on {name} (median device time of 20 calls)\n")
+      print("| kernel | launch | us | GB/s | of HBM peak |")
+      print("|---|---|---:|---:|---:|")
+      for r in rows:
+        print(f"| {r[0]} | {r[1]} | {r[2]:.2f} | {r[3]:.0f} | {r[4]:.0%} |")
+      print(f"\n### [{size}] fastest launch per kernel\n")
+      print("| kernel | launch | us | of HBM peak |")
+      print("|---|---|---:|---:|")
+      for kernel in dict.fromkeys(r[0] for r in rows):
+        best = min((r for r in rows if r[0] == kernel), key=lambda r: r[2])
+        print(f"| {kernel} | {best[1]} | {best[2]:.2f} | {best[4]:.0%} |")
+    model = cache = None  # free the weights before the next size
+    jax.clear_caches()
+  print(f"\n### Batch-1 decode step on {name} (random bf16 weights, prompt {PROMPT} tokens)\n")
+  print("| model | XLA ms/step | Pallas ms/step | floor ms/step | Pallas / XLA | logits rel err | same token |")
+  print("|---|---:|---:|---:|---:|---:|---|")
+  for size, sx, sp, floor, err, same in summary:
+    print(f"| {size} | {sx * 1e3:.3f} | {sp * 1e3:.3f} | {floor * 1e3:.3f} | {sp / sx:.2f} | {err:.3g} | {same} |")
+
+
+if __name__ == "__main__":
+  main()

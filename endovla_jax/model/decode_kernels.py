@@ -1,0 +1,382 @@
+"""Fused Pallas kernels for a one-row decode step of the Qwen2 decoder (`Qwen2VLConfig.decode_kernels="pallas"`).
+
+Why. At batch 1 a decode step must read every decoder weight once (3.1 GB for 2B: 0.65 ms on an H200), but XLA
+runs each layer as ~21 kernels, ~15 of them small (RMSNorm reductions, pads, bias + rotary, two cache writes,
+the softmax, residual adds): ~26 of the ~71 us a layer takes on an H100 (benchmarks/RESULTS.md, session 7).
+Here one layer is 7 kernels, each either a weight-streaming GEMV or a small latency-bound step:
+
+  norm     x + (sum of the previous GEMV's split-K partials) -> residual stream; RMSNorm       1 program
+  gemv     h @ [Wq | Wk | Wv] as split-K partials (f32), no concatenated weight in memory     cols x splits
+  attend   q/k/v bias, rotary, the new k/v written into the cache in place, and each KV head's query group
+           attending to one chunk of cache slots (flash-decoding partials: max, sum, weighted values)
+                                                                                              kv heads x chunks
+  o_proj   the chunks' partial softmaxes combined, @ Wo as split-K partials                   cols x splits
+  norm     residual add + post-attention RMSNorm                                               1 program
+  swiglu   silu(h @ Wg) * (h @ Wu)                                                             cols
+  gemv     act @ Wd as split-K partials, summed by the next layer's (or the final) norm       cols x splits
+
+Split-K keeps a few hundred programs in flight for every matrix (a 1536-wide output in 64-column blocks is only
+24 programs); the partials (a few x hidden floats) cost nothing to re-read from L2. The residual stream is rounded
+to the compute dtype after each add and the matrix products accumulate in float32, as the XLA path does.
+
+On a GPU the kernels lower through Triton; elsewhere they run in Pallas' interpreter (tests, on tiny shapes).
+Only the one-row decode step uses them: prefill, training and batches > 1 keep the XLA path (`TextModel`), and so
+does a model with active LoRA adapters (merge them first). Numerics equal the XLA path's up to rounding order.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pl_triton
+
+Array = jax.Array
+F32 = jnp.float32
+ATTEND_CHUNK = 32    # cache slots per attention program: a Pallas cache is a whole number of chunks long
+_TARGET_PROGRAMS = 256  # ~2 per SM of an H100/H200 (132 SMs): enough loads in flight to stream at bandwidth
+_MAX_SPLITS = 16
+# None: Pallas' interpreter unless the default backend is a GPU. False forces the Triton lowering (to lower for a
+# GPU from a CPU-only machine, e.g. `jit(...).trace(...).lower(lowering_platforms=("cuda",))`).
+INTERPRET: bool | None = None
+
+
+def cache_length(n_slots: int) -> int:
+  """Cache slots to allocate for `n_slots` tokens when the Pallas decode step runs: whole attention chunks."""
+  return -(-n_slots // ATTEND_CHUNK) * ATTEND_CHUNK
+
+
+# --- launch plans ----------------------------------------------------------------------------------------------
+
+def _pow2_divisor(n: int, limit: int) -> int:
+  """The largest power of two <= limit that divides n."""
+  b = 1
+  while b * 2 <= limit and n % (b * 2) == 0:
+    b *= 2
+  return b
+
+
+@dataclasses.dataclass(frozen=True)
+class GemvPlan:
+  """How a (K, N) product of one row is cut: `bn` output columns per program, K in `splits` chunks of `chunk`
+  rows, each streamed in tiles of `bk` rows."""
+  bn: int
+  splits: int
+  bk: int
+
+  def chunk(self, k: int) -> int:
+    return k // self.splits
+
+
+def gemv_plan(k: int, n: int, *, bn: int = 64, split_unit: int = 1, target: int = _TARGET_PROGRAMS) -> GemvPlan:
+  """Fewest K splits (multiples of `split_unit` rows each, e.g. one head) that give >= `target` programs of `bn`
+  columns (or the most splits there are)."""
+  bn = _pow2_divisor(n, bn)
+  cols = n // bn
+  best = None
+  for splits in range(1, _MAX_SPLITS + 1):
+    if k % splits or (k // splits) % split_unit:
+      continue
+    bk = _pow2_divisor(k // splits, 128)
+    if bk < min(16, k // splits):
+      continue
+    best = GemvPlan(bn, splits, bk)
+    if cols * splits >= target:
+      break
+  if best is None:
+    raise ValueError(f"no split-K plan for a ({k}, {n}) matrix in units of {split_unit} rows")
+  return best
+
+
+def _call(kernel, out_shape, grid, *, n_in: int, aliases=None, name: str, warps: int = 4, stages: int = 3):
+  """A pallas_call whose refs are whole arrays (the kernels index them themselves), interpreted off GPU."""
+  whole = pl.BlockSpec(memory_space=pl.ANY)
+  n_out = len(out_shape) if isinstance(out_shape, (tuple, list)) else 1
+  return pl.pallas_call(
+      kernel, out_shape=out_shape, grid=grid, in_specs=[whole] * n_in,
+      out_specs=(whole,) * n_out if isinstance(out_shape, (tuple, list)) else whole,
+      input_output_aliases=aliases or {}, name=name,
+      interpret=jax.default_backend() != "gpu" if INTERPRET is None else INTERPRET,
+      compiler_params=pl_triton.CompilerParams(num_warps=warps, num_stages=stages))
+
+
+# --- norm: residual add + RMSNorm ------------------------------------------------------------------------------
+
+def _norm_kernel(*refs, n_parts: int, block: int, eps: float):
+  if n_parts:
+    x_ref, parts_ref, w_ref, x_out_ref, h_out_ref = refs
+  else:
+    (x_ref, w_ref, x_out_ref, h_out_ref), parts_ref = refs, None
+  dim = x_ref.shape[0]
+  dtype = x_out_ref.dtype
+
+  def residual(c):
+    cols = pl.ds(pl.multiple_of(c * block, block), block)
+    v = x_ref[cols].astype(F32)
+    if n_parts:
+      v = jax.lax.fori_loop(0, n_parts, lambda s, v: v + parts_ref[s, cols], v)
+    return cols, v.astype(dtype)
+
+  def sum_squares(c, ss):
+    cols, v = residual(c)
+    x_out_ref[cols] = v
+    v = v.astype(F32)
+    return ss + jnp.sum(v * v)
+
+  ss = jax.lax.fori_loop(0, dim // block, sum_squares, jnp.zeros((), F32))
+  inv = jax.lax.rsqrt(ss / dim + eps)
+
+  def normed(c, carry):
+    cols, v = residual(c)  # recomputed from the inputs: no read of this program's own writes
+    h_out_ref[cols] = w_ref[cols].astype(dtype) * (v.astype(F32) * inv).astype(dtype)
+    return carry
+
+  jax.lax.fori_loop(0, dim // block, normed, 0)
+
+
+def residual_rmsnorm(x_d: Array, parts_sd: Array | None, weight_d: Array, eps: float) -> tuple[Array, Array]:
+  """(x + sum_s parts[s] in x's dtype, RMSNorm of it scaled by weight), both (D,) in x's dtype."""
+  d = x_d.shape[0]
+  n_parts = 0 if parts_sd is None else parts_sd.shape[0]
+  kernel = functools.partial(_norm_kernel, n_parts=n_parts, block=_pow2_divisor(d, 512), eps=eps)
+  args = (x_d,) + (() if parts_sd is None else (parts_sd,)) + (weight_d,)
+  out = (jax.ShapeDtypeStruct((d,), x_d.dtype),) * 2
+  return _call(kernel, out, (1,), n_in=len(args), name="decode_norm", stages=1)(*args)
+
+
+# --- gemv: split-K partials of one row times one or more matrices ----------------------------------------------
+
+def _gemv_kernel(*refs, n_weights: int, col_offsets: tuple[int, ...], plan: GemvPlan):
+  x_ref, w_refs, out_ref = refs[0], refs[1:1 + n_weights], refs[1 + n_weights]
+  j, s = pl.program_id(0), pl.program_id(1)
+  chunk = plan.chunk(x_ref.shape[0])
+
+  def product(w_ref, jj):
+    def tile(t, acc):
+      rows = pl.ds(pl.multiple_of(s * chunk + t * plan.bk, plan.bk), plan.bk)
+      w = w_ref[rows, pl.ds(pl.multiple_of(jj * plan.bn, plan.bn), plan.bn)].astype(F32)
+      return acc + jnp.sum(x_ref[rows].astype(F32)[:, None] * w, axis=0)
+    acc = jax.lax.fori_loop(0, chunk // plan.bk, tile, jnp.zeros((plan.bn,), F32))
+    out_ref[s, pl.ds(pl.multiple_of(j * plan.bn, plan.bn), plan.bn)] = acc
+
+  if n_weights == 1:
+    product(w_refs[0], j)
+    return
+  for w_ref, lo, hi in zip(w_refs, col_offsets[:-1], col_offsets[1:]):
+    pl.when((j >= lo) & (j < hi))(functools.partial(product, w_ref, j - lo))
+
+
+def gemv_partials(x_k: Array, weights_kn: tuple[Array, ...], plan: GemvPlan | None = None, *, warps: int = 4,
+                  stages: int = 3) -> Array:
+  """Split-K partial products (splits, sum of N) in float32 of x (K,) with the column-concatenation of
+  `weights_kn` (each (K, N_i), N_i a multiple of the plan's bn): their sum over axis 0 is x @ [W_1 | W_2 ...]."""
+  k = x_k.shape[0]
+  n_total = sum(w.shape[1] for w in weights_kn)
+  plan = plan or gemv_plan(k, n_total, bn=_pow2_divisor(math.gcd(*(w.shape[1] for w in weights_kn)), 64))
+  if any(w.shape[0] != k or w.shape[1] % plan.bn for w in weights_kn):
+    raise ValueError(f"gemv: weights {[w.shape for w in weights_kn]} do not fit x ({k},) and {plan}")
+  offsets = [0]
+  for w in weights_kn:
+    offsets.append(offsets[-1] + w.shape[1] // plan.bn)
+  kernel = functools.partial(_gemv_kernel, n_weights=len(weights_kn), col_offsets=tuple(offsets), plan=plan)
+  out = jax.ShapeDtypeStruct((plan.splits, n_total), F32)
+  return _call(kernel, out, (offsets[-1], plan.splits), n_in=1 + len(weights_kn), name="decode_gemv", warps=warps,
+               stages=stages)(
+      x_k, *weights_kn)
+
+
+# --- swiglu: silu(h @ Wg) * (h @ Wu) ---------------------------------------------------------------------------
+
+def _swiglu_kernel(x_ref, g_ref, u_ref, out_ref, *, bn: int, bk: int):
+  j = pl.program_id(0)
+  cols = pl.ds(pl.multiple_of(j * bn, bn), bn)
+
+  def tile(t, acc):
+    rows = pl.ds(pl.multiple_of(t * bk, bk), bk)
+    x = x_ref[rows].astype(F32)[:, None]
+    g, u = acc
+    return g + jnp.sum(x * g_ref[rows, cols].astype(F32), axis=0), u + jnp.sum(x * u_ref[rows, cols].astype(F32), axis=0)
+
+  zeros = jnp.zeros((bn,), F32)
+  g, u = jax.lax.fori_loop(0, x_ref.shape[0] // bk, tile, (zeros, zeros))
+  dtype = out_ref.dtype
+  g, u = g.astype(dtype).astype(F32), u.astype(dtype).astype(F32)  # the projections' outputs, as in XLA
+  out_ref[cols] = (g * jax.nn.sigmoid(g) * u).astype(dtype)
+
+
+def swiglu(x_k: Array, gate_kn: Array, up_kn: Array, *, bn: int = 32, warps: int = 4, stages: int = 3) -> Array:
+  """silu(x @ gate) * (x @ up), (N,) in x's dtype."""
+  k, n = gate_kn.shape
+  bn, bk = _pow2_divisor(n, bn), _pow2_divisor(k, 128)
+  kernel = functools.partial(_swiglu_kernel, bn=bn, bk=bk)
+  return _call(kernel, jax.ShapeDtypeStruct((n,), x_k.dtype), (n // bn,), n_in=3, name="decode_swiglu", warps=warps,
+               stages=stages)(
+      x_k, gate_kn, up_kn)
+
+
+# --- attend: bias, rotary, cache write and one chunk of attention per (KV head, chunk) --------------------------
+
+def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_ref, index_ref, k_ref, v_ref,
+                   k_out_ref, v_out_ref, o_ref, max_ref, sum_ref, *, layer: int, n_parts: int, n_heads: int,
+                   group: int, scale: float):
+  # k_out_ref / v_out_ref alias k_ref / v_ref (one buffer on a GPU): the chunk is read through the inputs, the new
+  # token's row written through the outputs; no program reads the slot another one writes.
+  g, c = pl.program_id(0), pl.program_id(1)
+  m = k_ref.shape[2]
+  half = k_ref.shape[3] // 2
+  dtype = bq_ref.dtype
+  first, second = pl.ds(0, half), pl.ds(half, half)
+  index = index_ref[0]
+
+  def projected(head, bias_ref, bias_row):
+    """One head's q/k/v (two halves): the summed split-K partials plus bias, rounded as XLA rounds them."""
+    def add(s, acc):
+      return acc[0] + parts_ref[s, head, first], acc[1] + parts_ref[s, head, second]
+    a, b = jax.lax.fori_loop(0, n_parts, add, (jnp.zeros((half,), F32), jnp.zeros((half,), F32)))
+    a = (a.astype(dtype) + bias_ref[bias_row, first]).astype(F32)
+    b = (b.astype(dtype) + bias_ref[bias_row, second]).astype(F32)
+    return a, b
+
+  cos1, cos2 = cos_ref[first], cos_ref[second]
+  sin1, sin2 = sin_ref[first], sin_ref[second]
+
+  def rotary(a, b):  # x * cos + rotate_half(x) * sin on the halves, in the compute dtype
+    rd = lambda x: x.astype(dtype).astype(F32)  # noqa: E731
+    return rd(rd(a * cos1) - rd(b * sin1)), rd(rd(b * cos2) + rd(a * sin2))
+
+  k1, k2 = rotary(*projected(n_heads + g, bk_ref, g))
+  v1, v2 = projected(n_heads + m + g, bv_ref, g)
+  cache_dtype = k_ref.dtype
+  slots = pl.ds(pl.multiple_of(c * ATTEND_CHUNK, ATTEND_CHUNK), ATTEND_CHUNK)
+  slot_s = c * ATTEND_CHUNK + jnp.arange(ATTEND_CHUNK)
+  is_new_s = (slot_s == index)[:, None]
+  keys = [jnp.where(is_new_s, kk.astype(cache_dtype)[None], k_ref[layer, slots, g, hh]).astype(F32)
+          for kk, hh in ((k1, first), (k2, second))]
+  values = [jnp.where(is_new_s, vv.astype(cache_dtype)[None], v_ref[layer, slots, g, hh]).astype(F32)
+            for vv, hh in ((v1, first), (v2, second))]
+
+  @pl.when(index // ATTEND_CHUNK == c)
+  def _write_new_row():
+    for ref, (a, b) in ((k_out_ref, (k1, k2)), (v_out_ref, (v1, v2))):
+      ref[layer, index, g, first] = a.astype(cache_dtype)
+      ref[layer, index, g, second] = b.astype(cache_dtype)
+
+  allowed_s = (valid_ref[slots] != 0) & (slot_s <= index)
+  for i in range(group):  # the query heads that share this KV head
+    q1, q2 = rotary(*projected(g * group + i, bq_ref, g * group + i))
+    scores = (jnp.sum(keys[0] * q1.astype(dtype).astype(F32)[None], axis=1)
+              + jnp.sum(keys[1] * q2.astype(dtype).astype(F32)[None], axis=1)) * scale
+    scores = jnp.where(allowed_s, scores, -1e30)
+    top = jnp.max(scores)
+    p = jnp.where(allowed_s, jnp.exp(scores - top), 0.0)
+    o_ref[g, c, i, first] = jnp.sum(p[:, None] * values[0], axis=0)
+    o_ref[g, c, i, second] = jnp.sum(p[:, None] * values[1], axis=0)
+    max_ref[g, c, i] = top
+    sum_ref[g, c, i] = jnp.sum(p)
+
+
+def attend_chunks(parts_shk: Array, bias_q: Array, bias_k: Array, bias_v: Array, cos_k: Array, sin_k: Array,
+                  valid_s: Array, index: Array, k_cache: Array, v_cache: Array, *, layer: int, n_heads: int
+                  ) -> tuple[Array, Array, Array, Array, Array]:
+  """q/k/v from the summed partials (splits, n + 2 m heads, head_dim) plus biases ((heads, head_dim) each),
+  rotary with cos/sin (head_dim,) of the new position, the new k/v written at slot `index` of `layer` in the
+  caches (L, S, m, head_dim) (aliased: updated in place), and attention of each query head over each chunk of
+  ATTEND_CHUNK slots (those valid and <= index). Returns (k_cache, v_cache, o (m, C, group, head_dim) unnormalised
+  weighted values, max (m, C, group), sum (m, C, group)) per chunk, for `combine`."""
+  n_parts, _, hd = parts_shk.shape
+  n_layers, s_max, m, _ = k_cache.shape
+  if s_max % ATTEND_CHUNK:
+    raise ValueError(f"attend: cache length {s_max} is not a multiple of {ATTEND_CHUNK} (decode_kernels.cache_length)")
+  group, chunks = n_heads // m, s_max // ATTEND_CHUNK
+  kernel = functools.partial(_attend_kernel, layer=layer, n_parts=n_parts, n_heads=n_heads, group=group,
+                             scale=hd ** -0.5)
+  out = (jax.ShapeDtypeStruct(k_cache.shape, k_cache.dtype), jax.ShapeDtypeStruct(v_cache.shape, v_cache.dtype),
+         jax.ShapeDtypeStruct((m, chunks, group, hd), F32), jax.ShapeDtypeStruct((m, chunks, group), F32),
+         jax.ShapeDtypeStruct((m, chunks, group), F32))
+  args = (parts_shk, bias_q, bias_k, bias_v, cos_k.astype(F32), sin_k.astype(F32), valid_s.astype(jnp.int32),
+          jnp.reshape(index, (1,)).astype(jnp.int32), k_cache, v_cache)
+  return _call(kernel, out, (m, chunks), n_in=len(args), aliases={8: 0, 9: 1}, name="decode_attend", stages=1)(*args)
+
+
+# --- o_proj: combine the chunks, then @ Wo as split-K partials ------------------------------------------------
+
+def _o_proj_kernel(o_ref, max_ref, sum_ref, w_ref, out_ref, *, plan: GemvPlan, group: int, dtype):
+  j, s = pl.program_id(0), pl.program_id(1)
+  hd = o_ref.shape[3]
+  chunks = o_ref.shape[1]
+  heads_per_split = plan.chunk(w_ref.shape[0]) // hd
+  cols = pl.ds(pl.multiple_of(j * plan.bn, plan.bn), plan.bn)
+
+  def head(t, acc):
+    h = s * heads_per_split + t
+    g, i = h // group, h % group
+    top = jax.lax.fori_loop(0, chunks, lambda c, top: jnp.maximum(top, max_ref[g, c, i]), jnp.full((), -1e30, F32))
+
+    def add_chunk(c, carry):
+      num, den = carry
+      w = jnp.exp(max_ref[g, c, i] - top)
+      return num + w * o_ref[g, c, i, :], den + w * sum_ref[g, c, i]
+
+    num, den = jax.lax.fori_loop(0, chunks, add_chunk, (jnp.zeros((hd,), F32), jnp.zeros((), F32)))
+    attn = (num / den).astype(dtype).astype(F32)  # the attention output in the compute dtype, as in XLA
+    rows = pl.ds(pl.multiple_of(h * hd, hd), hd)
+    return acc + jnp.sum(attn[:, None] * w_ref[rows, cols].astype(F32), axis=0)
+
+  out_ref[s, cols] = jax.lax.fori_loop(0, heads_per_split, head, jnp.zeros((plan.bn,), F32))
+
+
+def o_proj_partials(o_mcgk: Array, max_mcg: Array, sum_mcg: Array, w_od: Array, *, dtype, plan: GemvPlan | None = None,
+                    warps: int = 4, stages: int = 3) -> Array:
+  """Split-K partials (splits, D) of (the chunks' attention combined, heads concatenated) @ Wo (n * hd, D)."""
+  hd = o_mcgk.shape[3]
+  plan = plan or gemv_plan(w_od.shape[0], w_od.shape[1], split_unit=hd)
+  kernel = functools.partial(_o_proj_kernel, plan=plan, group=o_mcgk.shape[2], dtype=dtype)
+  out = jax.ShapeDtypeStruct((plan.splits, w_od.shape[1]), F32)
+  return _call(kernel, out, (w_od.shape[1] // plan.bn, plan.splits), n_in=4, name="decode_o_proj", warps=warps,
+               stages=stages)(
+      o_mcgk, max_mcg, sum_mcg, w_od)
+
+
+# --- one decode step of the whole decoder ----------------------------------------------------------------------
+
+def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Array, v_cache: Array,
+                valid_s: Array, index: Array) -> tuple[Array, Array, Array]:
+  """One token through every decoder layer and the final norm: (hidden (D,), k_cache, v_cache), the caches
+  (L, S, m, head_dim) with the token's keys/values at slot `index`. `valid_s`: slots holding real tokens, the
+  new one included. `text_model` is an `endovla_jax.model.text.TextModel`."""
+  cfg = text_model.cfg
+  dtype = text_model.dtype
+  hd, n, m = cfg.head_dim, cfg.num_heads, cfg.num_kv_heads
+  w = lambda lin: lin.kernel[...]  # noqa: E731 - stored dtype; the kernels compute in float32
+  parts = None
+  x_d = x_d.astype(dtype)
+  for i, layer in enumerate(text_model.layers):
+    attn, mlp = layer.self_attn, layer.mlp
+    x_d, h_d = residual_rmsnorm(x_d, parts, layer.input_layernorm.weight[...], layer.input_layernorm.eps)
+    qkv = gemv_partials(h_d, (w(attn.q_proj), w(attn.k_proj), w(attn.v_proj)))
+    biases = [lin.bias[...].astype(dtype).reshape(-1, hd) for lin in (attn.q_proj, attn.k_proj, attn.v_proj)]
+    k_cache, v_cache, o, top, total = attend_chunks(
+        qkv.reshape(qkv.shape[0], n + 2 * m, hd), *biases, cos_k, sin_k, valid_s, index, k_cache, v_cache,
+        layer=i, n_heads=n)
+    parts = o_proj_partials(o, top, total, w(attn.o_proj), dtype=dtype)
+    norm = layer.post_attention_layernorm
+    x_d, h_d = residual_rmsnorm(x_d, parts, norm.weight[...], norm.eps)
+    parts = gemv_partials(swiglu(h_d, w(mlp.gate_proj), w(mlp.up_proj)), (w(mlp.down_proj),))
+  _, h_d = residual_rmsnorm(x_d, parts, text_model.norm.weight[...], text_model.norm.eps)
+  return h_d, k_cache, v_cache
+
+
+def supports(text_model, batch: int, tokens: int) -> bool:
+  """Whether `decode_step` can run this call: one row, one token, no active LoRA adapter in the decoder."""
+  if batch * tokens != 1:
+    return False
+  for layer in text_model.layers:
+    for lin in (layer.self_attn.q_proj, layer.self_attn.k_proj, layer.self_attn.v_proj, layer.self_attn.o_proj,
+                layer.mlp.gate_proj, layer.mlp.up_proj, layer.mlp.down_proj):
+      if lin.lora is not None and lin.lora.enabled:
+        return False
+  return True

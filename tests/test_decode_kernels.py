@@ -1,0 +1,162 @@
+"""The fused Pallas decode-step kernels (model/decode_kernels.py, interpreted on CPU) against numpy references and
+against the XLA decode step of the same tiny model. Greedy sampling with them matches transformers' `generate`
+in tests/test_sampling.py."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from endovla_jax.model import config as model_config
+from endovla_jax.model import decode_kernels as dk
+from endovla_jax.model.lora import LoRAConfig, apply_lora
+from endovla_jax.model.qwen2vl import graph_def, random_model
+from endovla_jax.model.text import init_cache
+
+
+def _rand(rng, *shape):
+  return jnp.asarray(rng.standard_normal(shape), jnp.float32)
+
+
+def _f64(x):
+  return np.asarray(x, np.float64)
+
+
+def test_gemv_partials_sum_to_the_product_with_the_concatenated_weights():
+  rng = np.random.default_rng(0)
+  x = _rand(rng, 96)
+  ws = (_rand(rng, 96, 64), _rand(rng, 96, 32), _rand(rng, 96, 32))
+  for plan in (None, dk.GemvPlan(bn=32, splits=3, bk=32), dk.GemvPlan(bn=16, splits=1, bk=16)):
+    parts = dk.gemv_partials(x, ws, plan)
+    assert parts.dtype == jnp.float32
+    if plan is not None:
+      assert parts.shape == (plan.splits, 128)
+    np.testing.assert_allclose(_f64(parts).sum(0), _f64(x) @ np.concatenate([_f64(w) for w in ws], 1),
+                               rtol=1e-5, atol=1e-4)
+  with pytest.raises(ValueError, match="do not fit"):
+    dk.gemv_partials(x, (_rand(rng, 96, 24),), dk.GemvPlan(bn=16, splits=1, bk=16))
+
+
+def test_gemv_plan_reaches_the_target_or_takes_the_most_splits():
+  for k, n, unit in ((1536, 2048, 1), (8960, 1536, 1), (1536, 1536, 128), (18944, 3584, 1), (128, 256, 1)):
+    plan = dk.gemv_plan(k, n, split_unit=unit)
+    chunk = plan.chunk(k)
+    assert k % plan.splits == 0 and chunk % unit == 0 and chunk % plan.bk == 0 and n % plan.bn == 0
+    assert (n // plan.bn) * plan.splits >= 256 or plan.splits == max(
+        s for s in range(1, 17) if k % s == 0 and (k // s) % unit == 0 and (k // s) % min(16, k // s) == 0)
+  with pytest.raises(ValueError, match="no split-K plan"):
+    dk.gemv_plan(96, 64, split_unit=128)
+
+
+def test_swiglu_matches_numpy():
+  rng = np.random.default_rng(1)
+  x, g, u = _rand(rng, 64), _rand(rng, 64, 96), _rand(rng, 64, 96)
+  gx, ux = _f64(x) @ _f64(g), _f64(x) @ _f64(u)
+  np.testing.assert_allclose(_f64(dk.swiglu(x, g, u)), gx / (1 + np.exp(-gx)) * ux, rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("n_parts", [0, 3])
+def test_residual_rmsnorm_matches_numpy(n_parts):
+  rng = np.random.default_rng(2)
+  x, w = _rand(rng, 1536), _rand(rng, 1536)
+  parts = _rand(rng, n_parts, 1536) if n_parts else None
+  x_new, h = dk.residual_rmsnorm(x, parts, w, 1e-6)
+  ref = _f64(x) + (_f64(parts).sum(0) if n_parts else 0)
+  np.testing.assert_allclose(_f64(x_new), ref, rtol=1e-6, atol=1e-5)
+  np.testing.assert_allclose(_f64(h), _f64(w) * ref / np.sqrt(np.mean(ref ** 2) + 1e-6), rtol=1e-5, atol=1e-5)
+
+
+def _rotary(x, cos, sin):
+  half = x.shape[-1] // 2
+  return x * cos + np.concatenate([-x[..., half:], x[..., :half]], -1) * sin
+
+
+def test_attention_kernels_match_numpy_attention():
+  """attend_chunks + o_proj_partials = bias, rotary, cache write and grouped softmax attention over the valid slots
+  up to the new one, then the output projection (numpy, float64)."""
+  rng = np.random.default_rng(3)
+  n, m, hd, d, layers, layer = 4, 2, 32, 48, 3, 1
+  slots, index = 2 * dk.ATTEND_CHUNK, dk.ATTEND_CHUNK + 5  # the new token's slot lies in the second chunk
+  parts = _rand(rng, 3, n + 2 * m, hd)
+  bq, bk, bv = _rand(rng, n, hd), _rand(rng, m, hd), _rand(rng, m, hd)
+  angle = rng.uniform(0, 2 * np.pi, hd // 2)
+  cos = jnp.asarray(np.cos(np.concatenate([angle, angle])), jnp.float32)
+  sin = jnp.asarray(np.sin(np.concatenate([angle, angle])), jnp.float32)
+  valid = np.ones(slots, bool)
+  valid[:4] = False     # left padding
+  valid[index] = True
+  valid[index + 1:] = False
+  k_cache, v_cache = _rand(rng, layers, slots, m, hd), _rand(rng, layers, slots, m, hd)
+  wo = _rand(rng, n * hd, d)
+  k_out, v_out, o, top, total = dk.attend_chunks(parts, bq, bk, bv, cos, sin, jnp.asarray(valid), jnp.int32(index),
+                                                 k_cache, v_cache, layer=layer, n_heads=n)
+  out = _f64(dk.o_proj_partials(o, top, total, wo, dtype=jnp.float32)).sum(0)
+
+  qkv = _f64(parts).sum(0)
+  q = _rotary(qkv[:n] + _f64(bq), _f64(cos), _f64(sin))
+  k_new = _rotary(qkv[n:n + m] + _f64(bk), _f64(cos), _f64(sin))
+  v_new = qkv[n + m:] + _f64(bv)
+  k_ref, v_ref = _f64(k_cache).copy(), _f64(v_cache).copy()
+  k_ref[layer, index], v_ref[layer, index] = k_new, v_new
+  np.testing.assert_allclose(_f64(k_out), k_ref, rtol=1e-5, atol=1e-5)  # only the new row changed
+  np.testing.assert_allclose(_f64(v_out), v_ref, rtol=1e-5, atol=1e-5)
+  allowed = valid & (np.arange(slots) <= index)
+  heads = []
+  for h in range(n):
+    g = h // (n // m)
+    scores = k_ref[layer, allowed, g] @ q[h] / np.sqrt(hd)
+    p = np.exp(scores - scores.max())
+    heads.append((p / p.sum()) @ v_ref[layer, allowed, g])
+  np.testing.assert_allclose(out, np.concatenate(heads) @ _f64(wo), rtol=1e-4, atol=1e-4)
+  with pytest.raises(ValueError, match="not a multiple"):
+    dk.attend_chunks(parts, bq, bk, bv, cos, sin, jnp.asarray(valid[:40]), jnp.int32(3), k_cache[:, :40],
+                     v_cache[:, :40], layer=0, n_heads=n)
+
+
+def _tiny(**kw):
+  return model_config.tiny(512, image_token_id=500, video_token_id=501, vision_start_token_id=502,
+                           vision_end_token_id=503, eos_token_ids=(504, 505), pad_token_id=505, **kw)
+
+
+def test_decode_step_equals_the_xla_decode_step():
+  """From one prefilled cache, two decode steps through the fused kernels give the XLA path's hidden states and
+  caches (float32)."""
+  cfg = _tiny()
+  model = random_model(cfg, std=0.2)
+  state = nnx.state(model)
+  t = 21
+  ids = jax.random.randint(jax.random.key(1), (1, t), 0, 400)
+  cache = init_cache(cfg.text, 1, dk.cache_length(t + 4))
+  _, cache = model.decode(model.embed(ids), jnp.ones((1, t), jnp.int32), kv_cache=cache, cache_index=0)
+  ones = jnp.ones((1, 1), jnp.int32)
+
+  def steps(kernels):
+    @jax.jit
+    def run(cache):
+      m = nnx.merge(graph_def(cfg.replace(decode_kernels=kernels)), state)
+      hs = []
+      for i, tok in enumerate((7, 300)):
+        h, cache = m.decode(m.embed(jnp.full((1, 1), tok)), ones, kv_cache=cache, cache_index=t + i)
+        hs.append(h)
+      return hs, cache
+    return run(cache)
+
+  (hx, cx), (hp, cp) = steps("xla"), steps("pallas")
+  for a, b in zip(hp, hx):
+    np.testing.assert_allclose(_f64(a), _f64(b), rtol=1e-5, atol=2e-6)
+  for a, b in ((cp.k_lbsnh, cx.k_lbsnh), (cp.v_lbsnh, cx.v_lbsnh)):
+    np.testing.assert_allclose(_f64(a), _f64(b), rtol=1e-5, atol=2e-6)
+  np.testing.assert_array_equal(np.asarray(cp.valid_bs), np.asarray(cx.valid_bs))
+
+
+def test_supports_one_row_without_active_lora_only():
+  cfg = _tiny(decode_kernels="pallas")
+  model = random_model(cfg)
+  text = model.language_model
+  assert dk.supports(text, 1, 1)
+  assert not dk.supports(text, 2, 1) and not dk.supports(text, 1, 3)
+  apply_lora(model, LoRAConfig(rank=2, alpha=4.0), rngs=nnx.Rngs(0))
+  assert not dk.supports(text, 1, 1)
+  with pytest.raises(ValueError, match="decode_kernels='triton'"):
+    _tiny(decode_kernels="triton")
