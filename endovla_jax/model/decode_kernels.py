@@ -159,9 +159,10 @@ def _gemv_kernel(*refs, n_weights: int, col_offsets: tuple[int, ...], plan: Gemv
     def tile(t, acc):
       rows = pl.ds(pl.multiple_of(s * chunk + t * plan.bk, plan.bk), plan.bk)
       w = w_ref[rows, pl.ds(pl.multiple_of(jj * plan.bn, plan.bn), plan.bn)].astype(F32)
-      return acc + jnp.sum(x_ref[rows].astype(F32)[:, None] * w, axis=0)
-    acc = jax.lax.fori_loop(0, chunk // plan.bk, tile, jnp.zeros((plan.bn,), F32))
-    out_ref[s, pl.ds(pl.multiple_of(j * plan.bn, plan.bn), plan.bn)] = acc
+      return acc + x_ref[rows].astype(F32)[:, None] * w
+    # A (bk, bn) accumulator, reduced over rows once at the end: no cross-thread reduction per tile.
+    acc = jax.lax.fori_loop(0, chunk // plan.bk, tile, jnp.zeros((plan.bk, plan.bn), F32))
+    out_ref[s, pl.ds(pl.multiple_of(j * plan.bn, plan.bn), plan.bn)] = jnp.sum(acc, axis=0)
 
   if n_weights == 1:
     product(w_refs[0], j)
@@ -199,10 +200,11 @@ def _swiglu_kernel(x_ref, g_ref, u_ref, out_ref, *, bn: int, bk: int):
     rows = pl.ds(pl.multiple_of(t * bk, bk), bk)
     x = x_ref[rows].astype(F32)[:, None]
     g, u = acc
-    return g + jnp.sum(x * g_ref[rows, cols].astype(F32), axis=0), u + jnp.sum(x * u_ref[rows, cols].astype(F32), axis=0)
+    return g + x * g_ref[rows, cols].astype(F32), u + x * u_ref[rows, cols].astype(F32)
 
-  zeros = jnp.zeros((bn,), F32)
+  zeros = jnp.zeros((bk, bn), F32)
   g, u = jax.lax.fori_loop(0, x_ref.shape[0] // bk, tile, (zeros, zeros))
+  g, u = jnp.sum(g, axis=0), jnp.sum(u, axis=0)
   dtype = out_ref.dtype
   g, u = g.astype(dtype).astype(F32), u.astype(dtype).astype(F32)  # the projections' outputs, as in XLA
   out_ref[cols] = (g * jax.nn.sigmoid(g) * u).astype(dtype)
@@ -324,9 +326,10 @@ def _o_proj_kernel(o_ref, max_ref, sum_ref, w_ref, out_ref, *, plan: GemvPlan, g
     num, den = jax.lax.fori_loop(0, chunks, add_chunk, (jnp.zeros((hd,), F32), jnp.zeros((), F32)))
     attn = (num / den).astype(dtype).astype(F32)  # the attention output in the compute dtype, as in XLA
     rows = pl.ds(pl.multiple_of(h * hd, hd), hd)
-    return acc + jnp.sum(attn[:, None] * w_ref[rows, cols].astype(F32), axis=0)
+    return acc + attn[:, None] * w_ref[rows, cols].astype(F32)
 
-  out_ref[s, cols] = jax.lax.fori_loop(0, heads_per_split, head, jnp.zeros((plan.bn,), F32))
+  acc = jax.lax.fori_loop(0, heads_per_split, head, jnp.zeros((hd, plan.bn), F32))
+  out_ref[s, cols] = jnp.sum(acc, axis=0)
 
 
 def o_proj_partials(o_mcgk: Array, max_mcg: Array, sum_mcg: Array, w_od: Array, *, dtype, plan: GemvPlan | None = None,
