@@ -28,6 +28,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
+from jax.experimental import pallas as pl  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import latency as L  # noqa: E402
@@ -120,10 +121,10 @@ def kernel_cases(cfg, sweep: bool):
     fn = jax.jit(lambda x, b=bn, w_=warps, s_=stages: dk.swiglu(x, wg, wu, bn=b, warps=w_, stages=s_))
     add("swiglu", f"bn {bn} warps {warps} stages {stages}", 2 * wg.size * 2, lambda fn=fn: fn(x_d))
   slots = dk.cache_length(PROMPT + STEPS)
-  chunks = slots // dk.ATTEND_CHUNK
-  o = jax.random.normal(next(keys), (m, chunks, n // m, hd), jnp.float32)
-  top = jax.random.normal(next(keys), (m, chunks, n // m), jnp.float32)
-  total = 1.0 + jax.random.uniform(next(keys), (m, chunks, n // m), jnp.float32)
+  chunks = pl.next_power_of_2(slots // dk.ATTEND_CHUNK)
+  o = jax.random.normal(next(keys), (m, n // m, chunks, hd), jnp.float32)
+  top = jax.random.normal(next(keys), (m, n // m, chunks), jnp.float32)
+  total = 1.0 + jax.random.uniform(next(keys), (m, n // m, chunks), jnp.float32)
   for bn, target, (warps, stages) in itertools.product(bn_list, target_list, launch):
     plan = dk.gemv_plan(n * hd, d, bn=bn, split_unit=hd, target=target)
     fn = jax.jit(lambda o, p=plan, w_=warps, s_=stages: dk.o_proj_partials(o, top, total, wo, dtype=dtype, plan=p,

@@ -27,7 +27,7 @@ def test_gemv_partials_sum_to_the_product_with_the_concatenated_weights():
   rng = np.random.default_rng(0)
   x = _rand(rng, 96)
   ws = (_rand(rng, 96, 64), _rand(rng, 96, 32), _rand(rng, 96, 32))
-  for plan in (None, dk.GemvPlan(bn=32, splits=3, bk=32), dk.GemvPlan(bn=16, splits=1, bk=16)):
+  for plan in (None, dk.GemvPlan(bn=32, splits=2, bk=16), dk.GemvPlan(bn=16, splits=1, bk=32)):
     parts = dk.gemv_partials(x, ws, plan)
     assert parts.dtype == jnp.float32
     if plan is not None:
@@ -43,8 +43,9 @@ def test_gemv_plan_reaches_the_target_or_takes_the_most_splits():
     plan = dk.gemv_plan(k, n, split_unit=unit)
     chunk = plan.chunk(k)
     assert k % plan.splits == 0 and chunk % unit == 0 and chunk % plan.bk == 0 and n % plan.bn == 0
+    assert plan.splits & (plan.splits - 1) == 0  # a power of two: the consumer loads the partials as one block
     assert (n // plan.bn) * plan.splits >= 256 or plan.splits == max(
-        s for s in range(1, 17) if k % s == 0 and (k // s) % unit == 0 and (k // s) % min(16, k // s) == 0)
+        s for s in (1, 2, 4, 8, 16) if k % s == 0 and (k // s) % unit == 0 and (k // s) % min(16, k // s) == 0)
   with pytest.raises(ValueError, match="no split-K plan"):
     dk.gemv_plan(96, 64, split_unit=128)
 
@@ -56,7 +57,7 @@ def test_swiglu_matches_numpy():
   np.testing.assert_allclose(_f64(dk.swiglu(x, g, u)), gx / (1 + np.exp(-gx)) * ux, rtol=1e-5, atol=1e-4)
 
 
-@pytest.mark.parametrize("n_parts", [0, 3])
+@pytest.mark.parametrize("n_parts", [0, 4])
 def test_residual_rmsnorm_matches_numpy(n_parts):
   rng = np.random.default_rng(2)
   x, w = _rand(rng, 1536), _rand(rng, 1536)
@@ -78,7 +79,7 @@ def test_attention_kernels_match_numpy_attention():
   rng = np.random.default_rng(3)
   n, m, hd, d, layers, layer = 4, 2, 32, 48, 3, 1
   slots, index = 2 * dk.ATTEND_CHUNK, dk.ATTEND_CHUNK + 5  # the new token's slot lies in the second chunk
-  parts = _rand(rng, 3, n + 2 * m, hd)
+  parts = _rand(rng, 2, n + 2 * m, hd)
   bq, bk, bv = _rand(rng, n, hd), _rand(rng, m, hd), _rand(rng, m, hd)
   angle = rng.uniform(0, 2 * np.pi, hd // 2)
   cos = jnp.asarray(np.cos(np.concatenate([angle, angle])), jnp.float32)
@@ -109,6 +110,8 @@ def test_attention_kernels_match_numpy_attention():
     p = np.exp(scores - scores.max())
     heads.append((p / p.sum()) @ v_ref[layer, allowed, g])
   np.testing.assert_allclose(out, np.concatenate(heads) @ _f64(wo), rtol=1e-4, atol=1e-4)
+  with pytest.raises(ValueError, match="not a power of two"):
+    dk.residual_rmsnorm(x_d := _rand(rng, 64), _rand(rng, 3, 64), x_d, 1e-6)
   with pytest.raises(ValueError, match="not a multiple"):
     dk.attend_chunks(parts, bq, bk, bv, cos, sin, jnp.asarray(valid[:40]), jnp.int32(3), k_cache[:, :40],
                      v_cache[:, :40], layer=0, n_heads=n)

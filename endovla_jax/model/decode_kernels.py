@@ -52,6 +52,11 @@ def cache_length(n_slots: int) -> int:
 
 # --- launch plans ----------------------------------------------------------------------------------------------
 
+def _check_pow2(what: str, n: int) -> None:
+  if n & (n - 1):
+    raise ValueError(f"{what}: {n} is not a power of two (a Triton block)")
+
+
 def _pow2_divisor(n: int, limit: int) -> int:
   """The largest power of two <= limit that divides n."""
   b = 1
@@ -73,12 +78,12 @@ class GemvPlan:
 
 
 def gemv_plan(k: int, n: int, *, bn: int = 64, split_unit: int = 1, target: int = _TARGET_PROGRAMS) -> GemvPlan:
-  """Fewest K splits (multiples of `split_unit` rows each, e.g. one head) that give >= `target` programs of `bn`
-  columns (or the most splits there are)."""
+  """Fewest K splits (a power of two, so that their consumer loads all partials as one block; multiples of
+  `split_unit` rows each, e.g. one head) that give >= `target` programs of `bn` columns (or the most there are)."""
   bn = _pow2_divisor(n, bn)
   cols = n // bn
   best = None
-  for splits in range(1, _MAX_SPLITS + 1):
+  for splits in (1 << i for i in range(_MAX_SPLITS.bit_length())):
     if k % splits or (k // splits) % split_unit:
       continue
     bk = _pow2_divisor(k // splits, 128)
@@ -113,39 +118,34 @@ def _norm_kernel(*refs, n_parts: int, block: int, eps: float):
     (x_ref, w_ref, x_out_ref, h_out_ref), parts_ref = refs, None
   dim = x_ref.shape[0]
   dtype = x_out_ref.dtype
-
-  def residual(c):
-    cols = pl.ds(pl.multiple_of(c * block, block), block)
+  # Straight-line code over the few column blocks (Python loops, unrolled), each partial sum one 2-D load: every
+  # load can be issued before the first is used (a loop of dependent L2 round trips costs ~1 us per iteration).
+  blocks = [pl.ds(c * block, block) for c in range(dim // block)]
+  values = []
+  for cols in blocks:
     v = x_ref[cols].astype(F32)
     if n_parts:
-      v = jax.lax.fori_loop(0, n_parts, lambda s, v: v + parts_ref[s, cols], v)
-    return cols, v.astype(dtype)
-
-  def sum_squares(c, ss):
-    cols, v = residual(c)
+      v = v + jnp.sum(parts_ref[:, cols], axis=0)
+    values.append(v.astype(dtype))
+  ss = jnp.zeros((), F32)
+  for cols, v in zip(blocks, values):
     x_out_ref[cols] = v
-    v = v.astype(F32)
-    return ss + jnp.sum(v * v)
-
-  ss = jax.lax.fori_loop(0, dim // block, sum_squares, jnp.zeros((), F32))
+    ss = ss + jnp.sum(jnp.square(v.astype(F32)))
   inv = jax.lax.rsqrt(ss / dim + eps)
-
-  def normed(c, carry):
-    cols, v = residual(c)  # recomputed from the inputs: no read of this program's own writes
+  for cols, v in zip(blocks, values):
     h_out_ref[cols] = w_ref[cols].astype(dtype) * (v.astype(F32) * inv).astype(dtype)
-    return carry
-
-  jax.lax.fori_loop(0, dim // block, normed, 0)
 
 
 def residual_rmsnorm(x_d: Array, parts_sd: Array | None, weight_d: Array, eps: float) -> tuple[Array, Array]:
   """(x + sum_s parts[s] in x's dtype, RMSNorm of it scaled by weight), both (D,) in x's dtype."""
   d = x_d.shape[0]
   n_parts = 0 if parts_sd is None else parts_sd.shape[0]
+  if n_parts:
+    _check_pow2("norm: split-K partials", n_parts)
   kernel = functools.partial(_norm_kernel, n_parts=n_parts, block=_pow2_divisor(d, 512), eps=eps)
   args = (x_d,) + (() if parts_sd is None else (parts_sd,)) + (weight_d,)
   out = (jax.ShapeDtypeStruct((d,), x_d.dtype),) * 2
-  return _call(kernel, out, (1,), n_in=len(args), name="decode_norm", stages=1)(*args)
+  return _call(kernel, out, (1,), n_in=len(args), name="decode_norm")(*args)
 
 
 # --- gemv: split-K partials of one row times one or more matrices ----------------------------------------------
@@ -223,8 +223,8 @@ def swiglu(x_k: Array, gate_kn: Array, up_kn: Array, *, bn: int = 32, warps: int
 # --- attend: bias, rotary, cache write and one chunk of attention per (KV head, chunk) --------------------------
 
 def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_ref, index_ref, k_ref, v_ref,
-                   k_out_ref, v_out_ref, o_ref, max_ref, sum_ref, *, layer: int, n_parts: int, n_heads: int,
-                   group: int, scale: float):
+                   k_out_ref, v_out_ref, o_ref, max_ref, sum_ref, *, layer: int, n_heads: int, group: int,
+                   scale: float):
   # k_out_ref / v_out_ref alias k_ref / v_ref (one buffer on a GPU): the chunk is read through the inputs, the new
   # token's row written through the outputs; no program reads the slot another one writes.
   g, c = pl.program_id(0), pl.program_id(1)
@@ -236,9 +236,8 @@ def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_re
 
   def projected(head, bias_ref, bias_row):
     """One head's q/k/v (two halves): the summed split-K partials plus bias, rounded as XLA rounds them."""
-    def add(s, acc):
-      return acc[0] + parts_ref[s, head, first], acc[1] + parts_ref[s, head, second]
-    a, b = jax.lax.fori_loop(0, n_parts, add, (jnp.zeros((half,), F32), jnp.zeros((half,), F32)))
+    a = jnp.sum(parts_ref[:, head, first], axis=0)
+    b = jnp.sum(parts_ref[:, head, second], axis=0)
     a = (a.astype(dtype) + bias_ref[bias_row, first]).astype(F32)
     b = (b.astype(dtype) + bias_ref[bias_row, second]).astype(F32)
     return a, b
@@ -250,35 +249,48 @@ def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_re
     rd = lambda x: x.astype(dtype).astype(F32)  # noqa: E731
     return rd(rd(a * cos1) - rd(b * sin1)), rd(rd(b * cos2) + rd(a * sin2))
 
-  k1, k2 = rotary(*projected(n_heads + g, bk_ref, g))
-  v1, v2 = projected(n_heads + m + g, bv_ref, g)
   cache_dtype = k_ref.dtype
-  slots = pl.ds(pl.multiple_of(c * ATTEND_CHUNK, ATTEND_CHUNK), ATTEND_CHUNK)
-  slot_s = c * ATTEND_CHUNK + jnp.arange(ATTEND_CHUNK)
-  is_new_s = (slot_s == index)[:, None]
-  keys = [jnp.where(is_new_s, kk.astype(cache_dtype)[None], k_ref[layer, slots, g, hh]).astype(F32)
-          for kk, hh in ((k1, first), (k2, second))]
-  values = [jnp.where(is_new_s, vv.astype(cache_dtype)[None], v_ref[layer, slots, g, hh]).astype(F32)
-            for vv, hh in ((v1, first), (v2, second))]
+  chunks = k_ref.shape[1] // ATTEND_CHUNK
 
-  @pl.when(index // ATTEND_CHUNK == c)
-  def _write_new_row():
-    for ref, (a, b) in ((k_out_ref, (k1, k2)), (v_out_ref, (v1, v2))):
-      ref[layer, index, g, first] = a.astype(cache_dtype)
-      ref[layer, index, g, second] = b.astype(cache_dtype)
+  @pl.when(c >= chunks)
+  def _padding_chunk():  # past the cache (the chunk count is padded to a power of two): weight 0 in o_proj
+    zero = index.astype(F32) * 0.0  # a run-time zero: the Triton lowering cannot store a 0-d constant
+    for i in range(group):
+      o_ref[g, i, c, first] = jnp.zeros((half,), F32)
+      o_ref[g, i, c, second] = jnp.zeros((half,), F32)
+      max_ref[g, i, c] = zero - 1e30
+      sum_ref[g, i, c] = zero
 
-  allowed_s = (valid_ref[slots] != 0) & (slot_s <= index)
-  for i in range(group):  # the query heads that share this KV head
-    q1, q2 = rotary(*projected(g * group + i, bq_ref, g * group + i))
-    scores = (jnp.sum(keys[0] * q1.astype(dtype).astype(F32)[None], axis=1)
-              + jnp.sum(keys[1] * q2.astype(dtype).astype(F32)[None], axis=1)) * scale
-    scores = jnp.where(allowed_s, scores, -1e30)
-    top = jnp.max(scores)
-    p = jnp.where(allowed_s, jnp.exp(scores - top), 0.0)
-    o_ref[g, c, i, first] = jnp.sum(p[:, None] * values[0], axis=0)
-    o_ref[g, c, i, second] = jnp.sum(p[:, None] * values[1], axis=0)
-    max_ref[g, c, i] = top
-    sum_ref[g, c, i] = jnp.sum(p)
+  @pl.when(c < chunks)
+  def _chunk():
+    k1, k2 = rotary(*projected(n_heads + g, bk_ref, g))
+    v1, v2 = projected(n_heads + m + g, bv_ref, g)
+    slots = pl.ds(pl.multiple_of(c * ATTEND_CHUNK, ATTEND_CHUNK), ATTEND_CHUNK)
+    slot_s = c * ATTEND_CHUNK + jnp.arange(ATTEND_CHUNK)
+    is_new_s = (slot_s == index)[:, None]
+    keys = [jnp.where(is_new_s, kk.astype(cache_dtype)[None], k_ref[layer, slots, g, hh]).astype(F32)
+            for kk, hh in ((k1, first), (k2, second))]
+    values = [jnp.where(is_new_s, vv.astype(cache_dtype)[None], v_ref[layer, slots, g, hh]).astype(F32)
+              for vv, hh in ((v1, first), (v2, second))]
+
+    @pl.when(index // ATTEND_CHUNK == c)
+    def _write_new_row():
+      for ref, (a, b) in ((k_out_ref, (k1, k2)), (v_out_ref, (v1, v2))):
+        ref[layer, index, g, first] = a.astype(cache_dtype)
+        ref[layer, index, g, second] = b.astype(cache_dtype)
+
+    allowed_s = (valid_ref[slots] != 0) & (slot_s <= index)
+    for i in range(group):  # the query heads that share this KV head
+      q1, q2 = rotary(*projected(g * group + i, bq_ref, g * group + i))
+      scores = (jnp.sum(keys[0] * q1.astype(dtype).astype(F32)[None], axis=1)
+                + jnp.sum(keys[1] * q2.astype(dtype).astype(F32)[None], axis=1)) * scale
+      scores = jnp.where(allowed_s, scores, -1e30)
+      top = jnp.max(scores)
+      p = jnp.where(allowed_s, jnp.exp(scores - top), 0.0)
+      o_ref[g, i, c, first] = jnp.sum(p[:, None] * values[0], axis=0)
+      o_ref[g, i, c, second] = jnp.sum(p[:, None] * values[1], axis=0)
+      max_ref[g, i, c] = top
+      sum_ref[g, i, c] = jnp.sum(p)
 
 
 def attend_chunks(parts_shk: Array, bias_q: Array, bias_k: Array, bias_v: Array, cos_k: Array, sin_k: Array,
@@ -287,21 +299,22 @@ def attend_chunks(parts_shk: Array, bias_q: Array, bias_k: Array, bias_v: Array,
   """q/k/v from the summed partials (splits, n + 2 m heads, head_dim) plus biases ((heads, head_dim) each),
   rotary with cos/sin (head_dim,) of the new position, the new k/v written at slot `index` of `layer` in the
   caches (L, S, m, head_dim) (aliased: updated in place), and attention of each query head over each chunk of
-  ATTEND_CHUNK slots (those valid and <= index). Returns (k_cache, v_cache, o (m, C, group, head_dim) unnormalised
-  weighted values, max (m, C, group), sum (m, C, group)) per chunk, for `combine`."""
+  ATTEND_CHUNK slots (those valid and <= index). Returns (k_cache, v_cache, o (m, group, C, head_dim)
+  unnormalised weighted values, max (m, group, C), sum (m, group, C)) per chunk for `o_proj_partials`, with C the
+  chunk count rounded up to a power of two (padding chunks weigh 0)."""
   n_parts, _, hd = parts_shk.shape
   n_layers, s_max, m, _ = k_cache.shape
   if s_max % ATTEND_CHUNK:
     raise ValueError(f"attend: cache length {s_max} is not a multiple of {ATTEND_CHUNK} (decode_kernels.cache_length)")
-  group, chunks = n_heads // m, s_max // ATTEND_CHUNK
-  kernel = functools.partial(_attend_kernel, layer=layer, n_parts=n_parts, n_heads=n_heads, group=group,
-                             scale=hd ** -0.5)
+  _check_pow2("attend: split-K partials", n_parts)
+  group, chunks = n_heads // m, pl.next_power_of_2(s_max // ATTEND_CHUNK)
+  kernel = functools.partial(_attend_kernel, layer=layer, n_heads=n_heads, group=group, scale=hd ** -0.5)
   out = (jax.ShapeDtypeStruct(k_cache.shape, k_cache.dtype), jax.ShapeDtypeStruct(v_cache.shape, v_cache.dtype),
-         jax.ShapeDtypeStruct((m, chunks, group, hd), F32), jax.ShapeDtypeStruct((m, chunks, group), F32),
-         jax.ShapeDtypeStruct((m, chunks, group), F32))
+         jax.ShapeDtypeStruct((m, group, chunks, hd), F32), jax.ShapeDtypeStruct((m, group, chunks), F32),
+         jax.ShapeDtypeStruct((m, group, chunks), F32))
   args = (parts_shk, bias_q, bias_k, bias_v, cos_k.astype(F32), sin_k.astype(F32), valid_s.astype(jnp.int32),
           jnp.reshape(index, (1,)).astype(jnp.int32), k_cache, v_cache)
-  return _call(kernel, out, (m, chunks), n_in=len(args), aliases={8: 0, 9: 1}, name="decode_attend", stages=1)(*args)
+  return _call(kernel, out, (m, chunks), n_in=len(args), aliases={8: 0, 9: 1}, name="decode_attend")(*args)
 
 
 # --- o_proj: combine the chunks, then @ Wo as split-K partials ------------------------------------------------
@@ -309,39 +322,32 @@ def attend_chunks(parts_shk: Array, bias_q: Array, bias_k: Array, bias_v: Array,
 def _o_proj_kernel(o_ref, max_ref, sum_ref, w_ref, out_ref, *, plan: GemvPlan, group: int, dtype):
   j, s = pl.program_id(0), pl.program_id(1)
   hd = o_ref.shape[3]
-  chunks = o_ref.shape[1]
   heads_per_split = plan.chunk(w_ref.shape[0]) // hd
   cols = pl.ds(pl.multiple_of(j * plan.bn, plan.bn), plan.bn)
-
-  def head(t, acc):
+  acc = jnp.zeros((hd, plan.bn), F32)
+  for t in range(heads_per_split):  # unrolled: each head's loads can be issued before the previous head's math
     h = s * heads_per_split + t
     g, i = h // group, h % group
-    top = jax.lax.fori_loop(0, chunks, lambda c, top: jnp.maximum(top, max_ref[g, c, i]), jnp.full((), -1e30, F32))
-
-    def add_chunk(c, carry):
-      num, den = carry
-      w = jnp.exp(max_ref[g, c, i] - top)
-      return num + w * o_ref[g, c, i, :], den + w * sum_ref[g, c, i]
-
-    num, den = jax.lax.fori_loop(0, chunks, add_chunk, (jnp.zeros((hd,), F32), jnp.zeros((), F32)))
-    attn = (num / den).astype(dtype).astype(F32)  # the attention output in the compute dtype, as in XLA
+    top_c = max_ref[g, i, :]          # every chunk of the head in one load each: (C,), (C, hd)
+    weight_c = jnp.exp(top_c - jnp.max(top_c))
+    num = jnp.sum(weight_c[:, None] * o_ref[g, i, :, :], axis=0)
+    attn = (num / jnp.sum(weight_c * sum_ref[g, i, :])).astype(dtype).astype(F32)  # in the compute dtype, as XLA
     rows = pl.ds(pl.multiple_of(h * hd, hd), hd)
-    return acc + attn[:, None] * w_ref[rows, cols].astype(F32)
-
-  acc = jax.lax.fori_loop(0, heads_per_split, head, jnp.zeros((hd, plan.bn), F32))
+    acc = acc + attn[:, None] * w_ref[rows, cols].astype(F32)
   out_ref[s, cols] = jnp.sum(acc, axis=0)
 
 
-def o_proj_partials(o_mcgk: Array, max_mcg: Array, sum_mcg: Array, w_od: Array, *, dtype, plan: GemvPlan | None = None,
+def o_proj_partials(o_mgck: Array, max_mgc: Array, sum_mgc: Array, w_od: Array, *, dtype, plan: GemvPlan | None = None,
                     warps: int = 4, stages: int = 3) -> Array:
-  """Split-K partials (splits, D) of (the chunks' attention combined, heads concatenated) @ Wo (n * hd, D)."""
-  hd = o_mcgk.shape[3]
+  """Split-K partials (splits, D) of (the chunks' attention combined, heads concatenated) @ Wo (n * hd, D); the
+  chunks' (m, group, C, hd) weighted values and (m, group, C) maxima and sums come from `attend_chunks`."""
+  hd = o_mgck.shape[3]
   plan = plan or gemv_plan(w_od.shape[0], w_od.shape[1], split_unit=hd)
-  kernel = functools.partial(_o_proj_kernel, plan=plan, group=o_mcgk.shape[2], dtype=dtype)
+  kernel = functools.partial(_o_proj_kernel, plan=plan, group=o_mgck.shape[1], dtype=dtype)
   out = jax.ShapeDtypeStruct((plan.splits, w_od.shape[1]), F32)
   return _call(kernel, out, (w_od.shape[1] // plan.bn, plan.splits), n_in=4, name="decode_o_proj", warps=warps,
                stages=stages)(
-      o_mcgk, max_mcg, sum_mcg, w_od)
+      o_mgck, max_mgc, sum_mgc, w_od)
 
 
 # --- one decode step of the whole decoder ----------------------------------------------------------------------
