@@ -173,9 +173,12 @@ def test_device_path_close_to_host_path(cfg, hw):
   np.testing.assert_array_equal(grid, [P.image_grid_thw(*hw, cfg)] * 2)
   diff = np.abs(got - want)
   one_level = 1 / 255 / min(cfg.image_std)  # one uint8 step after normalisation
-  assert diff.max() <= one_level * 1.001, diff.max()
-  assert np.mean(diff > 1e-5) < 1e-3, np.mean(diff > 1e-5)  # rare +-1 rounding flips only
-  assert diff.mean() < 1e-5
+  # A first-pass flip (one level) feeds the second pass, whose largest tap exceeds 1, and that pass can flip too:
+  # two levels, seen at 2 of 940k values on an AVX-512 CPU.
+  assert diff.max() <= 2 * one_level * 1.001, diff.max()
+  # Rare flips only: AMD AVX2 0-8 of the 940k values, Intel AVX-512 0.094% (its float sums err more, module doc).
+  assert np.mean(diff > 1e-5) < 3e-3, np.mean(diff > 1e-5)
+  assert diff.mean() < 5e-5
 
 
 def test_device_path_rejects_bad_frames():

@@ -13,8 +13,9 @@ weights (22 fractional bits), each pass rounded and clipped to uint8. `resize_we
 on the host (numpy, static per frame size) and the device applies them as two dense matmuls at float32 `HIGHEST`
 precision, rounding between passes like PIL and in the pass order the installed Pillow uses (`_pass_order`).
 The only difference left is float32 summation versus PIL's integer sums: a resized pixel can differ by one uint8
-level when its exact value lies within ~1e-5 of a rounding boundary (measured on random uint8 frames: 0-8 of the
-392x392x3 values of a 400x400 frame, max 1 level; `pixel_values` mean abs diff ~2e-7).
+level when its exact value lies near a rounding boundary, and a first-pass flip can reach the second pass and
+flip it too (two levels). How often depends on the CPU's float sums: two 400x400 frames (940k values) differ at
+0-8 values, max 1 level, on an AMD AVX2 CPU, and at 0.094%, max 2 levels (2 values), on an Intel AVX-512 one.
 `jax.image.resize(method="bicubic")` uses the same Keys kernel but float weights and no rounding between passes:
 on the same frames it differs from PIL by up to ~20 levels (mean 0.27), so it is not used.
 
