@@ -138,7 +138,7 @@ def _bad(field: str, value: Any, allowed) -> Any:
 
 def load_model(ctx: Context):
   model, _ = load_pretrained(str(ctx.model_dir), dtype=ctx.cfg.model.dtype, param_dtype=ctx.cfg.model.param_dtype,
-                             attention=ctx.cfg.model.attention)
+                             attention=ctx.cfg.model.attention, decode_kernels=ctx.cfg.model.decode_kernels)
   return model
 
 
@@ -643,7 +643,7 @@ def init_rft_model(ctx: Context):
   full = src / "model" / "sft"
   if (full / "config.json").exists():  # a full fine-tune: its weights become the base (and the reference)
     model, _ = load_pretrained(str(full), dtype=ctx.cfg.model.dtype, param_dtype=ctx.cfg.model.param_dtype,
-                             attention=ctx.cfg.model.attention)
+                             attention=ctx.cfg.model.attention, decode_kernels=ctx.cfg.model.decode_kernels)
     return model
   adapters = src / "adapters" / "sft"
   if (adapters / "adapter_model.safetensors").exists():
