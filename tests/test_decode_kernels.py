@@ -2,6 +2,8 @@
 against the XLA decode step of the same tiny model. Greedy sampling with them matches transformers' `generate`
 in tests/test_sampling.py."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,7 +13,7 @@ from flax import nnx
 from endovla_jax.model import config as model_config
 from endovla_jax.model import decode_kernels as dk
 from endovla_jax.model.lora import LoRAConfig, apply_lora
-from endovla_jax.model.qwen2vl import graph_def, random_model
+from endovla_jax.model.qwen2vl import Qwen2VL, graph_def, random_model
 from endovla_jax.model.text import init_cache
 
 
@@ -163,3 +165,22 @@ def test_supports_one_row_without_active_lora_only():
   assert not dk.supports(text, 1, 1)
   with pytest.raises(ValueError, match="decode_kernels='triton'"):
     _tiny(decode_kernels="triton")
+
+
+def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch):
+  """Lowered for a GPU from this CPU (no compile): every kernel passes Pallas' Triton lowering (power-of-two
+  blocks, supported ops) at the real shapes, 7 per layer plus the final norm."""
+  monkeypatch.setattr(dk, "INTERPRET", False)
+  cfg = model_config.qwen2vl_2b(dtype="bfloat16", param_dtype="bfloat16", decode_kernels="pallas")
+  cfg = cfg.replace(text=dataclasses.replace(cfg.text, num_layers=2))  # the 2B layer shapes, two of them
+  graphdef, abstract = nnx.split(nnx.eval_shape(lambda: Qwen2VL(cfg, rngs=nnx.Rngs(0))))
+  cache = jax.eval_shape(lambda: init_cache(cfg.text, 1, dk.cache_length(346), dtype=jnp.bfloat16))
+
+  def step(state, cache, tok, index):
+    m = nnx.merge(graphdef, state)
+    h, cache = m.decode(m.embed(tok), jnp.ones((1, 1), jnp.int32), kv_cache=cache, cache_index=index)
+    return m.logits(h[:, 0]), cache
+
+  lowered = jax.jit(step).trace(abstract, cache, jax.ShapeDtypeStruct((1, 1), jnp.int32),
+                                jax.ShapeDtypeStruct((), jnp.int32)).lower(lowering_platforms=("cuda",))
+  assert lowered.as_text().count("__gpu$xla.gpu.triton") == 7 * cfg.text.num_layers + 1

@@ -22,6 +22,10 @@ to the compute dtype after each add and the matrix products accumulate in float3
 On a GPU the kernels lower through Triton; elsewhere they run in Pallas' interpreter (tests, on tiny shapes).
 Only the one-row decode step uses them: prefill, training and batches > 1 keep the XLA path (`TextModel`), and so
 does a model with active LoRA adapters (merge them first). Numerics equal the XLA path's up to rounding order.
+
+Status (session 10): tested on CPU (interpreted: against numpy, the XLA step and transformers' greedy output) and
+lowered to Triton at the 2B/7B shapes, but not yet timed on a GPU (no machine could be had): off by default until
+`benchmarks/decode_step.py` (gpu_all.sh part 6) shows it beats XLA; its sweep picks the launch defaults.
 """
 
 from __future__ import annotations
