@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from endovla_jax import sharding
 from endovla_jax.model import config as model_config
 from endovla_jax.model import decode_kernels as dk
 from endovla_jax.model.lora import LoRAConfig, apply_lora
@@ -161,6 +162,8 @@ def test_supports_one_row_without_active_lora_only():
   text = model.language_model
   assert dk.supports(text, 1, 1)
   assert not dk.supports(text, 2, 1) and not dk.supports(text, 1, 3)
+  with sharding.activate(sharding.plan_from_config()):
+    assert not dk.supports(text, 1, 1)
   apply_lora(model, LoRAConfig(rank=2, alpha=4.0), rngs=nnx.Rngs(0))
   assert not dk.supports(text, 1, 1)
   with pytest.raises(ValueError, match="decode_kernels='triton'"):

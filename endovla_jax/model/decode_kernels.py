@@ -39,6 +39,8 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pl_triton
 
+from endovla_jax import sharding
+
 Array = jax.Array
 F32 = jnp.float32
 ATTEND_CHUNK = 32    # cache slots per attention program: a Pallas cache is a whole number of chunks long
@@ -384,8 +386,9 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
 
 
 def supports(text_model, batch: int, tokens: int) -> bool:
-  """Whether `decode_step` can run this call: one row, one token, no active LoRA adapter in the decoder."""
-  if batch * tokens != 1:
+  """Whether `decode_step` can run this call: one row, one token, no active LoRA adapter in the decoder, and no
+  sharding plan (XLA cannot split a Pallas call: it would gather every weight onto each device)."""
+  if batch * tokens != 1 or sharding.active_plan() is not None:
     return False
   for layer in text_model.layers:
     for lin in (layer.self_attn.q_proj, layer.self_attn.k_proj, layer.self_attn.v_proj, layer.self_attn.o_proj,
