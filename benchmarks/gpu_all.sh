@@ -81,10 +81,11 @@ case $part in
   6)
     # Session 10 wrote the kernels (CPU-tested, interpreted) but got no GPU: nothing measured yet. The sweep's
     # "fastest launch per kernel" table says which GemvPlan / warps / stages to make the defaults.
-    run decode_step_2b 280 python benchmarks/decode_step.py --sizes 2b
-    run latency_2b_decode_kernels 170 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6 \
+    # Needs no .whl (carry only the tokenizer). Budgets sum to 540 s of the call's 600.
+    run decode_step_2b 270 python benchmarks/decode_step.py --sizes 2b
+    run latency_2b_decode_kernels 160 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6 \
       --attention cudnn --exit-check-interval 0 --decode-kernels xla,pallas --repeats 3 --tokenizer "$tok"
-    run decode_step_7b 120 python benchmarks/decode_step.py --sizes 7b --no-sweep ;;
+    run decode_step_7b 110 python benchmarks/decode_step.py --sizes 7b --no-sweep --no-kernels ;;
   *) echo "part must be 1, 2, 3, 4, 5 or 6"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
