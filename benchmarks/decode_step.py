@@ -148,8 +148,14 @@ def kernel_cases(cfg, sweep: bool):
 
 def trace_kernels(cases, bandwidth: float, out_dir: str, calls: int = 20):
   """Device time of each case's kernels (profiler trace; `calls` calls each) -> rows (kernel, label, us, GB/s)."""
-  for *_, fn in cases:  # compile + warm up outside the trace
-    jax.block_until_ready(fn())
+  ok = []
+  for case in cases:  # compile + warm up outside the trace; a configuration Triton rejects is reported and skipped
+    try:
+      jax.block_until_ready(case[-1]())
+      ok.append(case)
+    except Exception as e:  # noqa: BLE001
+      print(f"{case[0]} [{case[1]}]: FAILED {type(e).__name__}: {str(e)[:300]}", flush=True)
+  cases = ok
   with jax.profiler.trace(out_dir):
     for i, (*_, fn) in enumerate(cases):
       with jax.profiler.TraceAnnotation(f"case_{i}"):
@@ -189,20 +195,25 @@ def main(argv: list[str] | None = None) -> None:
     for variant in ("xla", "pallas"):
       gd = graph_def(cfg.replace(decode_kernels=variant))
       one, many = steps_fn(gd, 1), steps_fn(gd, STEPS)
-      c1, _, logits = one(model[1], cache, tok)
+      try:
+        c1, _, logits = one(model[1], cache, tok)
+      except Exception as e:  # noqa: BLE001 - e.g. a kernel Triton cannot compile: report it, still trace the rest
+        print(f"[{size}] {variant}: FAILED {type(e).__name__}: {str(e)[:2000]}", flush=True)
+        continue
       t1 = median_seconds(lambda: one(model[1], cache, tok))
       tn = median_seconds(lambda: many(model[1], cache, tok))
       results[variant] = (c1, logits, (tn - t1) / (STEPS - 1))
       print(f"[{size}] {variant}: {STEPS} steps {tn * 1e3:.2f} ms, 1 step {t1 * 1e3:.2f} ms -> "
             f"{results[variant][2] * 1e3:.3f} ms per step (floor {floor * 1e3:.3f})", flush=True)
-    (cx, lx, sx), (cp, lp, sp) = results["xla"], results["pallas"]
-    err_logits = rel(lp, lx)
-    err_k = rel(cp.k_lbsnh[:, :, PROMPT], cx.k_lbsnh[:, :, PROMPT])
-    err_v = rel(cp.v_lbsnh[:, :, PROMPT], cx.v_lbsnh[:, :, PROMPT])
-    same_token = bool(jnp.argmax(lp) == jnp.argmax(lx))
-    print(f"[{size}] pallas vs xla, one step: logits rel err {err_logits:.3g}, new k row {err_k:.3g}, "
-          f"v row {err_v:.3g}, same greedy token {same_token}")
-    summary.append((size, sx, sp, floor, err_logits, same_token))
+    if len(results) == 2:
+      (cx, lx, sx), (cp, lp, sp) = results["xla"], results["pallas"]
+      err_logits = rel(lp, lx)
+      err_k = rel(cp.k_lbsnh[:, :, PROMPT], cx.k_lbsnh[:, :, PROMPT])
+      err_v = rel(cp.v_lbsnh[:, :, PROMPT], cx.v_lbsnh[:, :, PROMPT])
+      same_token = bool(jnp.argmax(lp) == jnp.argmax(lx))
+      print(f"[{size}] pallas vs xla, one step: logits rel err {err_logits:.3g}, new k row {err_k:.3g}, "
+            f"v row {err_v:.3g}, same greedy token {same_token}")
+      summary.append((size, sx, sp, floor, err_logits, same_token))
     if not args.no_kernels:
       rows = trace_kernels(kernel_cases(cfg, not args.no_sweep and not args.tiny), bandwidth,
                            os.path.join(args.out, size))
