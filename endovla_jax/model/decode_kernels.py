@@ -106,10 +106,9 @@ def gemv_plan(k: int, n: int, *, bn: int = 64, split_unit: int = 1, target: int 
 def _call(kernel, out_shape, grid, *, n_in: int, aliases=None, name: str, warps: int = 4, stages: int = 3):
   """A pallas_call whose refs are whole arrays (the kernels index them themselves), interpreted off GPU."""
   whole = pl.BlockSpec(memory_space=pl.ANY)
-  n_out = len(out_shape) if isinstance(out_shape, (tuple, list)) else 1
   return pl.pallas_call(
       kernel, out_shape=out_shape, grid=grid, in_specs=[whole] * n_in,
-      out_specs=(whole,) * n_out if isinstance(out_shape, (tuple, list)) else whole,
+      out_specs=(whole,) * len(out_shape) if isinstance(out_shape, tuple) else whole,
       input_output_aliases=aliases or {}, name=name,
       interpret=jax.default_backend() != "gpu" if INTERPRET is None else INTERPRET,
       compiler_params=pl_triton.CompilerParams(num_warps=warps, num_stages=stages))
@@ -360,15 +359,14 @@ def o_proj_partials(o_mgck: Array, max_mgc: Array, sum_mgc: Array, w_od: Array, 
 
 def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Array, v_cache: Array,
                 valid_s: Array, index: Array) -> tuple[Array, Array, Array]:
-  """One token through every decoder layer and the final norm: (hidden (D,), k_cache, v_cache), the caches
-  (L, S, m, head_dim) with the token's keys/values at slot `index`. `valid_s`: slots holding real tokens, the
+  """One token (x (D,) in the compute dtype) through every decoder layer and the final norm: (hidden (D,),
+  k_cache, v_cache), the caches (L, S, m, head_dim) with the token's keys/values at slot `index`. `valid_s`: slots holding real tokens, the
   new one included. `text_model` is an `endovla_jax.model.text.TextModel`."""
   cfg = text_model.cfg
   dtype = text_model.dtype
   hd, n, m = cfg.head_dim, cfg.num_heads, cfg.num_kv_heads
   w = lambda lin: lin.kernel[...]  # noqa: E731 - stored dtype; the kernels compute in float32
   parts = None
-  x_d = x_d.astype(dtype)
   for i, layer in enumerate(text_model.layers):
     attn, mlp = layer.self_attn, layer.mlp
     x_d, h_d = residual_rmsnorm(x_d, parts, layer.input_layernorm.weight[...], layer.input_layernorm.eps)

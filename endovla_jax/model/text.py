@@ -124,16 +124,17 @@ class TextModel(nnx.Module):
     # width, this makes XLA all-gather each layer's weights rather than shard the activations along the width.
     x_btd = constrain(x_btd.astype(self.dtype), ("batch", "length", "act_embed"))
     cos, sin = mrope_cos_sin(position_ids_3bt, cfg.head_dim, cfg.rope_theta, cfg.mrope_section)
-    if kv_cache is not None and self.decode_kernels == "pallas" and pallas_decode.supports(self, b, t):
-      return self._pallas_step(x_btd, cos, sin, attention_mask_bt, kv_cache, cache_index)
-    cos, sin = cos.astype(self.dtype), sin.astype(self.dtype)  # as transformers: rotary in the compute dtype
     mask_bt = attention_mask_bt.astype(bool)
+    if kv_cache is not None:
+      cache_index = jnp.asarray(cache_index, jnp.int32)
+      valid_bs = jax.lax.dynamic_update_slice(kv_cache.valid_bs, mask_bt, (0, cache_index))
+      if self.decode_kernels == "pallas" and pallas_decode.supports(self, b, t):
+        return self._pallas_step(x_btd, cos, sin, valid_bs, kv_cache, cache_index)
+    cos, sin = cos.astype(self.dtype), sin.astype(self.dtype)  # as transformers: rotary in the compute dtype
     if kv_cache is None:
       causal_ts = jnp.tril(jnp.ones((t, t), bool))
       allowed_bts = causal_ts[None] & mask_bt[:, None, :]
     else:
-      cache_index = jnp.asarray(cache_index, jnp.int32)
-      valid_bs = jax.lax.dynamic_update_slice(kv_cache.valid_bs, mask_bt, (0, cache_index))
       slot_s = jnp.arange(kv_cache.max_len)
       query_t = cache_index + jnp.arange(t)
       allowed_bts = (slot_s[None, :] <= query_t[:, None])[None] & valid_bs[:, None, :]
@@ -152,11 +153,10 @@ class TextModel(nnx.Module):
     out_cache = None if kv_cache is None else KVCache(new_k, new_v, valid_bs, kv_cache.rope_delta_b)
     return self.norm(x_btd), out_cache
 
-  def _pallas_step(self, x_btd: Array, cos_btk: Array, sin_btk: Array, attention_mask_bt: Array, kv_cache: KVCache,
-                   cache_index: Array | int) -> tuple[Array, KVCache]:
-    """The one-row, one-token call through `decode_kernels.decode_step` (same result as the loop above)."""
-    index = jnp.asarray(cache_index, jnp.int32)
-    valid_bs = jax.lax.dynamic_update_slice(kv_cache.valid_bs, attention_mask_bt.astype(bool), (0, index))
+  def _pallas_step(self, x_btd: Array, cos_btk: Array, sin_btk: Array, valid_bs: Array, kv_cache: KVCache,
+                   index: Array) -> tuple[Array, KVCache]:
+    """The one-row, one-token call through `decode_kernels.decode_step` (same result as the loop above);
+    `valid_bs` already marks the new token's slot."""
     k, v = kv_cache.k_lbsnh[:, 0], kv_cache.v_lbsnh[:, 0]  # (L, S, m, head_dim): the one row
     h_d, k, v = pallas_decode.decode_step(self, x_btd[0, 0], cos_btk[0, 0], sin_btk[0, 0], k, v, valid_bs[0], index)
     return h_d[None, None], KVCache(k[:, None], v[:, None], valid_bs, kv_cache.rope_delta_b)
