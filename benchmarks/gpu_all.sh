@@ -4,12 +4,13 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|3|4|5|6 # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|7  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
 #            6: the fused Pallas batch-1 decode step (decode_kernels=pallas): kernel sweep, step time and agreement
 #               (decode_step.py), then the sampler at batch 1 with either step (latency.py), 2B and 7B
+#            7: the 2B batch-1 call profiled with the fused step, the 7B sampler at batch 1 with either step
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -86,7 +87,13 @@ case $part in
     run latency_2b_decode_kernels 160 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6 \
       --attention cudnn --exit-check-interval 0 --decode-kernels xla,pallas --repeats 3 --tokenizer "$tok"
     run decode_step_7b 110 python benchmarks/decode_step.py --sizes 7b --no-sweep --no-kernels ;;
-  *) echo "part must be 1, 2, 3, 4, 5 or 6"; exit 2 ;;
+  7)
+    # After part 6: where the batch-1 call goes with the fused step (kernels vs gaps vs host), and the 7B sampler.
+    run profile_2b_b1_pallas 200 python benchmarks/profile_sampler.py --size 2b --batch 1 --new-tokens 20 \
+      --attention cudnn --decode-kernels pallas --tokenizer "$tok" --out /tmp/trace_2b_b1_pallas
+    run latency_7b_decode_kernels 200 python benchmarks/latency.py --sizes 7b --skip-torch --cases 1x20 \
+      --attention cudnn --exit-check-interval 0 --decode-kernels xla,pallas --repeats 3 --tokenizer "$tok" ;;
+  *) echo "part must be 1, 2, 3, 4, 5, 6 or 7"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14
