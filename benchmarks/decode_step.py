@@ -1,15 +1,18 @@
 """One batch-1 decode step: XLA's ops vs the fused Pallas kernels (`endovla_jax/model/decode_kernels.py`).
 
 At the real Qwen2-VL-2B / -7B shapes (random bf16 weights), from one prefilled cache (a 327-token text prompt):
-  1. agreement: one step under each `Qwen2VLConfig.decode_kernels`, relative error of the logits and of the
-     new cache row (Pallas vs XLA; both bf16, so ~1e-2 is rounding);
+  1. agreement: one step under each `Qwen2VLConfig.decode_kernels` (`--variants`), relative error of the logits
+     and of the new cache row against XLA's (both bf16, so ~1e-2 is rounding);
   2. step time: 16 greedy decode steps in one jitted loop, per variant -> ms per step and the floor
      (decoder + LM-head weight bytes / HBM bandwidth);
-  3. kernels: device time of each fused kernel at the model's shapes (from a profiler trace), its GB/s and share of
-     the HBM peak, with a sweep of launch parameters (columns per program, K splits, warps, pipeline stages) for
-     the weight-streaming kernels; the best of each is printed last.
+  3. where a step goes (`--step-trace`): device time per decode step of each kernel of those loops, weights cold
+     in HBM as in the sampler (kernel names without XLA's per-instance suffixes);
+  4. kernels: device time of each fused kernel alone at the model's shapes (from a profiler trace), its GB/s and
+     share of the HBM peak, with a sweep of launch parameters (columns per program, K splits, warps, pipeline
+     stages) for the weight-streaming kernels; the best of each is printed last. Each call reads another copy of
+     the weights (together > 2x the L2), so they come from HBM as in a real step; the cache is donated.
 
-  python benchmarks/decode_step.py --sizes 2b            # GPU
+  python benchmarks/decode_step.py --sizes 2b --step-trace   # GPU
   python benchmarks/decode_step.py --tiny --no-sweep     # CPU smoke test (interpreted kernels; times meaningless)
 """
 
@@ -17,7 +20,9 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import math
 import os
+import re
 import statistics
 import sys
 import time
@@ -35,11 +40,13 @@ import latency as L  # noqa: E402
 import profile_sampler as P  # noqa: E402
 
 from endovla_jax.model import decode_kernels as dk  # noqa: E402
+from endovla_jax.model.config import DECODE_KERNELS  # noqa: E402
 from endovla_jax.model.qwen2vl import graph_def, random_model  # noqa: E402
 from endovla_jax.model.text import init_cache  # noqa: E402
 
 PROMPT = 327
 STEPS = 16
+L2_BYTES = 50 << 20  # H100 / H200
 
 
 def prefilled(model, cfg, prompt: int):
@@ -96,11 +103,16 @@ def kernel_cases(cfg, sweep: bool):
   t = cfg.text
   d, n, m, hd, inter = t.hidden_size, t.num_heads, t.num_kv_heads, t.head_dim, t.intermediate_size
   dtype = cfg.compute_dtype
-  keys = iter(jax.random.split(jax.random.key(2), 32))
+  keys = (jax.random.fold_in(jax.random.key(2), i) for i in itertools.count())
   rnd = lambda *shape: (0.02 * jax.random.normal(next(keys), shape, jnp.float32)).astype(dtype)  # noqa: E731
   x_d, act_i = rnd(d), rnd(inter)
-  wq, wk, wv, wo = rnd(d, n * hd), rnd(d, m * hd), rnd(d, m * hd), rnd(n * hd, d)
-  wg, wu, wd = rnd(d, inter), rnd(d, inter), rnd(inter, d)
+  # Copies of each weight set, cycled through call by call: together over twice the L2 (50 MB on an H100), so every
+  # call streams from HBM (the same weights every call stay in L2 and read at up to 1.3x the HBM peak).
+  copies = lambda nbytes: max(1, -(-2 * L2_BYTES // nbytes))  # noqa: E731
+  cycled = lambda *shapes: itertools.cycle([tuple(rnd(*sh) for sh in shapes)  # noqa: E731
+                                            for _ in range(copies(sum(math.prod(sh) for sh in shapes) * 2))])
+  qkv_w, o_w, mlp_w = (cycled((d, n * hd), (d, m * hd), (d, m * hd)), cycled((n * hd, d)),
+                       cycled((d, inter), (d, inter), (inter, d)))
   bn_list, target_list = ((32, 64, 128), (128, 256, 512)) if sweep else ((64,), (dk._TARGET_PROGRAMS,))
   launch = [(4, 1), (4, 3), (8, 3), (2, 3), (4, 5)] if sweep else [(4, 3)]
   cases, seen = [], set()
@@ -110,16 +122,19 @@ def kernel_cases(cfg, sweep: bool):
       seen.add((kernel, label))
       cases.append((kernel, label, nbytes, thunk))
 
-  for (name, x, ws), bn, target, (warps, stages) in itertools.product(
-      (("qkv", x_d, (wq, wk, wv)), ("down", act_i, (wd,))), bn_list, target_list, launch):
+  down_w = lambda: next(mlp_w)[2:]  # noqa: E731
+  for (name, x, next_ws), bn, target, (warps, stages) in itertools.product(
+      (("qkv", x_d, lambda: next(qkv_w)), ("down", act_i, down_w)), bn_list, target_list, launch):
+    ws = next_ws()
     plan = dk.gemv_plan(x.shape[0], sum(w.shape[1] for w in ws), bn=min(bn, min(w.shape[1] for w in ws)),
                         target=target)
-    fn = jax.jit(lambda x, ws=ws, plan=plan, w_=warps, s_=stages: dk.gemv_partials(x, ws, plan, warps=w_, stages=s_))
+    fn = jax.jit(lambda x, ws, plan=plan, w_=warps, s_=stages: dk.gemv_partials(x, ws, plan, warps=w_, stages=s_))
     label = f"bn {plan.bn} splits {plan.splits} bk {plan.bk} warps {warps} stages {stages}"
-    add(f"gemv {name}", label, sum(w.size for w in ws) * 2, lambda fn=fn, x=x: fn(x))
-  for bn, (warps, stages) in itertools.product(bn_list if sweep else (32,), launch):
-    fn = jax.jit(lambda x, b=bn, w_=warps, s_=stages: dk.swiglu(x, wg, wu, bn=b, warps=w_, stages=s_))
-    add("swiglu", f"bn {bn} warps {warps} stages {stages}", 2 * wg.size * 2, lambda fn=fn: fn(x_d))
+    add(f"gemv {name}", label, sum(w.size for w in ws) * 2, lambda fn=fn, x=x, nw=next_ws: fn(x, nw()))
+  for bn, (warps, stages) in itertools.product(bn_list if sweep else (64,), launch if sweep else [(8, 3)]):
+    fn = jax.jit(lambda x, wg, wu, b=bn, w_=warps, s_=stages: dk.swiglu(x, wg, wu, bn=b, warps=w_, stages=s_))
+    add("swiglu", f"bn {bn} warps {warps} stages {stages}", 2 * d * inter * 2,
+        lambda fn=fn: fn(x_d, *next(mlp_w)[:2]))
   slots = dk.cache_length(PROMPT + STEPS)
   chunks = pl.next_power_of_2(slots // dk.ATTEND_CHUNK)
   o = jax.random.normal(next(keys), (m, n // m, chunks, hd), jnp.float32)
@@ -127,10 +142,10 @@ def kernel_cases(cfg, sweep: bool):
   total = 1.0 + jax.random.uniform(next(keys), (m, n // m, chunks), jnp.float32)
   for bn, target, (warps, stages) in itertools.product(bn_list, target_list, launch):
     plan = dk.gemv_plan(n * hd, d, bn=bn, split_unit=hd, target=target)
-    fn = jax.jit(lambda o, p=plan, w_=warps, s_=stages: dk.o_proj_partials(o, top, total, wo, dtype=dtype, plan=p,
-                                                                          warps=w_, stages=s_))
+    fn = jax.jit(lambda o, wo, p=plan, w_=warps, s_=stages: dk.o_proj_partials(o, top, total, wo, dtype=dtype,
+                                                                              plan=p, warps=w_, stages=s_))
     label = f"bn {plan.bn} splits {plan.splits} warps {warps} stages {stages}"
-    add("o_proj", label, wo.size * 2, lambda fn=fn: fn(o))
+    add("o_proj", label, n * hd * d * 2, lambda fn=fn: fn(o, *next(o_w)))
   parts = jax.random.normal(next(keys), (8, d), jnp.float32)
   norm = jax.jit(lambda x, p: dk.residual_rmsnorm(x, p, jnp.ones((d,), dtype), 1e-6))
   add("norm", "8 partials", d * 4 * 9, lambda: norm(x_d, parts))
@@ -141,9 +156,31 @@ def kernel_cases(cfg, sweep: bool):
   cos, sin = jnp.ones((hd,), jnp.float32), jnp.zeros((hd,), jnp.float32)
   valid = jnp.ones((slots,), jnp.int32)
   attend = jax.jit(lambda kc, vc: dk.attend_chunks(qkv_parts, bq, bk, bv, cos, sin, valid, jnp.int32(PROMPT), kc, vc,
-                                                    layer=3, n_heads=n))
-  add("attend", f"{slots} slots", 2 * slots * m * hd * 2, lambda: attend(kc, vc))
+                                                    layer=3, n_heads=n), donate_argnums=(0, 1))
+  caches = [kc, vc]
+
+  def attend_once():  # donated and fed back: updated in place, no copy of the caches around the kernel
+    out = attend(*caches)
+    caches[:] = out[:2]
+    return out
+  add("attend", f"{slots} slots", 2 * slots * m * hd * 2, attend_once)
   return cases
+
+
+def step_kernel_table(run, calls: int, out_dir: str) -> list[tuple[str, float, int]]:
+  """(kernel name without XLA's instance suffix, device us per decode step, instances per step) for `calls` calls
+  of `run` (each STEPS decode steps), sorted by time."""
+  jax.block_until_ready(run())
+  with jax.profiler.trace(out_dir):
+    for _ in range(calls):
+      jax.block_until_ready(run())
+  per = {}
+  for k in P.device_kernel_events(P.load_trace(out_dir)):
+    name = re.sub(r"(__\d+|[._]\d+)+$", "", k["name"])
+    us, count = per.get(name, (0.0, 0))
+    per[name] = (us + k["dur"], count + 1)
+  steps = calls * STEPS
+  return sorted(((name, us / steps, round(count / steps)) for name, (us, count) in per.items()), key=lambda r: -r[1])
 
 
 def trace_kernels(cases, bandwidth: float, out_dir: str, calls: int = 20):
@@ -177,10 +214,14 @@ def main(argv: list[str] | None = None) -> None:
   ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   ap.add_argument("--sizes", default="2b")
   ap.add_argument("--tiny", action="store_true")
+  ap.add_argument("--variants", default=",".join(DECODE_KERNELS),
+                  help=f"comma list of Qwen2VLConfig.decode_kernels ({', '.join(DECODE_KERNELS)}); xla is the reference")
+  ap.add_argument("--step-trace", action="store_true", help="per-kernel device time of each variant's decode step")
   ap.add_argument("--no-sweep", action="store_true", help="kernels at their default launch parameters only")
-  ap.add_argument("--no-kernels", action="store_true", help="skip the per-kernel trace")
+  ap.add_argument("--no-kernels", action="store_true", help="skip the per-kernel trace of the kernels alone")
   ap.add_argument("--out", default=os.path.join(os.environ.get("OUT", "/tmp"), "decode_step_trace"))
   args = ap.parse_args(argv)
+  variants = ["xla"] + [v for v in args.variants.split(",") if v != "xla"]
   dev = jax.devices()[0]
   name = getattr(dev, "device_kind", str(dev))
   bandwidth, _ = next((p for k, p in L.DEVICE_PEAKS.items() if k in name), L.DEVICE_PEAKS["H100"])
@@ -192,7 +233,7 @@ def main(argv: list[str] | None = None) -> None:
     floor = (counts["decoder"] + (counts["lm_head"] or counts["embed"])) * 2 / bandwidth
     cache, tok = prefilled(model, cfg, PROMPT)
     results = {}
-    for variant in ("xla", "pallas"):
+    for variant in variants:
       gd = graph_def(cfg.replace(decode_kernels=variant))
       one, many = steps_fn(gd, 1), steps_fn(gd, STEPS)
       try:
@@ -202,22 +243,31 @@ def main(argv: list[str] | None = None) -> None:
         continue
       t1 = median_seconds(lambda: one(model[1], cache, tok))
       tn = median_seconds(lambda: many(model[1], cache, tok))
-      results[variant] = (c1, logits, (tn - t1) / (STEPS - 1))
+      per_step = (tn - t1) / (STEPS - 1)
       print(f"[{size}] {variant}: {STEPS} steps {tn * 1e3:.2f} ms, 1 step {t1 * 1e3:.2f} ms -> "
-            f"{results[variant][2] * 1e3:.3f} ms per step (floor {floor * 1e3:.3f})", flush=True)
-    if len(results) == 2:
-      (cx, lx, sx), (cp, lp, sp) = results["xla"], results["pallas"]
-      err_logits = rel(lp, lx)
-      err_k = rel(cp.k_lbsnh[:, :, PROMPT], cx.k_lbsnh[:, :, PROMPT])
-      err_v = rel(cp.v_lbsnh[:, :, PROMPT], cx.v_lbsnh[:, :, PROMPT])
-      same_token = bool(jnp.argmax(lp) == jnp.argmax(lx))
-      print(f"[{size}] pallas vs xla, one step: logits rel err {err_logits:.3g}, new k row {err_k:.3g}, "
-            f"v row {err_v:.3g}, same greedy token {same_token}")
-      summary.append((size, sx, sp, floor, err_logits, same_token))
+            f"{per_step * 1e3:.3f} ms per step (floor {floor * 1e3:.3f})", flush=True)
+      errors = (float("nan"),) * 3 + (True,)
+      if variant != "xla" and "xla" in results:
+        cx, lx = results["xla"][:2]
+        errors = (rel(logits, lx), rel(c1.k_lbsnh[:, :, PROMPT], cx.k_lbsnh[:, :, PROMPT]),
+                  rel(c1.v_lbsnh[:, :, PROMPT], cx.v_lbsnh[:, :, PROMPT]), bool(jnp.argmax(logits) == jnp.argmax(lx)))
+        print(f"[{size}] {variant} vs xla, one step: logits rel err {errors[0]:.3g}, new k row {errors[1]:.3g}, "
+              f"v row {errors[2]:.3g}, same greedy token {errors[3]}")
+      results[variant] = (c1, logits, per_step)
+      summary.append((size, variant, per_step, floor, errors[0], errors[3]))
+      if args.step_trace:
+        rows = step_kernel_table(lambda: many(model[1], cache, tok), 3, os.path.join(args.out, f"{size}_{variant}"))
+        total = sum(r[1] for r in rows)
+        print(f"\n### [{size}] {variant}: device time per decode step ({total:.0f} us in kernels)\n")
+        print("| kernel | us per step | per step | us each |")
+        print("|---|---:|---:|---:|")
+        for kernel, us, count in rows[:16]:
+          print(f"| {kernel[:90]} | {us:.1f} | {count} | {us / max(count, 1):.2f} |")
+        print(flush=True)
     if not args.no_kernels:
       rows = trace_kernels(kernel_cases(cfg, not args.no_sweep and not args.tiny), bandwidth,
                            os.path.join(args.out, size))
-      print(f"\n### [{size}] fused kernels on {name} (median device time of 20 calls)\n")
+      print(f"\n### [{size}] fused kernels alone on {name} (median device time of 20 calls, weights from HBM)\n")
       print("| kernel | launch | us | GB/s | of HBM peak |")
       print("|---|---|---:|---:|---:|")
       for r in rows:
@@ -228,13 +278,15 @@ def main(argv: list[str] | None = None) -> None:
       for kernel in dict.fromkeys(r[0] for r in rows):
         best = min((r for r in rows if r[0] == kernel), key=lambda r: r[2])
         print(f"| {kernel} | {best[1]} | {best[2]:.2f} | {best[4]:.0%} |")
-    model = cache = None  # free the weights before the next size
+    model = cache = results = None  # free the weights before the next size
     jax.clear_caches()
   print(f"\n### Batch-1 decode step on {name} (random bf16 weights, prompt {PROMPT} tokens)\n")
-  print("| model | XLA ms/step | Pallas ms/step | floor ms/step | Pallas / XLA | logits rel err | same token |")
-  print("|---|---:|---:|---:|---:|---:|---|")
-  for size, sx, sp, floor, err, same in summary:
-    print(f"| {size} | {sx * 1e3:.3f} | {sp * 1e3:.3f} | {floor * 1e3:.3f} | {sp / sx:.2f} | {err:.3g} | {same} |")
+  print("| model | decode kernels | ms/step | / XLA | floor ms/step | logits rel err vs XLA | same token |")
+  print("|---|---|---:|---:|---:|---:|---|")
+  base = {size: per_step for size, variant, per_step, *_ in summary if variant == "xla"}
+  for size, variant, per_step, floor, err, same in summary:
+    ratio = per_step / base[size] if size in base else float("nan")
+    print(f"| {size} | {variant} | {per_step * 1e3:.3f} | {ratio:.2f} | {floor * 1e3:.3f} | {err:.3g} | {same} |")
 
 
 if __name__ == "__main__":

@@ -80,13 +80,13 @@ case $part in
         --skip-torch --cases 64x20,1x20,1x6 --attention cudnn --exit-check-interval 0 --repeats 3 --tokenizer "$tok"
     done ;;
   6)
-    # Session 10 wrote the kernels (CPU-tested, interpreted) but got no GPU: nothing measured yet. The sweep's
-    # "fastest launch per kernel" table says which GemvPlan / warps / stages to make the defaults.
-    # Needs no .whl (carry only the tokenizer). Budgets sum to 540 s of the call's 600.
-    run decode_step_2b 270 python benchmarks/decode_step.py --sizes 2b
-    run latency_2b_decode_kernels 160 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6 \
-      --attention cudnn --exit-check-interval 0 --decode-kernels xla,pallas --repeats 3 --tokenizer "$tok"
-    run decode_step_7b 110 python benchmarks/decode_step.py --sizes 7b --no-sweep --no-kernels ;;
+    # Needs no .whl (carry only the tokenizer). The launch sweep: decode_step.py without --no-sweep (~200 s more).
+    # Session 11 (H100): session 10's kernels 1.37x slower than XLA; the in-situ trace (--step-trace) showed where.
+    run decode_step_2b 170 python benchmarks/decode_step.py --sizes 2b --step-trace --no-sweep
+    run latency_2b_decode_kernels 200 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6 \
+      --attention cudnn --exit-check-interval 0 --decode-kernels xla,pallas_attention,pallas --repeats 3 \
+      --tokenizer "$tok"
+    [ -n "${PART6_7B:-}" ] && run decode_step_7b 110 python benchmarks/decode_step.py --sizes 7b --no-sweep --no-kernels ;;
   7)
     # After part 6: where the batch-1 call goes with the fused step (kernels vs gaps vs host), and the 7B sampler.
     run profile_2b_b1_pallas 200 python benchmarks/profile_sampler.py --size 2b --batch 1 --new-tokens 20 \

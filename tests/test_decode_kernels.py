@@ -125,9 +125,10 @@ def _tiny(**kw):
                            vision_end_token_id=503, eos_token_ids=(504, 505), pad_token_id=505, **kw)
 
 
-def test_decode_step_equals_the_xla_decode_step():
-  """From one prefilled cache, two decode steps through the fused kernels give the XLA path's hidden states and
-  caches (float32)."""
+@pytest.mark.parametrize("kernels", ["pallas", "pallas_attention"])
+def test_decode_step_equals_the_xla_decode_step(kernels):
+  """From one prefilled cache, two decode steps through the fused kernels (all of them, or the attention block's
+  with XLA's MLP) give the XLA path's hidden states and caches (float32)."""
   cfg = _tiny()
   model = random_model(cfg, std=0.2)
   state = nnx.state(model)
@@ -148,7 +149,7 @@ def test_decode_step_equals_the_xla_decode_step():
       return hs, cache
     return run(cache)
 
-  (hx, cx), (hp, cp) = steps("xla"), steps("pallas")
+  (hx, cx), (hp, cp) = steps("xla"), steps(kernels)
   for a, b in zip(hp, hx):
     np.testing.assert_allclose(_f64(a), _f64(b), rtol=1e-5, atol=2e-6)
   for a, b in ((cp.k_lbsnh, cx.k_lbsnh), (cp.v_lbsnh, cx.v_lbsnh)):
@@ -170,11 +171,12 @@ def test_supports_one_row_without_active_lora_only():
     _tiny(decode_kernels="triton")
 
 
-def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch):
+@pytest.mark.parametrize("kernels", ["pallas", "pallas_attention"])
+def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   """Lowered for a GPU from this CPU (no compile): every kernel passes Pallas' Triton lowering (power-of-two
-  blocks, supported ops) at the real shapes, 7 per layer plus the final norm."""
+  blocks, supported ops) at the real shapes, 7 per layer plus the final norm (5 with XLA's MLP)."""
   monkeypatch.setattr(dk, "INTERPRET", False)
-  cfg = model_config.qwen2vl_2b(dtype="bfloat16", param_dtype="bfloat16", decode_kernels="pallas")
+  cfg = model_config.qwen2vl_2b(dtype="bfloat16", param_dtype="bfloat16", decode_kernels=kernels)
   cfg = cfg.replace(text=dataclasses.replace(cfg.text, num_layers=2))  # the 2B layer shapes, two of them
   graphdef, abstract = nnx.split(nnx.eval_shape(lambda: Qwen2VL(cfg, rngs=nnx.Rngs(0))))
   cache = jax.eval_shape(lambda: init_cache(cfg.text, 1, dk.cache_length(346), dtype=jnp.bfloat16))
@@ -186,4 +188,5 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch):
 
   lowered = jax.jit(step).trace(abstract, cache, jax.ShapeDtypeStruct((1, 1), jnp.int32),
                                 jax.ShapeDtypeStruct((), jnp.int32)).lower(lowering_platforms=("cuda",))
-  assert lowered.as_text().count("__gpu$xla.gpu.triton") == 7 * cfg.text.num_layers + 1
+  per_layer = 7 if kernels == "pallas" else 5
+  assert lowered.as_text().count("__gpu$xla.gpu.triton") == per_layer * cfg.text.num_layers + 1

@@ -117,10 +117,11 @@ def test_greedy_matches_transformers_generate(checkpoint, model, processor):
   assert len(np.unique(ours)) > 5  # the random model is not degenerate
 
 
-@pytest.mark.parametrize("form,kernels", [(f, "xla") for f in SINGLE_ROW_MATMULS] + [("rows2", "pallas")])
+@pytest.mark.parametrize("form,kernels", [(f, "xla") for f in SINGLE_ROW_MATMULS]
+                         + [("rows2", "pallas"), ("rows2", "pallas_attention")])
 def test_batch_one_greedy_matches_transformers_for_each_decode_step_form(checkpoint, model, processor, form, kernels):
   """At batch 1 every decode-step projection takes `single_row_matmul` (layers.single_row_matmul), or the whole
-  step runs as the fused Pallas kernels (`decode_kernels="pallas"`, interpreted here)."""
+  step runs as the fused Pallas kernels (`decode_kernels="pallas"` or `"pallas_attention"`, interpreted here)."""
   _, hf = checkpoint
   cfg = model.cfg.replace(single_row_matmul=form, decode_kernels=kernels)
   rs = np.random.RandomState(1)

@@ -14,7 +14,9 @@ from typing import Any
 import jax.numpy as jnp
 
 ATTENTION_IMPLS = ("xla", "cudnn")
-DECODE_KERNELS = ("xla", "pallas")  # how a one-row decode step runs: XLA's ops, or model/decode_kernels.py
+# How a one-row decode step runs: XLA's ops, model/decode_kernels.py throughout, or its attention block + norms
+# with XLA's MLP GEMMs.
+DECODE_KERNELS = ("xla", "pallas", "pallas_attention")
 SINGLE_ROW_MATMULS = ("plain", "rows2", "rows2_opaque")  # how Linear multiplies one row: layers.single_row_matmul
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
@@ -96,8 +98,9 @@ class Qwen2VLConfig:
   # How the decoder's projections multiply a single row (batch-1 decode): SINGLE_ROW_MATMULS. "rows2"
   # keeps XLA GPU from strength-reducing them into a materialised product (benchmarks/gemv_forms.py).
   single_row_matmul: str = "rows2"
-  # A decode step of one row (batch 1, the real-time policy): "xla", or "pallas" = 7 fused kernels per decoder
-  # layer (endovla_jax/model/decode_kernels.py; Triton on a GPU, interpreted elsewhere). Other calls keep XLA's.
+  # A decode step of one row (batch 1, the real-time policy): "xla", "pallas" = 7 fused kernels per decoder layer
+  # (endovla_jax/model/decode_kernels.py; Triton on a GPU, interpreted elsewhere), or "pallas_attention" = those
+  # for the norms and the attention block, XLA's GEMMs for the MLP. Other calls keep XLA's ops.
   decode_kernels: str = "xla"
 
   def __post_init__(self):

@@ -9,7 +9,7 @@ Here one layer is 7 kernels, each either a weight-streaming GEMV or a small late
   gemv     h @ [Wq | Wk | Wv] as split-K partials (f32), no concatenated weight in memory     cols x splits
   attend   q/k/v bias, rotary, the new k/v written into the cache in place, and each KV head's query group
            attending to one chunk of cache slots (flash-decoding partials: max, sum, weighted values)
-                                                                                              kv heads x chunks
+                                                                                              heads x chunks
   o_proj   the chunks' partial softmaxes combined, @ Wo as split-K partials                   cols x splits
   norm     residual add + post-attention RMSNorm                                               1 program
   swiglu   silu(h @ Wg) * (h @ Wu)                                                             cols
@@ -215,8 +215,8 @@ def _swiglu_kernel(x_ref, g_ref, u_ref, out_ref, *, bn: int, bk: int):
   out_ref[cols] = (g * jax.nn.sigmoid(g) * u).astype(dtype)
 
 
-def swiglu(x_k: Array, gate_kn: Array, up_kn: Array, *, bn: int = 32, warps: int = 4, stages: int = 3) -> Array:
-  """silu(x @ gate) * (x @ up), (N,) in x's dtype."""
+def swiglu(x_k: Array, gate_kn: Array, up_kn: Array, *, bn: int = 64, warps: int = 8, stages: int = 3) -> Array:
+  """silu(x @ gate) * (x @ up), (N,) in x's dtype. (Defaults: the fastest launch at 2B on an H100, 29 us.)"""
   k, n = gate_kn.shape
   bn, bk = _pow2_divisor(n, bn), _pow2_divisor(k, 128)
   kernel = functools.partial(_swiglu_kernel, bn=bn, bk=bk)
@@ -230,9 +230,12 @@ def swiglu(x_k: Array, gate_kn: Array, up_kn: Array, *, bn: int = 32, warps: int
 def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_ref, index_ref, k_ref, v_ref,
                    k_out_ref, v_out_ref, o_ref, max_ref, sum_ref, *, layer: int, n_heads: int, group: int,
                    scale: float):
+  # One program per (query head, chunk): every load of a program is independent of the others, so they are all in
+  # flight at once (a program looping over its KV head's query group was latency-bound: 16 us per layer on an H100).
   # k_out_ref / v_out_ref alias k_ref / v_ref (one buffer on a GPU): the chunk is read through the inputs, the new
-  # token's row written through the outputs; no program reads the slot another one writes.
-  g, c = pl.program_id(0), pl.program_id(1)
+  # token's row written through the outputs by the group's first head; no program reads the slot another writes.
+  h, c = pl.program_id(0), pl.program_id(1)
+  g, i = h // group, h % group
   m = k_ref.shape[2]
   half = k_ref.shape[3] // 2
   dtype = bq_ref.dtype
@@ -260,16 +263,16 @@ def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_re
   @pl.when(c >= chunks)
   def _padding_chunk():  # past the cache (the chunk count is padded to a power of two): weight 0 in o_proj
     zero = index.astype(F32) * 0.0  # a run-time zero: the Triton lowering cannot store a 0-d constant
-    for i in range(group):
-      o_ref[g, i, c, first] = jnp.zeros((half,), F32)
-      o_ref[g, i, c, second] = jnp.zeros((half,), F32)
-      max_ref[g, i, c] = zero - 1e30
-      sum_ref[g, i, c] = zero
+    o_ref[g, i, c, first] = jnp.zeros((half,), F32)
+    o_ref[g, i, c, second] = jnp.zeros((half,), F32)
+    max_ref[g, i, c] = zero - 1e30
+    sum_ref[g, i, c] = zero
 
   @pl.when(c < chunks)
   def _chunk():
     k1, k2 = rotary(*projected(n_heads + g, bk_ref, g))
     v1, v2 = projected(n_heads + m + g, bv_ref, g)
+    q1, q2 = rotary(*projected(h, bq_ref, h))
     slots = pl.ds(pl.multiple_of(c * ATTEND_CHUNK, ATTEND_CHUNK), ATTEND_CHUNK)
     slot_s = c * ATTEND_CHUNK + jnp.arange(ATTEND_CHUNK)
     is_new_s = (slot_s == index)[:, None]
@@ -278,24 +281,22 @@ def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_re
     values = [jnp.where(is_new_s, vv.astype(cache_dtype)[None], v_ref[layer, slots, g, hh]).astype(F32)
               for vv, hh in ((v1, first), (v2, second))]
 
-    @pl.when(index // ATTEND_CHUNK == c)
+    @pl.when((i == 0) & (index // ATTEND_CHUNK == c))
     def _write_new_row():
       for ref, (a, b) in ((k_out_ref, (k1, k2)), (v_out_ref, (v1, v2))):
         ref[layer, index, g, first] = a.astype(cache_dtype)
         ref[layer, index, g, second] = b.astype(cache_dtype)
 
     allowed_s = (valid_ref[slots] != 0) & (slot_s <= index)
-    for i in range(group):  # the query heads that share this KV head
-      q1, q2 = rotary(*projected(g * group + i, bq_ref, g * group + i))
-      scores = (jnp.sum(keys[0] * q1.astype(dtype).astype(F32)[None], axis=1)
-                + jnp.sum(keys[1] * q2.astype(dtype).astype(F32)[None], axis=1)) * scale
-      scores = jnp.where(allowed_s, scores, -1e30)
-      top = jnp.max(scores)
-      p = jnp.where(allowed_s, jnp.exp(scores - top), 0.0)
-      o_ref[g, i, c, first] = jnp.sum(p[:, None] * values[0], axis=0)
-      o_ref[g, i, c, second] = jnp.sum(p[:, None] * values[1], axis=0)
-      max_ref[g, i, c] = top
-      sum_ref[g, i, c] = jnp.sum(p)
+    scores = (jnp.sum(keys[0] * q1.astype(dtype).astype(F32)[None], axis=1)
+              + jnp.sum(keys[1] * q2.astype(dtype).astype(F32)[None], axis=1)) * scale
+    scores = jnp.where(allowed_s, scores, -1e30)
+    top = jnp.max(scores)
+    p = jnp.where(allowed_s, jnp.exp(scores - top), 0.0)
+    o_ref[g, i, c, first] = jnp.sum(p[:, None] * values[0], axis=0)
+    o_ref[g, i, c, second] = jnp.sum(p[:, None] * values[1], axis=0)
+    max_ref[g, i, c] = top
+    sum_ref[g, i, c] = jnp.sum(p)
 
 
 def attend_chunks(parts_shk: Array, bias_q: Array, bias_k: Array, bias_v: Array, cos_k: Array, sin_k: Array,
@@ -319,7 +320,7 @@ def attend_chunks(parts_shk: Array, bias_q: Array, bias_k: Array, bias_v: Array,
          jax.ShapeDtypeStruct((m, group, chunks), F32))
   args = (parts_shk, bias_q, bias_k, bias_v, cos_k.astype(F32), sin_k.astype(F32), valid_s.astype(jnp.int32),
           jnp.reshape(index, (1,)).astype(jnp.int32), k_cache, v_cache)
-  return _call(kernel, out, (m, chunks), n_in=len(args), aliases={8: 0, 9: 1}, name="decode_attend")(*args)
+  return _call(kernel, out, (n_heads, chunks), n_in=len(args), aliases={8: 0, 9: 1}, name="decode_attend")(*args)
 
 
 # --- o_proj: combine the chunks, then @ Wo as split-K partials ------------------------------------------------
@@ -360,11 +361,13 @@ def o_proj_partials(o_mgck: Array, max_mgc: Array, sum_mgc: Array, w_od: Array, 
 def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Array, v_cache: Array,
                 valid_s: Array, index: Array) -> tuple[Array, Array, Array]:
   """One token (x (D,) in the compute dtype) through every decoder layer and the final norm: (hidden (D,),
-  k_cache, v_cache), the caches (L, S, m, head_dim) with the token's keys/values at slot `index`. `valid_s`: slots holding real tokens, the
-  new one included. `text_model` is an `endovla_jax.model.text.TextModel`."""
+  k_cache, v_cache), the caches (L, S, m, head_dim) with the token's keys/values at slot `index`. `valid_s`: slots
+  holding real tokens, the new one included. `text_model` is an `endovla_jax.model.text.TextModel`; with its
+  `decode_kernels="pallas_attention"` the MLP runs as XLA's GEMMs (the attention block and norms stay fused)."""
   cfg = text_model.cfg
   dtype = text_model.dtype
   hd, n, m = cfg.head_dim, cfg.num_heads, cfg.num_kv_heads
+  xla_mlp = text_model.decode_kernels == "pallas_attention"
   w = lambda lin: lin.kernel[...]  # noqa: E731 - stored dtype; the kernels compute in float32
   parts = None
   for i, layer in enumerate(text_model.layers):
@@ -378,7 +381,10 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
     parts = o_proj_partials(o, top, total, w(attn.o_proj), dtype=dtype)
     norm = layer.post_attention_layernorm
     x_d, h_d = residual_rmsnorm(x_d, parts, norm.weight[...], norm.eps)
-    parts = gemv_partials(swiglu(h_d, w(mlp.gate_proj), w(mlp.up_proj)), (w(mlp.down_proj),))
+    if xla_mlp:  # XLA's GEMMs (single_row_matmul); the output is the next norm's one "partial" (exact in f32)
+      parts = mlp(h_d[None]).astype(F32)
+    else:
+      parts = gemv_partials(swiglu(h_d, w(mlp.gate_proj), w(mlp.up_proj)), (w(mlp.down_proj),))
   _, h_d = residual_rmsnorm(x_d, parts, text_model.norm.weight[...], text_model.norm.eps)
   return h_d, k_cache, v_cache
 

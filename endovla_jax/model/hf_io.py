@@ -122,7 +122,7 @@ def load_pretrained(path: str, *, dtype: str = "float32", param_dtype: str = "fl
                     attention: str = "xla", decode_kernels: str = "xla") -> tuple[Qwen2VL, Qwen2VLConfig]:
   """Builds `Qwen2VL` from a local HF checkpoint directory. Any missing / unexpected / wrong-shape tensor -> one
   ValueError listing all of them. `attention`: `Qwen2VLConfig.attention` ("xla" | "cudnn"); `decode_kernels`:
-  `Qwen2VLConfig.decode_kernels` ("xla" | "pallas")."""
+  `Qwen2VLConfig.decode_kernels` ("xla" | "pallas" | "pallas_attention")."""
   cfg = Qwen2VLConfig.from_pretrained_dir(path, dtype=dtype, param_dtype=param_dtype).replace(
       attention=attention, decode_kernels=decode_kernels)
   model = nnx.eval_shape(lambda: Qwen2VL(cfg, rngs=nnx.Rngs(0)))  # no memory until tensors arrive

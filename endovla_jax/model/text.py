@@ -128,7 +128,7 @@ class TextModel(nnx.Module):
     if kv_cache is not None:
       cache_index = jnp.asarray(cache_index, jnp.int32)
       valid_bs = jax.lax.dynamic_update_slice(kv_cache.valid_bs, mask_bt, (0, cache_index))
-      if self.decode_kernels == "pallas" and pallas_decode.supports(self, b, t):
+      if self.decode_kernels != "xla" and pallas_decode.supports(self, b, t):
         return self._pallas_step(x_btd, cos, sin, valid_bs, kv_cache, cache_index)
     cos, sin = cos.astype(self.dtype), sin.astype(self.dtype)  # as transformers: rotary in the compute dtype
     if kv_cache is None:
