@@ -23,9 +23,11 @@ On a GPU the kernels lower through Triton; elsewhere they run in Pallas' interpr
 Only the one-row decode step uses them: prefill, training and batches > 1 keep the XLA path (`TextModel`), and so
 does a model with active LoRA adapters (merge them first). Numerics equal the XLA path's up to rounding order.
 
-Status (session 10): tested on CPU (interpreted: against numpy, the XLA step and transformers' greedy output) and
-lowered to Triton at the 2B/7B shapes, but not yet timed on a GPU (no machine could be had): off by default until
-`benchmarks/decode_step.py` (gpu_all.sh part 6) shows it beats XLA; its sweep picks the launch defaults.
+Status: off by default. Session 11 (H100, `benchmarks/decode_step.py --step-trace`): session 10's version was 1.37x
+slower than XLA's step (2.74 vs 2.00 ms at 2B): in the sampler, with weights cold in HBM, `swiglu` streams at
+1.6 TB/s (XLA's gate+up GEMM 2.6), the down GEMV at 1.35, and `attend` took 16 us per layer with one program per
+KV head. Since then `attend` runs one program per query head, and `decode_kernels="pallas_attention"` keeps XLA's
+MLP GEMMs (the attention block and the norms fused: 5 kernels per layer). benchmarks/RESULTS.md has the figures.
 """
 
 from __future__ import annotations
