@@ -113,7 +113,7 @@ def kernel_cases(cfg, sweep: bool):
                                             for _ in range(copies(sum(math.prod(sh) for sh in shapes) * 2))])
   qkv_w, o_w, mlp_w = (cycled((d, n * hd), (d, m * hd), (d, m * hd)), cycled((n * hd, d)),
                        cycled((d, inter), (d, inter), (inter, d)))
-  bn_list, target_list = ((32, 64, 128), (128, 256, 512)) if sweep else ((64,), (dk._TARGET_PROGRAMS,))
+  bn_list, target_list = ((32, 64, 128), (128, 256, 512)) if sweep else ((64,), (dk.TARGET_PROGRAMS,))
   launch = [(4, 1), (4, 3), (8, 3), (2, 3), (4, 5)] if sweep else [(4, 3)]
   cases, seen = [], set()
 
@@ -215,13 +215,15 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--sizes", default="2b")
   ap.add_argument("--tiny", action="store_true")
   ap.add_argument("--variants", default=",".join(DECODE_KERNELS),
-                  help=f"comma list of Qwen2VLConfig.decode_kernels ({', '.join(DECODE_KERNELS)}); xla is the reference")
+                  help=f"comma list of Qwen2VLConfig.decode_kernels ({', '.join(DECODE_KERNELS)}), each optionally "
+                       "@N: its split-K GEMVs aim for N programs (decode_kernels.TARGET_PROGRAMS); xla is the reference")
   ap.add_argument("--step-trace", action="store_true", help="per-kernel device time of each variant's decode step")
   ap.add_argument("--no-sweep", action="store_true", help="kernels at their default launch parameters only")
   ap.add_argument("--no-kernels", action="store_true", help="skip the per-kernel trace of the kernels alone")
   ap.add_argument("--out", default=os.path.join(os.environ.get("OUT", "/tmp"), "decode_step_trace"))
   args = ap.parse_args(argv)
   variants = ["xla"] + [v for v in args.variants.split(",") if v != "xla"]
+  default_target = dk.TARGET_PROGRAMS
   dev = jax.devices()[0]
   name = getattr(dev, "device_kind", str(dev))
   bandwidth, _ = next((p for k, p in L.DEVICE_PEAKS.items() if k in name), L.DEVICE_PEAKS["H100"])
@@ -234,15 +236,19 @@ def main(argv: list[str] | None = None) -> None:
     cache, tok = prefilled(model, cfg, PROMPT)
     results = {}
     for variant in variants:
-      gd = graph_def(cfg.replace(decode_kernels=variant))
+      kernels, _, target = variant.partition("@")
+      gd = graph_def(cfg.replace(decode_kernels=kernels))
       one, many = steps_fn(gd, 1), steps_fn(gd, STEPS)
+      dk.TARGET_PROGRAMS = int(target or default_target)  # read while the two loops are traced (first calls)
       try:
         c1, _, logits = one(model[1], cache, tok)
+        t1 = median_seconds(lambda: one(model[1], cache, tok))
+        tn = median_seconds(lambda: many(model[1], cache, tok))
       except Exception as e:  # noqa: BLE001 - e.g. a kernel Triton cannot compile: report it, still trace the rest
         print(f"[{size}] {variant}: FAILED {type(e).__name__}: {str(e)[:2000]}", flush=True)
         continue
-      t1 = median_seconds(lambda: one(model[1], cache, tok))
-      tn = median_seconds(lambda: many(model[1], cache, tok))
+      finally:
+        dk.TARGET_PROGRAMS = default_target
       per_step = (tn - t1) / (STEPS - 1)
       print(f"[{size}] {variant}: {STEPS} steps {tn * 1e3:.2f} ms, 1 step {t1 * 1e3:.2f} ms -> "
             f"{per_step * 1e3:.3f} ms per step (floor {floor * 1e3:.3f})", flush=True)

@@ -82,7 +82,8 @@ case $part in
   6)
     # Needs no .whl (carry only the tokenizer). The launch sweep: decode_step.py without --no-sweep (~200 s more).
     # Session 11 (H100): session 10's kernels 1.37x slower than XLA; the in-situ trace (--step-trace) showed where.
-    run decode_step_2b 170 python benchmarks/decode_step.py --sizes 2b --step-trace --no-sweep
+    run decode_step_2b 220 python benchmarks/decode_step.py --sizes 2b --step-trace --no-sweep \
+      --variants xla,pallas_attention,pallas_attention@1024,pallas,pallas@1024
     run latency_2b_decode_kernels 200 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6 \
       --attention cudnn --exit-check-interval 0 --decode-kernels xla,pallas_attention,pallas --repeats 3 \
       --tokenizer "$tok"

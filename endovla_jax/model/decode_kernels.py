@@ -46,7 +46,9 @@ from endovla_jax import sharding
 Array = jax.Array
 F32 = jnp.float32
 ATTEND_CHUNK = 32    # cache slots per attention program: a Pallas cache is a whole number of chunks long
-_TARGET_PROGRAMS = 256  # ~2 per SM of an H100/H200 (132 SMs): enough loads in flight to stream at bandwidth
+# Programs a split-K GEMV aims for: ~2 per SM of an H100/H200 (132 SMs). Read when a step is traced, so a benchmark
+# can try others (benchmarks/decode_step.py --variants pallas@1024).
+TARGET_PROGRAMS = 256
 _MAX_SPLITS = 16
 # None: Pallas' interpreter unless the default backend is a GPU. False forces the Triton lowering (to lower for a
 # GPU from a CPU-only machine, e.g. `jit(...).trace(...).lower(lowering_platforms=("cuda",))`).
@@ -85,9 +87,11 @@ class GemvPlan:
     return k // self.splits
 
 
-def gemv_plan(k: int, n: int, *, bn: int = 64, split_unit: int = 1, target: int = _TARGET_PROGRAMS) -> GemvPlan:
+def gemv_plan(k: int, n: int, *, bn: int = 64, split_unit: int = 1, target: int | None = None) -> GemvPlan:
   """Fewest K splits (a power of two, so that their consumer loads all partials as one block; multiples of
-  `split_unit` rows each, e.g. one head) that give >= `target` programs of `bn` columns (or the most there are)."""
+  `split_unit` rows each, e.g. one head) that give >= `target` (default TARGET_PROGRAMS) programs of `bn` columns
+  (or the most there are)."""
+  target = target or TARGET_PROGRAMS
   bn = _pow2_divisor(n, bn)
   cols = n // bn
   best = None
