@@ -111,8 +111,8 @@ def kernel_cases(cfg, sweep: bool):
   copies = lambda nbytes: max(1, -(-2 * L2_BYTES // nbytes))  # noqa: E731
   cycled = lambda *shapes: itertools.cycle([tuple(rnd(*sh) for sh in shapes)  # noqa: E731
                                             for _ in range(copies(sum(math.prod(sh) for sh in shapes) * 2))])
-  qkv_w, o_w, mlp_w = (cycled((d, n * hd), (d, m * hd), (d, m * hd)), cycled((n * hd, d)),
-                       cycled((d, inter), (d, inter), (inter, d)))
+  qkv_w, o_w = cycled((d, n * hd), (d, m * hd), (d, m * hd)), cycled((n * hd, d))
+  gate_up_w, down_w = cycled((d, inter), (d, inter)), cycled((inter, d))
   bn_list, target_list = ((32, 64, 128), (128, 256, 512)) if sweep else ((64,), (dk.TARGET_PROGRAMS,))
   launch = [(4, 1), (4, 3), (8, 3), (2, 3), (4, 5)] if sweep else [(4, 3)]
   cases, seen = [], set()
@@ -122,19 +122,16 @@ def kernel_cases(cfg, sweep: bool):
       seen.add((kernel, label))
       cases.append((kernel, label, nbytes, thunk))
 
-  down_w = lambda: next(mlp_w)[2:]  # noqa: E731
-  for (name, x, next_ws), bn, target, (warps, stages) in itertools.product(
-      (("qkv", x_d, lambda: next(qkv_w)), ("down", act_i, down_w)), bn_list, target_list, launch):
-    ws = next_ws()
-    plan = dk.gemv_plan(x.shape[0], sum(w.shape[1] for w in ws), bn=min(bn, min(w.shape[1] for w in ws)),
-                        target=target)
+  for (name, x, cols, weights), bn, target, (warps, stages) in itertools.product(
+      (("qkv", x_d, (n * hd, m * hd, m * hd), qkv_w), ("down", act_i, (d,), down_w)), bn_list, target_list, launch):
+    plan = dk.gemv_plan(x.shape[0], sum(cols), bn=min(bn, min(cols)), target=target)
     fn = jax.jit(lambda x, ws, plan=plan, w_=warps, s_=stages: dk.gemv_partials(x, ws, plan, warps=w_, stages=s_))
     label = f"bn {plan.bn} splits {plan.splits} bk {plan.bk} warps {warps} stages {stages}"
-    add(f"gemv {name}", label, sum(w.size for w in ws) * 2, lambda fn=fn, x=x, nw=next_ws: fn(x, nw()))
+    add(f"gemv {name}", label, x.shape[0] * sum(cols) * 2, lambda fn=fn, x=x, ws=weights: fn(x, next(ws)))
   for bn, (warps, stages) in itertools.product(bn_list if sweep else (64,), launch if sweep else [(8, 3)]):
     fn = jax.jit(lambda x, wg, wu, b=bn, w_=warps, s_=stages: dk.swiglu(x, wg, wu, bn=b, warps=w_, stages=s_))
     add("swiglu", f"bn {bn} warps {warps} stages {stages}", 2 * d * inter * 2,
-        lambda fn=fn: fn(x_d, *next(mlp_w)[:2]))
+        lambda fn=fn: fn(x_d, *next(gate_up_w)))
   slots = dk.cache_length(PROMPT + STEPS)
   chunks = pl.next_power_of_2(slots // dk.ATTEND_CHUNK)
   o = jax.random.normal(next(keys), (m, n // m, chunks, hd), jnp.float32)
@@ -216,7 +213,8 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--tiny", action="store_true")
   ap.add_argument("--variants", default=",".join(DECODE_KERNELS),
                   help=f"comma list of Qwen2VLConfig.decode_kernels ({', '.join(DECODE_KERNELS)}), each optionally "
-                       "@N: its split-K GEMVs aim for N programs (decode_kernels.TARGET_PROGRAMS); xla is the reference")
+                       "@N: its split-K GEMVs aim for N programs (decode_kernels.TARGET_PROGRAMS); "
+                       "xla is the reference")
   ap.add_argument("--step-trace", action="store_true", help="per-kernel device time of each variant's decode step")
   ap.add_argument("--no-sweep", action="store_true", help="kernels at their default launch parameters only")
   ap.add_argument("--no-kernels", action="store_true", help="skip the per-kernel trace of the kernels alone")

@@ -8,9 +8,11 @@
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
-#            6: the fused Pallas batch-1 decode step (decode_kernels=pallas): kernel sweep, step time and agreement
-#               (decode_step.py), then the sampler at batch 1 with either step (latency.py), 2B and 7B
-#            7: the 2B batch-1 call profiled with the fused step, the 7B sampler at batch 1 with either step
+#            6: the fused Pallas batch-1 decode step variants (decode_kernels=pallas | pallas_attention): step time,
+#               agreement and per-kernel time in the loop (decode_step.py), then the 2B sampler at batch 1 with each
+#               (latency.py); the 7B step too with PART6_7B=1
+#            7: the 2B batch-1 call profiled with a fused step (PART7_KERNELS, default pallas_attention), the 7B
+#               sampler at batch 1 with either step
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -87,13 +89,16 @@ case $part in
     run latency_2b_decode_kernels 200 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6 \
       --attention cudnn --exit-check-interval 0 --decode-kernels xla,pallas_attention,pallas --repeats 3 \
       --tokenizer "$tok"
-    [ -n "${PART6_7B:-}" ] && run decode_step_7b 110 python benchmarks/decode_step.py --sizes 7b --no-sweep --no-kernels ;;
+    if [ -n "${PART6_7B:-}" ]; then
+      run decode_step_7b 110 python benchmarks/decode_step.py --sizes 7b --no-sweep --no-kernels
+    fi ;;
   7)
     # After part 6: where the batch-1 call goes with the fused step (kernels vs gaps vs host), and the 7B sampler.
-    run profile_2b_b1_pallas 200 python benchmarks/profile_sampler.py --size 2b --batch 1 --new-tokens 20 \
-      --attention cudnn --decode-kernels pallas --tokenizer "$tok" --out /tmp/trace_2b_b1_pallas
+    kernels=${PART7_KERNELS:-pallas_attention}
+    run profile_2b_b1_$kernels 200 python benchmarks/profile_sampler.py --size 2b --batch 1 --new-tokens 20 \
+      --attention cudnn --decode-kernels "$kernels" --tokenizer "$tok" --out /tmp/trace_2b_b1_$kernels
     run latency_7b_decode_kernels 200 python benchmarks/latency.py --sizes 7b --skip-torch --cases 1x20 \
-      --attention cudnn --exit-check-interval 0 --decode-kernels xla,pallas --repeats 3 --tokenizer "$tok" ;;
+      --attention cudnn --exit-check-interval 0 --decode-kernels "xla,$kernels" --repeats 3 --tokenizer "$tok" ;;
   *) echo "part must be 1, 2, 3, 4, 5, 6 or 7"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
