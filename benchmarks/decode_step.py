@@ -122,20 +122,17 @@ def kernel_cases(cfg, sweep: bool):
       seen.add((kernel, label))
       cases.append((kernel, label, nbytes, thunk))
 
+  mlp_out, ones_d = jax.random.normal(next(keys), (1, d), jnp.float32), jnp.ones((d,), dtype)
   for (name, x, cols, weights), bn, target, (warps, stages) in itertools.product(
       (("qkv", x_d, (n * hd, m * hd, m * hd), qkv_w), ("down", act_i, (d,), down_w)), bn_list, target_list, launch):
     plan = dk.gemv_plan(x.shape[0], sum(cols), bn=min(bn, min(cols)), target=target)
     fn = jax.jit(lambda x, ws, plan=plan, w_=warps, s_=stages: dk.gemv_partials(x, ws, plan, warps=w_, stages=s_))
     label = f"bn {plan.bn} splits {plan.splits} bk {plan.bk} warps {warps} stages {stages}"
     add(f"gemv {name}", label, x.shape[0] * sum(cols) * 2, lambda fn=fn, x=x, ws=weights: fn(x, next(ws)))
-  mlp_out = jax.random.normal(next(keys), (1, d), jnp.float32)  # the input norm folded in, XLA's MLP as 1 partial
-  ones_d = jnp.ones((d,), dtype)
-  for bn, target, (warps, stages) in itertools.product(bn_list, target_list, launch):
-    plan = dk.gemv_plan(d, (n + 2 * m) * hd, bn=min(bn, m * hd), target=target)
-    fn = jax.jit(lambda x, p, ws, plan=plan, w_=warps, s_=stages: dk.rmsnorm_gemv_partials(
-        x, p, ones_d, 1e-6, ws, plan, warps=w_, stages=s_))
-    label = f"bn {plan.bn} splits {plan.splits} bk {plan.bk} warps {warps} stages {stages}"
-    add("norm+gemv qkv", label, d * (n + 2 * m) * hd * 2, lambda fn=fn: fn(x_d, mlp_out, next(qkv_w)))
+    if name == "qkv":  # the same plan with the input norm folded in, XLA's MLP output as its one partial
+      fn = jax.jit(lambda x, p, ws, plan=plan, w_=warps, s_=stages: dk.rmsnorm_gemv_partials(
+          x, p, ones_d, 1e-6, ws, plan, warps=w_, stages=s_))
+      add("norm+gemv qkv", label, x.shape[0] * sum(cols) * 2, lambda fn=fn, ws=weights: fn(x_d, mlp_out, next(ws)))
   for bn, (warps, stages) in itertools.product(bn_list if sweep else (64,), launch if sweep else [(8, 3)]):
     fn = jax.jit(lambda x, wg, wu, b=bn, w_=warps, s_=stages: dk.swiglu(x, wg, wu, bn=b, warps=w_, stages=s_))
     add("swiglu", f"bn {bn} warps {warps} stages {stages}", 2 * d * inter * 2,

@@ -214,14 +214,13 @@ def residual_rmsnorm(x_d: Array, parts_sd: Array | None, weight_d: Array, eps: f
 # --- gemv: split-K partials of one row times one or more matrices ----------------------------------------------
 
 def _gemv_kernel(*refs, n_weights: int, col_offsets: tuple[int, ...], plan: GemvPlan, norm: _NormSpec | None):
+  n_rows_in = 1 if norm is None else 2 + (norm.n_parts > 0)  # (x,) or (x, [partials,] norm weight)
+  row_refs, w_refs, out_refs = refs[:n_rows_in], refs[n_rows_in:n_rows_in + n_weights], refs[n_rows_in + n_weights:]
+  x_ref, out_ref = row_refs[0], out_refs[-1]
   if norm is None:
-    x_ref, w_refs, out_ref = refs[0], refs[1:1 + n_weights], refs[1 + n_weights]
     row_input = lambda rows: x_ref[rows].astype(F32)  # noqa: E731
   else:  # x is the residual stream: every program recomputes 1/RMS of x + partials and normalises its rows
-    x_ref, parts_ref = refs[0], (refs[1] if norm.n_parts else None)
-    nw_ref = refs[1 + bool(norm.n_parts)]
-    w_refs = refs[2 + bool(norm.n_parts):2 + bool(norm.n_parts) + n_weights]
-    x_out_ref, out_ref = refs[-2:]
+    parts_ref, nw_ref, x_out_ref = (row_refs[1] if norm.n_parts else None), row_refs[-1], out_refs[0]
     dtype = x_out_ref.dtype
     blocks, values, inv = _residual_blocks(x_ref, parts_ref, norm.block, dtype, norm.eps)
 
