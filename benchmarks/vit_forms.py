@@ -1,0 +1,142 @@
+"""The vision tower's batch-64 hot spots, alone at the sampler's shapes, in other forms that compute the same thing.
+
+Background (RESULTS.md, session 7 profile, H100, 2B batch 64 x 20, 306 ms of kernels per generate call):
+  attention  the 60 flash-attention calls take 31.6 ms, ~240 TFLOP/s; the ViT's 32 layers hold almost all of those
+             FLOPs (64 frames x 16 heads x 784 x 784 patches at head_dim 80). Forms: cuDNN at head_dim 80, and
+             with q/k/v zero-padded to 96 / 128 columns (no score changes, the extra output columns are zero and
+             sliced off; the softmax scale stays 1/sqrt(80)); XLA's fp32 attention for reference.
+  mlp        quick_gelu after fc1 is its own pass over the [50176, 5120] activation (365 us a layer, at HBM
+             bandwidth: cuBLAS epilogues cannot take it). Forms: the model's fc2(quick_gelu(fc1(x))) over all rows,
+             and the same over row chunks in a `lax.map` (chunk<N>: N rows at a time), so that fc1's output, the
+             activation pass and fc2's input stay in the 50 MB L2 instead of HBM (the weights are re-read per chunk).
+Each form is timed as a chain of `--layers` calls per jitted call (output fed back), and compared with the first
+form of its part (max abs difference, bf16).
+
+  python benchmarks/vit_forms.py                                 # both parts, 64 and 1 frames
+  python benchmarks/vit_forms.py --parts mlp --mlp-forms full,chunk2048
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def attention(q, k, v, form: str):
+  """(I, P, H, K) self-attention, no mask. Forms: xla (fp32 scores and softmax), cudnn, cudnn_pad<N>."""
+  hd = q.shape[-1]
+  if form == "xla":
+    scores = jnp.einsum("iphk,iqhk->ihpq", q, k).astype(jnp.float32) * hd ** -0.5
+    probs = jax.nn.softmax(scores, axis=-1).astype(v.dtype)
+    return jnp.einsum("ihpq,iqhk->iphk", probs, v)
+  if form == "cudnn":
+    return jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
+  if form.startswith("cudnn_pad"):
+    width = int(form[len("cudnn_pad"):])
+    pad = lambda x: jnp.pad(x, ((0, 0), (0, 0), (0, 0), (0, width - hd)))  # noqa: E731
+    out = jax.nn.dot_product_attention(pad(q), pad(k), pad(v), scale=hd ** -0.5, implementation="cudnn")
+    return out[..., :hd]
+  raise ValueError(f"unknown attention form {form!r}")
+
+
+def mlp(x_nd, w1, b1, w2, b2, form: str):
+  """fc2(quick_gelu(fc1(x))) on (N, D) rows (the model's VisionMlp). Forms: full, chunk<N>."""
+  def block(x):
+    h = x @ w1 + b1
+    return (h * jax.nn.sigmoid(1.702 * h)) @ w2 + b2
+  if form == "full":
+    return block(x_nd)
+  if form.startswith("chunk"):
+    rows = int(form[len("chunk"):])
+    n, d = x_nd.shape
+    pad = -n % rows
+    x = jnp.pad(x_nd, ((0, pad), (0, 0))).reshape(-1, rows, d)
+    return jax.lax.map(block, x).reshape(-1, d)[:n]
+  raise ValueError(f"unknown mlp form {form!r}")
+
+
+def chained(fn, layers: int):
+  def run(x, *rest):
+    for _ in range(layers):
+      x = fn(x, *rest)
+    return x
+  return jax.jit(run)
+
+
+def median_seconds(fn, args, repeats: int) -> float:
+  jax.block_until_ready(fn(*args))
+  times = []
+  for _ in range(repeats):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    times.append(time.perf_counter() - t0)
+  return statistics.median(times)
+
+
+def time_forms(part: str, shape: str, fn, args, forms: list[str], flops: float, layers: int, repeats: int) -> list:
+  """Rows (part, shape, form, ms per call, useful TFLOP/s, max abs diff from the first form)."""
+  rows, first = [], None
+  for form in forms:
+    try:
+      out = np.asarray(jax.jit(fn, static_argnums=len(args))(*args, form), np.float32)
+      first = out if first is None else first
+      sec = median_seconds(chained(lambda *a, form=form: fn(*a, form), layers), args, repeats) / layers
+    except Exception as e:  # noqa: BLE001 - a form this card/cuDNN cannot run is a row, not the end of the run
+      rows.append((part, shape, form, None, None, f"{type(e).__name__}: {str(e)[:60]}"))
+      continue
+    rows.append((part, shape, form, sec * 1e3, flops / sec / 1e12, f"{float(np.max(np.abs(out - first))):.2e}"))
+    print(f"{part} {shape} {form}: {sec * 1e3:.3f} ms", flush=True)
+  return rows
+
+
+def main(argv=None) -> None:
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--parts", default="attention,mlp")
+  p.add_argument("--images", default="64,1", help="comma-separated frame counts")
+  p.add_argument("--patches", type=int, default=784, help="patches per frame (400x400 -> 28 x 28)")
+  p.add_argument("--heads", type=int, default=16)
+  p.add_argument("--head-dim", type=int, default=80)
+  p.add_argument("--mlp-ratio", type=int, default=4)
+  p.add_argument("--attention-forms", default="cudnn,cudnn_pad96,cudnn_pad128,xla")
+  p.add_argument("--mlp-forms", default="full,chunk1568,chunk3136,chunk6272,chunk12544",
+                 help="chunk<N>: N rows at a time (defaults: 2, 4, 8, 16 frames); chunks >= all rows are skipped")
+  p.add_argument("--layers", type=int, default=8, help="calls chained per timed call")
+  p.add_argument("--repeats", type=int, default=10)
+  args = p.parse_args(argv)
+  print(f"device: {jax.devices()[0].device_kind}")
+  parts = args.parts.split(",")
+  rows = []
+  d = args.heads * args.head_dim
+  keys = iter(jax.random.split(jax.random.key(0), 8))
+  for images in (int(s) for s in args.images.split(",")):
+    n = images * args.patches
+    if "attention" in parts:
+      q, k, v = (jax.random.normal(next(keys), (images, args.patches, args.heads, args.head_dim), jnp.bfloat16)
+                 for _ in range(3))
+      rows += time_forms("attention", f"{images} x {args.patches} x {args.heads} x {args.head_dim}", attention,
+                         (q, k, v), args.attention_forms.split(","),
+                         4 * images * args.heads * args.patches ** 2 * args.head_dim, args.layers, args.repeats)
+    if "mlp" in parts:
+      hidden = d * args.mlp_ratio
+      x = jax.random.normal(next(keys), (n, d), jnp.bfloat16)
+      w1 = (jax.random.normal(next(keys), (d, hidden)) * d ** -0.5).astype(jnp.bfloat16)
+      w2 = (jax.random.normal(next(keys), (hidden, d)) * hidden ** -0.5).astype(jnp.bfloat16)
+      b1, b2 = jnp.zeros((hidden,), jnp.bfloat16), jnp.zeros((d,), jnp.bfloat16)
+      forms = [f for f in args.mlp_forms.split(",") if not f.startswith("chunk") or int(f[len("chunk"):]) < n]
+      rows += time_forms("mlp", f"{n} x {d} -> {hidden}", mlp, (x, w1, b1, w2, b2), forms, 4 * n * d * hidden,
+                         args.layers, args.repeats)
+  print("\n| part | shape | form | ms per call | TFLOP/s (useful) | max abs diff vs first form |")
+  print("|---|---|---|---:|---:|---|")
+  for part, shape, form, ms, tflops, diff in rows:
+    ms_s = "-" if ms is None else f"{ms:.3f}"
+    tf_s = "-" if tflops is None else f"{tflops:.0f}"
+    print(f"| {part} | {shape} | {form} | {ms_s} | {tf_s} | {diff} |")
+
+
+if __name__ == "__main__":
+  main()
