@@ -13,7 +13,7 @@
 #               loop (decode_step.py); the kernels-alone sweep with PART6_SWEEP=1, the 7B step with PART6_7B=1
 #            7: the 2B batch-1 call profiled with a fused step (PART7_KERNELS, default pallas_attention), the 7B
 #               sampler at batch 1 with either step
-#            8: the ViT's batch-64 hot spots in other forms: attention head_dim padded, the MLP in row chunks
+#            8: batch 64's prefill hot spots in other forms: ViT attention head_dim padded, MLPs in row chunks
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -107,9 +107,9 @@ case $part in
     run latency_7b_decode_kernels 200 python benchmarks/latency.py --sizes 7b --skip-torch --cases 1x20 \
       --attention cudnn --exit-check-interval 0 --decode-kernels "xla,$kernels" --repeats 3 --tokenizer "$tok" ;;
   8)
-    # Batch 64's ViT hot spots alone (~60 s): flash attention with head_dim 80 padded to 96 / 128 (session 7:
-    # ~240 TFLOP/s, 31.6 ms a call), the MLP over L2-sized row chunks (quick_gelu is its own HBM pass, 11.7 ms).
-    run vit_forms 120 python benchmarks/vit_forms.py ;;
+    # Batch 64's prefill hot spots alone (~90 s): flash attention with head_dim 80 padded to 96 / 128 (session 7:
+    # ~240 TFLOP/s, 31.6 ms a call), the ViT and decoder MLPs over L2-sized row chunks (their activation passes).
+    run vit_forms 150 python benchmarks/vit_forms.py ;;
   *) echo "part must be 1 to 8"; exit 2 ;;
 esac
 for name in "${names[@]}"; do

@@ -9,6 +9,8 @@ Background (RESULTS.md, session 7 profile, H100, 2B batch 64 x 20, 306 ms of ker
              bandwidth: cuBLAS epilogues cannot take it). Forms: the model's fc2(quick_gelu(fc1(x))) over all rows,
              and the same over row chunks in a `lax.map` (chunk<N>: N rows at a time), so that fc1's output, the
              activation pass and fc2's input stay in the 50 MB L2 instead of HBM (the weights are re-read per chunk).
+  text_mlp   the same for the decoder prefill's silu(gate) * up pass ([20928, 8960], 361 us a layer), at 327
+             prompt tokens per frame.
 Each form is timed as a chain of `--layers` calls per jitted call (output fed back), and compared with the first
 form of its part (max abs difference, bf16).
 
@@ -49,6 +51,17 @@ def mlp(x_nd, w1, b1, w2, b2, form: str):
   def block(x):
     h = x @ w1 + b1
     return (h * jax.nn.sigmoid(1.702 * h)) @ w2 + b2
+  return _over_rows(block, x_nd, form)
+
+
+def text_mlp(x_nd, wg, wu, wd, form: str):
+  """down(silu(gate(x)) * up(x)) on (N, D) rows (the decoder's Qwen2 MLP, no biases). Forms: full, chunk<N>."""
+  def block(x):
+    return (jax.nn.silu(x @ wg) * (x @ wu)) @ wd
+  return _over_rows(block, x_nd, form)
+
+
+def _over_rows(block, x_nd, form: str):
   if form == "full":
     return block(x_nd)
   if form.startswith("chunk"):
@@ -96,7 +109,7 @@ def time_forms(part: str, shape: str, fn, args, forms: list[str], flops: float, 
 
 def main(argv=None) -> None:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--parts", default="attention,mlp")
+  p.add_argument("--parts", default="attention,mlp,text_mlp")
   p.add_argument("--images", default="64,1", help="comma-separated frame counts")
   p.add_argument("--patches", type=int, default=784, help="patches per frame (400x400 -> 28 x 28)")
   p.add_argument("--heads", type=int, default=16)
@@ -105,6 +118,11 @@ def main(argv=None) -> None:
   p.add_argument("--attention-forms", default="cudnn,cudnn_pad96,cudnn_pad128,xla")
   p.add_argument("--mlp-forms", default="full,chunk1568,chunk3136,chunk6272,chunk12544",
                  help="chunk<N>: N rows at a time (defaults: 2, 4, 8, 16 frames); chunks >= all rows are skipped")
+  p.add_argument("--text-tokens", type=int, default=327, help="prompt tokens per frame (the paper's I_b prompt)")
+  p.add_argument("--text-dim", type=int, default=1536)
+  p.add_argument("--text-hidden", type=int, default=8960)
+  p.add_argument("--text-mlp-forms", default="full,chunk2616,chunk5232,chunk10464",
+                 help="as --mlp-forms (defaults: 8, 16, 32 frames)")
   p.add_argument("--layers", type=int, default=8, help="calls chained per timed call")
   p.add_argument("--repeats", type=int, default=10)
   args = p.parse_args(argv)
@@ -112,7 +130,7 @@ def main(argv=None) -> None:
   parts = args.parts.split(",")
   rows = []
   d = args.heads * args.head_dim
-  keys = iter(jax.random.split(jax.random.key(0), 8))
+  keys = iter(jax.random.split(jax.random.key(0), 64))
   for images in (int(s) for s in args.images.split(",")):
     n = images * args.patches
     if "attention" in parts:
@@ -129,6 +147,14 @@ def main(argv=None) -> None:
       b1, b2 = jnp.zeros((hidden,), jnp.bfloat16), jnp.zeros((d,), jnp.bfloat16)
       forms = [f for f in args.mlp_forms.split(",") if not f.startswith("chunk") or int(f[len("chunk"):]) < n]
       rows += time_forms("mlp", f"{n} x {d} -> {hidden}", mlp, (x, w1, b1, w2, b2), forms, 4 * n * d * hidden,
+                         args.layers, args.repeats)
+    if "text_mlp" in parts:
+      n, d, hidden = images * args.text_tokens, args.text_dim, args.text_hidden
+      x = jax.random.normal(next(keys), (n, d), jnp.bfloat16)
+      wg, wu = ((jax.random.normal(next(keys), (d, hidden)) * d ** -0.5).astype(jnp.bfloat16) for _ in range(2))
+      wd = (jax.random.normal(next(keys), (hidden, d)) * hidden ** -0.5).astype(jnp.bfloat16)
+      forms = [f for f in args.text_mlp_forms.split(",") if not f.startswith("chunk") or int(f[len("chunk"):]) < n]
+      rows += time_forms("text_mlp", f"{n} x {d} -> {hidden}", text_mlp, (x, wg, wu, wd), forms, 6 * n * d * hidden,
                          args.layers, args.repeats)
   print("\n| part | shape | form | ms per call | TFLOP/s (useful) | max abs diff vs first form |")
   print("|---|---|---|---:|---:|---|")
