@@ -109,7 +109,7 @@ case $part in
   8)
     # Batch 64's prefill hot spots alone (~90 s): flash attention with head_dim 80 padded to 96 / 128 (session 7:
     # ~240 TFLOP/s, 31.6 ms a call), the ViT and decoder MLPs over L2-sized row chunks (their activation passes).
-    run vit_forms 150 python benchmarks/vit_forms.py ;;
+    run prefill_forms 150 python benchmarks/prefill_forms.py ;;
   *) echo "part must be 1 to 8"; exit 2 ;;
 esac
 for name in "${names[@]}"; do

@@ -1,4 +1,4 @@
-"""The vision tower's batch-64 hot spots, alone at the sampler's shapes, in other forms that compute the same thing.
+"""Batch 64's prefill hot spots, alone at the sampler's shapes, in other forms that compute the same thing.
 
 Background (RESULTS.md, session 7 profile, H100, 2B batch 64 x 20, 306 ms of kernels per generate call):
   attention  the 60 flash-attention calls take 31.6 ms, ~240 TFLOP/s; the ViT's 32 layers hold almost all of those
@@ -14,8 +14,8 @@ Background (RESULTS.md, session 7 profile, H100, 2B batch 64 x 20, 306 ms of ker
 Each form is timed as a chain of `--layers` calls per jitted call (output fed back), and compared with the first
 form of its part (max abs difference, bf16).
 
-  python benchmarks/vit_forms.py                                 # both parts, 64 and 1 frames
-  python benchmarks/vit_forms.py --parts mlp --mlp-forms full,chunk2048
+  python benchmarks/prefill_forms.py                                 # both parts, 64 and 1 frames
+  python benchmarks/prefill_forms.py --parts mlp --mlp-forms full,chunk2048
 """
 
 from __future__ import annotations
