@@ -14,7 +14,7 @@ Background (RESULTS.md, session 7 profile, H100, 2B batch 64 x 20, 306 ms of ker
 Each form is timed as a chain of `--layers` calls per jitted call (output fed back), and compared with the first
 form of its part (max abs difference, bf16).
 
-  python benchmarks/prefill_forms.py                                 # both parts, 64 and 1 frames
+  python benchmarks/prefill_forms.py                                 # every part, 64 and 1 frames
   python benchmarks/prefill_forms.py --parts mlp --mlp-forms full,chunk2048
 """
 
