@@ -129,7 +129,7 @@ def kernel_cases(cfg, sweep: bool):
     fn = jax.jit(lambda x, ws, plan=plan, w_=warps, s_=stages: dk.gemv_partials(x, ws, plan, warps=w_, stages=s_))
     label = f"bn {plan.bn} splits {plan.splits} bk {plan.bk} warps {warps} stages {stages}"
     add(f"gemv {name}", label, x.shape[0] * sum(cols) * 2, lambda fn=fn, x=x, ws=weights: fn(x, next(ws)))
-    if name == "qkv":  # the same plan with the input norm folded in, XLA's MLP output as its one partial
+    if name == "qkv":  # the same plan with the input norm folded in, an MLP output as its one partial
       fn = jax.jit(lambda x, p, ws, plan=plan, w_=warps, s_=stages: dk.rmsnorm_gemv_partials(
           x, p, ones_d, 1e-6, ws, plan, warps=w_, stages=s_))
       add("norm+gemv qkv", label, x.shape[0] * sum(cols) * 2, lambda fn=fn, ws=weights: fn(x_d, mlp_out, next(ws)))
@@ -218,9 +218,10 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--tiny", action="store_true")
   ap.add_argument("--variants", default=",".join(DECODE_KERNELS),
                   help=f"comma list of Qwen2VLConfig.decode_kernels ({', '.join(DECODE_KERNELS)}), each optionally "
-                       "@N: its split-K GEMVs aim for N programs (decode_kernels.TARGET_PROGRAMS), and/or +norm: "
-                       "the input norm as its own kernel (decode_kernels.FOLD_INPUT_NORM off), e.g. "
-                       "pallas_attention@96+norm; xla is the reference")
+                       "@N: its split-K GEMVs aim for N programs (decode_kernels.TARGET_PROGRAMS), +norm: the input "
+                       "norm as its own kernel (decode_kernels.FOLD_INPUT_NORM off), +rows1: pallas_attention's XLA "
+                       "MLP on one row as the model runs it (decode_kernels.XLA_MLP_TWO_ROWS off), e.g. "
+                       "pallas_attention@96+norm+rows1; xla is the reference")
   ap.add_argument("--step-trace", action="store_true", help="per-kernel device time of each variant's decode step")
   ap.add_argument("--no-sweep", action="store_true", help="kernels at their default launch parameters only")
   ap.add_argument("--no-kernels", action="store_true", help="skip the per-kernel trace of the kernels alone")
@@ -240,12 +241,14 @@ def main(argv: list[str] | None = None) -> None:
     cache, tok = prefilled(model, cfg, PROMPT)
     results = {}
     for variant in variants:
-      spec, separate_norm = variant.removesuffix("+norm"), variant.endswith("+norm")
+      spec, *flags = variant.split("+")
+      if set(flags) - {"norm", "rows1"}:
+        raise SystemExit(f"--variants: {variant!r} has an unknown +flag (norm, rows1)")
       kernels, _, target = spec.partition("@")
       gd = graph_def(cfg.replace(decode_kernels=kernels))
       one, many = steps_fn(gd, 1), steps_fn(gd, STEPS)
       dk.TARGET_PROGRAMS = int(target or default_target)  # read while the two loops are traced (first calls)
-      dk.FOLD_INPUT_NORM = not separate_norm
+      dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS = "norm" not in flags, "rows1" not in flags
       try:
         c1, _, logits = one(model[1], cache, tok)
         t1 = median_seconds(lambda: one(model[1], cache, tok))
@@ -254,7 +257,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"[{size}] {variant}: FAILED {type(e).__name__}: {str(e)[:2000]}", flush=True)
         continue
       finally:
-        dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM = default_target, True
+        dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS = default_target, True, True
       per_step = (tn - t1) / (STEPS - 1)
       print(f"[{size}] {variant}: {STEPS} steps {tn * 1e3:.2f} ms, 1 step {t1 * 1e3:.2f} ms -> "
             f"{per_step * 1e3:.3f} ms per step (floor {floor * 1e3:.3f})", flush=True)

@@ -87,12 +87,13 @@ case $part in
     # (decode_step.py --step-trace); the kernels-alone launch sweep (weights from HBM) with PART6_SWEEP=1 (~200 s).
     # Session 11 (H100): session 10's kernels 1.37x slower than XLA; the in-situ trace (--step-trace) showed where.
     # Session 12: split-K GEMVs may take non-power-of-two split counts, the input norm is folded into the q/k/v
-    # GEMV; pallas_attention@96+norm is session 11's form (o_proj in 4 splits, the norm its own kernel).
+    # GEMV; pallas_attention@96+norm+rows1 is session 11's form (o_proj in 4 splits, the norm its own kernel, the
+    # MLP padded and sliced); session 17: the MLP GEMMs take and give two rows (pallas_attention+rows1 without).
     run latency_2b_decode_kernels 200 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6 \
       --attention cudnn --exit-check-interval 0 --decode-kernels xla,pallas_attention,pallas --repeats 3 \
       --tokenizer "$tok"
     run decode_step_2b 260 python benchmarks/decode_step.py --sizes 2b --step-trace --no-sweep \
-      --variants xla,pallas_attention,pallas_attention+norm,pallas_attention@96+norm,pallas,pallas@128
+      --variants xla,pallas_attention,pallas_attention+rows1,pallas_attention+norm,pallas_attention@96+norm+rows1,pallas
     if [ -n "${PART6_SWEEP:-}" ]; then
       run decode_step_2b_sweep 220 python benchmarks/decode_step.py --sizes 2b --variants xla --out /tmp/sweep_trace
     fi

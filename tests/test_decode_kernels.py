@@ -87,6 +87,24 @@ def test_residual_rmsnorm_matches_numpy(n_parts):
   np.testing.assert_allclose(_f64(h), _f64(w) * ref / np.sqrt(np.mean(ref ** 2) + 1e-6), rtol=1e-5, atol=1e-5)
 
 
+def test_residual_rmsnorm_two_rows_and_partials_in_the_compute_dtype():
+  """The two-row form (XLA's MLP operand) is the one-row output over a row of zeros; partials may be bf16 (XLA's
+  two-row MLP output) and are summed in float32 like float32 ones."""
+  rng = np.random.default_rng(4)
+  x, w = _rand(rng, 512).astype(jnp.bfloat16), _rand(rng, 512).astype(jnp.bfloat16)
+  parts = _rand(rng, 2, 512).astype(jnp.bfloat16)
+  x_one, h_one = dk.residual_rmsnorm(x, parts, w, 1e-6)
+  x_two, h_two = dk.residual_rmsnorm(x, parts, w, 1e-6, two_rows=True)
+  x_f32, h_f32 = dk.residual_rmsnorm(x, parts.astype(jnp.float32), w, 1e-6)
+  assert h_two.shape == (2, 512) and h_two.dtype == jnp.bfloat16
+  np.testing.assert_array_equal(_f64(h_two[0]), _f64(h_one))
+  assert not np.asarray(h_two[1], np.float32).any()
+  for a, b in ((x_two, x_one), (x_f32, x_one), (h_f32, h_one)):
+    np.testing.assert_array_equal(_f64(a), _f64(b))
+  ref = (_f64(x) + _f64(parts).sum(0)).astype(np.float32).astype(jnp.bfloat16)
+  np.testing.assert_array_equal(_f64(x_one), _f64(ref))
+
+
 @pytest.mark.parametrize("n_parts", [0, 1])
 def test_norm_folded_into_the_gemv_equals_the_two_kernels(n_parts):
   """rmsnorm_gemv_partials == residual_rmsnorm then gemv_partials: bit for bit in float32 (same op order), and in
@@ -165,11 +183,13 @@ def _tiny(**kw):
                            vision_end_token_id=503, eos_token_ids=(504, 505), pad_token_id=505, **kw)
 
 
-@pytest.mark.parametrize("kernels", ["pallas", "pallas_attention"])
-def test_decode_step_equals_the_xla_decode_step(kernels):
+@pytest.mark.parametrize("kernels,two_rows", [("pallas", True), ("pallas_attention", True),
+                                              ("pallas_attention", False)])
+def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, two_rows):
   """From one prefilled cache, two decode steps through the fused kernels (all of them, or the attention block's
-  with XLA's MLP) give the XLA path's hidden states and caches (float32). An MLP width of 192 = 3 x 64 makes the
-  down GEMV take 12 splits (padded to 16 partials)."""
+  with XLA's MLP, on two rows or on the model's one) give the XLA path's hidden states and caches (float32). An MLP
+  width of 192 = 3 x 64 makes the down GEMV take 12 splits (padded to 16 partials)."""
+  monkeypatch.setattr(dk, "XLA_MLP_TWO_ROWS", two_rows)
   cfg = _tiny()
   cfg = cfg.replace(text=dataclasses.replace(cfg.text, intermediate_size=192))
   assert dk.gemv_plan(192, cfg.text.hidden_size).splits == 12

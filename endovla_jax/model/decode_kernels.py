@@ -15,7 +15,7 @@ Here one layer is 7 kernels, each either a weight-streaming GEMV or a small late
   swiglu   silu(h @ Wg) * (h @ Wu)                                                             cols
   gemv     act @ Wd as split-K partials, summed by the next layer's (or the final) norm       cols x splits
 
-When the first norm sums at most one partial (XLA's MLP output with "pallas_attention", or before the first layer)
+When the first norm sums at most two partials (XLA's MLP output with "pallas_attention", or before the first layer)
 it is folded into the q/k/v GEMV (`rmsnorm_gemv_partials`: every program recomputes the RMS from the residual,
 one launch less per layer; `FOLD_INPUT_NORM`).
 
@@ -32,7 +32,10 @@ slower than XLA's step (2.74 vs 2.00 ms at 2B): in the sampler, with weights col
 1.6 TB/s (XLA's gate+up GEMM 2.6), the down GEMV at 1.35, and `attend` took 16 us per layer with one program per
 KV head. Since then `attend` runs one program per query head, and `decode_kernels="pallas_attention"` keeps XLA's
 MLP GEMMs (the attention block and the norms fused: 4 kernels per layer with the folded norm). Session 12 (not yet
-timed): split-K counts need not be powers of two. benchmarks/RESULTS.md has the figures.
+timed): split-K counts need not be powers of two. Session 17 (not yet timed): with "pallas_attention" the
+post-attention norm hands XLA's MLP GEMMs two rows (the second zeros) and the next norm takes their two-row output
+as its partials, so no pad / slice / convert kernels run around the MLP (`XLA_MLP_TWO_ROWS`). benchmarks/RESULTS.md
+has the figures.
 """
 
 from __future__ import annotations
@@ -55,9 +58,13 @@ ATTEND_CHUNK = 32    # cache slots per attention program: a Pallas cache is a wh
 # can try others (benchmarks/decode_step.py --variants pallas@1024).
 TARGET_PROGRAMS = 256
 _MAX_SPLITS = 16
-# Fold the input RMSNorm into the q/k/v GEMV when it sums at most one partial (XLA's MLP output, or none before
+# Fold the input RMSNorm into the q/k/v GEMV when it sums at most two partials (XLA's MLP output, or none before
 # the first layer): one launch less per layer. Read at trace time (decode_step.py NAME+norm sets it False).
 FOLD_INPUT_NORM = True
+# With decode_kernels="pallas_attention", hand XLA's MLP GEMMs the post-attention norm's output as two rows (the
+# second zeros) and take their two-row output as the next norm's partials: no pad / slice / convert kernels around
+# the MLP (`_two_row_mlp`). Read at trace time (decode_step.py NAME+rows1 sets it False).
+XLA_MLP_TWO_ROWS = True
 _MIN_TILE_ROWS = 32  # rows a split-K program streams per tile (fewer: too little in flight per load)
 # None: Pallas' interpreter unless the default backend is a GPU. False forces the Triton lowering (to lower for a
 # GPU from a CPU-only machine, e.g. `jit(...).trace(...).lower(lowering_platforms=("cuda",))`).
@@ -169,7 +176,7 @@ def _residual(x_ref, parts_ref, rows, dtype):
   """x + the partials' sum over `rows`, rounded to the compute dtype."""
   v = x_ref[rows].astype(F32)
   if parts_ref is not None:
-    v = v + jnp.sum(parts_ref[:, rows], axis=0)
+    v = v + jnp.sum(parts_ref[:, rows].astype(F32), axis=0)
   return v.astype(dtype)
 
 
@@ -190,7 +197,7 @@ def _normed(w_ref, v, inv, rows, dtype):
   return w_ref[rows].astype(dtype) * (v.astype(F32) * inv).astype(dtype)
 
 
-def _norm_kernel(*refs, norm: _NormSpec):
+def _norm_kernel(*refs, norm: _NormSpec, two_rows: bool):
   if norm.n_parts:
     x_ref, parts_ref, w_ref, x_out_ref, h_out_ref = refs
   else:
@@ -199,15 +206,24 @@ def _norm_kernel(*refs, norm: _NormSpec):
   blocks, values, inv = _residual_blocks(x_ref, parts_ref, norm.block, dtype, norm.eps)
   for cols, v in zip(blocks, values):
     x_out_ref[cols] = v
-    h_out_ref[cols] = _normed(w_ref, v, inv, cols, dtype)
+    h = _normed(w_ref, v, inv, cols, dtype)
+    if two_rows:
+      h_out_ref[0, cols] = h
+      h_out_ref[1, cols] = jnp.zeros_like(h)
+    else:
+      h_out_ref[cols] = h
 
 
-def residual_rmsnorm(x_d: Array, parts_sd: Array | None, weight_d: Array, eps: float) -> tuple[Array, Array]:
-  """(x + sum_s parts[s] in x's dtype, RMSNorm of it scaled by weight), both (D,) in x's dtype."""
+def residual_rmsnorm(x_d: Array, parts_sd: Array | None, weight_d: Array, eps: float, *,
+                     two_rows: bool = False) -> tuple[Array, Array]:
+  """(x + sum_s parts[s] in x's dtype, RMSNorm of it scaled by weight), both (D,) in x's dtype; with `two_rows`
+  the normalised row comes as row 0 of a (2, D) array whose row 1 is zeros (a GEMM operand for XLA, see
+  `decode_step`). The partials may be float32 or x's dtype."""
   norm = _NormSpec.of(x_d, parts_sd, eps)
-  kernel = functools.partial(_norm_kernel, norm=norm)
+  kernel = functools.partial(_norm_kernel, norm=norm, two_rows=two_rows)
   args = norm.inputs(x_d, parts_sd, weight_d)
-  out = (jax.ShapeDtypeStruct(x_d.shape, x_d.dtype),) * 2
+  out = (jax.ShapeDtypeStruct(x_d.shape, x_d.dtype),
+         jax.ShapeDtypeStruct(((2,) if two_rows else ()) + x_d.shape, x_d.dtype))
   return _call(kernel, out, (1,), n_in=len(args), name="decode_norm")(*args)
 
 
@@ -477,7 +493,7 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
   for i, layer in enumerate(text_model.layers):
     attn, mlp = layer.self_attn, layer.mlp
     norm, qkv_w = layer.input_layernorm, (w(attn.q_proj), w(attn.k_proj), w(attn.v_proj))
-    if FOLD_INPUT_NORM and (parts is None or parts.shape[0] == 1):
+    if FOLD_INPUT_NORM and (parts is None or parts.shape[0] <= 2):
       x_d, qkv = rmsnorm_gemv_partials(x_d, parts, norm.weight[...], norm.eps, qkv_w)
     else:
       x_d, h_d = residual_rmsnorm(x_d, parts, norm.weight[...], norm.eps)
@@ -488,13 +504,26 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
         layer=i, n_heads=n)
     parts = o_proj_partials(o, top, total, w(attn.o_proj), dtype=dtype)
     norm = layer.post_attention_layernorm
-    x_d, h_d = residual_rmsnorm(x_d, parts, norm.weight[...], norm.eps)
-    if xla_mlp:  # XLA's GEMMs (single_row_matmul); the output is the next norm's one "partial" (exact in f32)
-      parts = mlp(h_d[None]).astype(F32)
-    else:
+    x_d, h_d = residual_rmsnorm(x_d, parts, norm.weight[...], norm.eps, two_rows=xla_mlp and XLA_MLP_TWO_ROWS)
+    if not xla_mlp:
       parts = gemv_partials(swiglu(h_d, w(mlp.gate_proj), w(mlp.up_proj)), (w(mlp.down_proj),))
+    elif XLA_MLP_TWO_ROWS:
+      parts = _two_row_mlp(mlp, h_d)
+    else:  # the model's MLP on one row (single_row_matmul pads and slices around each GEMM); one f32 "partial"
+      parts = mlp(h_d[None]).astype(F32)
   _, h_d = residual_rmsnorm(x_d, parts, text_model.norm.weight[...], text_model.norm.eps)
   return h_d, k_cache, v_cache
+
+
+def _two_row_mlp(mlp, h_2d: Array) -> Array:
+  """The decoder MLP (`text.Mlp`, no LoRA) as XLA's GEMMs on the norm's (2, D) output whose row 1 is zeros: a
+  two-row operand stays a GEMM (no strength reduction, as `single_row_matmul="rows2"`), and since silu(0) * 0 = 0
+  the zero row stays zero through both GEMMs, so no pad or slice runs between the kernels. The (2, D) output, in
+  the compute dtype, is the next norm's two "partials" (row 1 adds exactly 0)."""
+  dtype = mlp.gate_proj.dtype
+  w = lambda lin: lin.kernel[...].astype(dtype)  # noqa: E731 - as Linear: operands in the compute dtype
+  act_2n = jax.nn.silu(h_2d @ w(mlp.gate_proj)) * (h_2d @ w(mlp.up_proj))
+  return act_2n @ w(mlp.down_proj)
 
 
 def supports(text_model, batch: int, tokens: int) -> bool:
