@@ -21,23 +21,26 @@ form of its part (max abs difference, bf16).
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
+import os
+import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from decode_step import median_seconds  # noqa: E402
+from endovla_jax.model.layers import dot_product_attention  # noqa: E402
+from endovla_jax.model.vision import quick_gelu  # noqa: E402
+
 
 def attention(q, k, v, form: str):
-  """(I, P, H, K) self-attention, no mask. Forms: xla (fp32 scores and softmax), cudnn, cudnn_pad<N>."""
+  """(I, P, H, K) self-attention, no mask. Forms: the model's xla (fp32 scores and softmax) and cudnn
+  (`layers.dot_product_attention`), cudnn_pad<N>."""
   hd = q.shape[-1]
-  if form == "xla":
-    scores = jnp.einsum("iphk,iqhk->ihpq", q, k).astype(jnp.float32) * hd ** -0.5
-    probs = jax.nn.softmax(scores, axis=-1).astype(v.dtype)
-    return jnp.einsum("ihpq,iqhk->iphk", probs, v)
-  if form == "cudnn":
-    return jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
+  if form in ("xla", "cudnn"):
+    return dot_product_attention(q, k, v, None, impl=form)
   if form.startswith("cudnn_pad"):
     width = int(form[len("cudnn_pad"):])
     pad = lambda x: jnp.pad(x, ((0, 0), (0, 0), (0, 0), (0, width - hd)))  # noqa: E731
@@ -49,8 +52,7 @@ def attention(q, k, v, form: str):
 def mlp(x_nd, w1, b1, w2, b2, form: str):
   """fc2(quick_gelu(fc1(x))) on (N, D) rows (the model's VisionMlp). Forms: full, chunk<N>."""
   def block(x):
-    h = x @ w1 + b1
-    return (h * jax.nn.sigmoid(1.702 * h)) @ w2 + b2
+    return quick_gelu(x @ w1 + b1) @ w2 + b2
   return _over_rows(block, x_nd, form)
 
 
@@ -81,16 +83,6 @@ def chained(fn, layers: int):
   return jax.jit(run)
 
 
-def median_seconds(fn, args, repeats: int) -> float:
-  jax.block_until_ready(fn(*args))
-  times = []
-  for _ in range(repeats):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    times.append(time.perf_counter() - t0)
-  return statistics.median(times)
-
-
 def time_forms(part: str, shape: str, fn, args, forms: list[str], flops: float, layers: int, repeats: int) -> list:
   """Rows (part, shape, form, ms per call, useful TFLOP/s, max abs diff from the first form)."""
   rows, first = [], None
@@ -98,13 +90,19 @@ def time_forms(part: str, shape: str, fn, args, forms: list[str], flops: float, 
     try:
       out = np.asarray(jax.jit(fn, static_argnums=len(args))(*args, form), np.float32)
       first = out if first is None else first
-      sec = median_seconds(chained(lambda *a, form=form: fn(*a, form), layers), args, repeats) / layers
+      timed = chained(lambda *a, form=form: fn(*a, form), layers)
+      sec = median_seconds(lambda: timed(*args), repeats) / layers
     except Exception as e:  # noqa: BLE001 - a form this card/cuDNN cannot run is a row, not the end of the run
       rows.append((part, shape, form, None, None, f"{type(e).__name__}: {str(e)[:60]}"))
       continue
     rows.append((part, shape, form, sec * 1e3, flops / sec / 1e12, f"{float(np.max(np.abs(out - first))):.2e}"))
     print(f"{part} {shape} {form}: {sec * 1e3:.3f} ms", flush=True)
   return rows
+
+
+def chunk_forms(forms: str, rows: int) -> list[str]:
+  """The comma-separated forms, less chunk<N> forms with N >= rows (one chunk: the full form again)."""
+  return [f for f in forms.split(",") if not f.startswith("chunk") or int(f[len("chunk"):]) < rows]
 
 
 def main(argv=None) -> None:
@@ -145,17 +143,15 @@ def main(argv=None) -> None:
       w1 = (jax.random.normal(next(keys), (d, hidden)) * d ** -0.5).astype(jnp.bfloat16)
       w2 = (jax.random.normal(next(keys), (hidden, d)) * hidden ** -0.5).astype(jnp.bfloat16)
       b1, b2 = jnp.zeros((hidden,), jnp.bfloat16), jnp.zeros((d,), jnp.bfloat16)
-      forms = [f for f in args.mlp_forms.split(",") if not f.startswith("chunk") or int(f[len("chunk"):]) < n]
-      rows += time_forms("mlp", f"{n} x {d} -> {hidden}", mlp, (x, w1, b1, w2, b2), forms, 4 * n * d * hidden,
-                         args.layers, args.repeats)
+      rows += time_forms("mlp", f"{n} x {d} -> {hidden}", mlp, (x, w1, b1, w2, b2), chunk_forms(args.mlp_forms, n),
+                         4 * n * d * hidden, args.layers, args.repeats)
     if "text_mlp" in parts:
       n, d, hidden = images * args.text_tokens, args.text_dim, args.text_hidden
       x = jax.random.normal(next(keys), (n, d), jnp.bfloat16)
       wg, wu = ((jax.random.normal(next(keys), (d, hidden)) * d ** -0.5).astype(jnp.bfloat16) for _ in range(2))
       wd = (jax.random.normal(next(keys), (hidden, d)) * hidden ** -0.5).astype(jnp.bfloat16)
-      forms = [f for f in args.text_mlp_forms.split(",") if not f.startswith("chunk") or int(f[len("chunk"):]) < n]
-      rows += time_forms("text_mlp", f"{n} x {d} -> {hidden}", text_mlp, (x, wg, wu, wd), forms, 6 * n * d * hidden,
-                         args.layers, args.repeats)
+      rows += time_forms("text_mlp", f"{n} x {d} -> {hidden}", text_mlp, (x, wg, wu, wd),
+                         chunk_forms(args.text_mlp_forms, n), 6 * n * d * hidden, args.layers, args.repeats)
   print("\n| part | shape | form | ms per call | TFLOP/s (useful) | max abs diff vs first form |")
   print("|---|---|---|---:|---:|---|")
   for part, shape, form, ms, tflops, diff in rows:

@@ -63,7 +63,7 @@ _MAX_SPLITS = 16
 FOLD_INPUT_NORM = True
 # With decode_kernels="pallas_attention", hand XLA's MLP GEMMs the post-attention norm's output as two rows (the
 # second zeros) and take their two-row output as the next norm's partials: no pad / slice / convert kernels around
-# the MLP (`_two_row_mlp`). Read at trace time (decode_step.py NAME+rows1 sets it False).
+# the MLP (see `decode_step`). Read at trace time (decode_step.py NAME+rows1 sets it False).
 XLA_MLP_TWO_ROWS = True
 _MIN_TILE_ROWS = 32  # rows a split-K program streams per tile (fewer: too little in flight per load)
 # None: Pallas' interpreter unless the default backend is a GPU. False forces the Triton lowering (to lower for a
@@ -508,22 +508,14 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
     if not xla_mlp:
       parts = gemv_partials(swiglu(h_d, w(mlp.gate_proj), w(mlp.up_proj)), (w(mlp.down_proj),))
     elif XLA_MLP_TWO_ROWS:
-      parts = _two_row_mlp(mlp, h_d)
+      # The model's MLP on the norm's (2, D) output (row 1 zeros): two rows are no single row, so each Linear is a
+      # plain GEMM (no pad / slice, no strength reduction), and silu(0) * 0 = 0 keeps row 1 zero through both.
+      # The (2, D) output in the compute dtype is the next norm's two partials (row 1 adds exactly 0).
+      parts = mlp(h_d)
     else:  # the model's MLP on one row (single_row_matmul pads and slices around each GEMM); one f32 "partial"
       parts = mlp(h_d[None]).astype(F32)
   _, h_d = residual_rmsnorm(x_d, parts, text_model.norm.weight[...], text_model.norm.eps)
   return h_d, k_cache, v_cache
-
-
-def _two_row_mlp(mlp, h_2d: Array) -> Array:
-  """The decoder MLP (`text.Mlp`, no LoRA) as XLA's GEMMs on the norm's (2, D) output whose row 1 is zeros: a
-  two-row operand stays a GEMM (no strength reduction, as `single_row_matmul="rows2"`), and since silu(0) * 0 = 0
-  the zero row stays zero through both GEMMs, so no pad or slice runs between the kernels. The (2, D) output, in
-  the compute dtype, is the next norm's two "partials" (row 1 adds exactly 0)."""
-  dtype = mlp.gate_proj.dtype
-  w = lambda lin: lin.kernel[...].astype(dtype)  # noqa: E731 - as Linear: operands in the compute dtype
-  act_2n = jax.nn.silu(h_2d @ w(mlp.gate_proj)) * (h_2d @ w(mlp.up_proj))
-  return act_2n @ w(mlp.down_proj)
 
 
 def supports(text_model, batch: int, tokens: int) -> bool:
