@@ -12,7 +12,7 @@
 #               sampler at batch 1 with each (latency.py), then step time, agreement and per-kernel time in the
 #               loop (decode_step.py); the kernels-alone sweep with PART6_SWEEP=1, the 7B step with PART6_7B=1
 #            7: the 2B batch-1 call profiled with a fused step (PART7_KERNELS, default pallas_attention), the 7B
-#               sampler at batch 1 with either step
+#               sampler at batch 1 with either step, the host time of a call before the device runs
 #            8: batch 64's prefill hot spots in other forms: ViT attention head_dim padded, MLPs in row chunks
 # Results so far: benchmarks/RESULTS.md.
 set -u
@@ -106,7 +106,8 @@ case $part in
     run profile_2b_b1_$kernels 200 python benchmarks/profile_sampler.py --size 2b --batch 1 --new-tokens 20 \
       --attention cudnn --decode-kernels "$kernels" --tokenizer "$tok" --out /tmp/trace_2b_b1_$kernels
     run latency_7b_decode_kernels 200 python benchmarks/latency.py --sizes 7b --skip-torch --cases 1x20 \
-      --attention cudnn --exit-check-interval 0 --decode-kernels "xla,$kernels" --repeats 3 --tokenizer "$tok" ;;
+      --attention cudnn --exit-check-interval 0 --decode-kernels "xla,$kernels" --repeats 3 --tokenizer "$tok"
+    run host_overhead 60 python benchmarks/host_overhead.py ;;
   8)
     # Batch 64's prefill hot spots alone (~90 s): flash attention with head_dim 80 padded to 96 / 128 (session 7:
     # ~240 TFLOP/s, 31.6 ms a call), the ViT and decoder MLPs over L2-sized row chunks (their activation passes).
