@@ -72,34 +72,28 @@ def main(argv: list[str] | None = None) -> None:
   jax.block_until_ready(trivial(leaves))
   placed = sampling._device_arrays(mixed)
   numpy_args = {k: batch_np[k] for k in placed}
-  pending = []
-  keep = pending.append  # results stay referenced until a sync, so a call never waits on a freed buffer
 
-  def settle(fn):
-    def run():
-      keep(fn())
-    return run
+  def returns_ms(fn) -> float:
+    """Median host ms until `fn()` returns; its results stay referenced (no call waits on a freed buffer) and
+    are waited for afterwards, so the next row starts on an idle device."""
+    pending = []
+    ms = median_ms(lambda: pending.append(fn()), args.repeats)
+    jax.block_until_ready(pending)
+    return ms
 
+  call = lambda arrays: lambda: sampler._fn(leaves, arrays, key, None, n_images)  # noqa: E731
   rows = [
       ("place batch: latency.py mix (device pixels/ids/positions)", median_ms(lambda: sampling._device_arrays(mixed),
                                                                               args.repeats)),
       ("place batch: all numpy", median_ms(lambda: sampling._device_arrays(batch_np), args.repeats)),
       ("place batch: all on device", median_ms(lambda: sampling._device_arrays(on_device), args.repeats)),
-      (f"jit dispatch, trivial fn of {len(leaves)} arrays", median_ms(settle(lambda: trivial(leaves)), args.repeats)),
+      (f"jit dispatch, trivial fn of {len(leaves)} arrays", returns_ms(lambda: trivial(leaves))),
+      ("sampler jit call until it returns: placed arrays", returns_ms(call(placed))),
+      ("sampler jit call until it returns: numpy straight to jit", returns_ms(call(numpy_args))),
+      ("Sampler.__call__ until it returns (latency.py mix)", returns_ms(lambda: sampler(mixed, key))),
+      ("Sampler.__call__ until the result is ready", median_ms(lambda: jax.block_until_ready(sampler(mixed, key)),
+                                                               args.repeats)),
   ]
-  jax.block_until_ready(pending)
-  pending.clear()
-  call = lambda arrays: settle(lambda: sampler._fn(leaves, arrays, key, None, n_images))
-  for name, arrays in (("placed arrays", placed), ("numpy straight to jit", numpy_args)):
-    rows.append((f"sampler jit call until it returns: {name}", median_ms(call(arrays), args.repeats)))
-    jax.block_until_ready(pending)
-    pending.clear()
-  rows.append(("Sampler.__call__ until it returns (latency.py mix)", median_ms(settle(lambda: sampler(mixed, key)),
-                                                                             args.repeats)))
-  jax.block_until_ready(pending)
-  pending.clear()
-  rows.append(("Sampler.__call__ until the result is ready",
-               median_ms(lambda: jax.block_until_ready(sampler(mixed, key)), args.repeats)))
 
   print("\n| host step | median ms |\n|---|---:|")
   for name, ms in rows:
