@@ -10,6 +10,10 @@ whether the optimised HLO still holds the materialised multiply:
   rows2_opaque the same with the padded operand behind an optimization barrier (no simplification across it)
   (these three are `endovla_jax.model.layers.single_row_matmul`, chosen by Qwen2VLConfig.single_row_matmul)
   transposed   W stored (N, D), x contracted over W's minor dim: a row reduction if it is still strength-reduced
+  stacked      rows2 with the layers' weights passed as one (layers, D, N) array, layer i taken by a static index:
+               one jit argument instead of `layers`. Whether XLA feeds the slice to the GEMM in place or copies
+               it out first (a (D, N) slice/fusion in the optimised HLO, and the time) says whether packing the
+               model's ~730 weight arrays into a few stacks would cut the ~1.3 ms per-call jit dispatch for free.
 Each is timed as a chain of `--layers` projections per call (like one decode step of a model), so launch costs
 and the per-kernel gaps count as in the decoder.
 
@@ -43,12 +47,14 @@ def transposed(x_1d, w_nd):
 # plain / rows2 / rows2_opaque are the model's own forms (Qwen2VLConfig.single_row_matmul).
 FORMS = {form: functools.partial(single_row_matmul, form=form) for form in SINGLE_ROW_MATMULS}
 FORMS["transposed"] = transposed
+FORMS["stacked"] = FORMS["rows2"]
 
 
 def chain_fn(form, layers: int):
   """`layers` dependent projections (output fed back through a fixed D x N -> D map so shapes chain)."""
   def run(x_1d, ws, back_nd):
-    for w in ws:
+    for i in range(layers):
+      w = ws[i]  # a list (one argument per layer) or, for `stacked`, a static slice of one array
       y_1n = FORMS[form](x_1d, w)
       # N -> D, the same for every form and kept a GEMM, so that only the form under test can be strength-reduced
       # (session 7's first run used a plain back map: every form then showed a materialised product).
@@ -75,11 +81,15 @@ def main(argv=None) -> None:
     back = jnp.asarray(rng.standard_normal((n, d)) / np.sqrt(n), jnp.bfloat16)
     ref = None
     for form in args.forms.split(","):
-      ws = [w.T.copy() for w in ws_dn] if form == "transposed" else ws_dn
+      ws = ([w.T.copy() for w in ws_dn] if form == "transposed" else jnp.stack(ws_dn) if form == "stacked"
+            else ws_dn)
       fn = chain_fn(form, args.layers)
       hlo = fn.lower(x, ws, back).compile().as_text()
       # The strength-reduced form: a (D, N)-shaped multiply fusion feeding a reduce.
       materialised = bool(re.search(rf"bf16\[({d},{n}|{n},{d})\]\S* multiply\(", hlo))
+      # A weight copied out before its GEMM: an instruction that produces a (D, N) array from a slice / fusion (or
+      # a slice fused into a Triton GEMM, which reads in place: the time column decides).
+      copied = bool(re.search(rf"bf16\[{d},{n}\]\S* (slice|fusion|copy)\(", hlo))
       out = jax.block_until_ready(fn(x, ws, back))
       ref = out if ref is None else ref
       err = float(jnp.max(jnp.abs(out.astype(jnp.float32) - ref.astype(jnp.float32))))
@@ -89,15 +99,23 @@ def main(argv=None) -> None:
         jax.block_until_ready(fn(x, ws, back))
         times.append(time.perf_counter() - t0)
       sec = statistics.median(times)
+      dispatch = []  # host time until the call returns (the device runs on): the per-argument cost shows here
+      for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        pending = fn(x, ws, back)
+        dispatch.append(time.perf_counter() - t0)
+        jax.block_until_ready(pending)
       floor = args.layers * (d * n + n * d) * 2 / 3.35e12  # both matrices read once, H100 bandwidth
-      rows.append((f"{d}x{n}", form, sec / args.layers * 1e6, floor / args.layers * 1e6, materialised, err))
+      rows.append((f"{d}x{n}", form, sec / args.layers * 1e6, floor / args.layers * 1e6, materialised, copied,
+                   statistics.median(dispatch) * 1e6, err))
       print(rows[-1], flush=True)
   print(f"\n### Batch-1 projection forms, {args.layers} chained per call ({getattr(dev, 'device_kind', dev)})\n")
   print("| D x N | form | us per projection (+ the N x D map back) | H100 floor us | product materialised | "
-        "max abs diff vs plain |")
-  print("|---|---|---:|---:|---|---:|")
-  for shape, form, us, floor_us, mat, err in rows:
-    print(f"| {shape} | {form} | {us:.2f} | {floor_us:.2f} | {'yes' if mat else 'no'} | {err:.3g} |")
+        "(D, N) slice/copy in HLO | host us until return | max abs diff vs plain |")
+  print("|---|---|---:|---:|---|---|---:|---:|")
+  yes = lambda flag: "yes" if flag else "no"
+  for shape, form, us, floor_us, mat, copied, host_us, err in rows:
+    print(f"| {shape} | {form} | {us:.2f} | {floor_us:.2f} | {yes(mat)} | {yes(copied)} | {host_us:.0f} | {err:.3g} |")
 
 
 if __name__ == "__main__":
