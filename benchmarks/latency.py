@@ -65,9 +65,11 @@ class Variant:
   interval: int
   single_row: str = "rows2"
   decode_kernels: str = "xla"
+  pack_weights: bool = False  # Sampler(pack_weights=...): the weights as a few stacked arrays (host dispatch)
 
   def __str__(self) -> str:
-    return f"{self.attention}/exit{self.interval}/{self.single_row}/{self.decode_kernels}"
+    packed = "/packed" if self.pack_weights else ""
+    return f"{self.attention}/exit{self.interval}/{self.single_row}/{self.decode_kernels}{packed}"
 
 
 def default_cases(batches: list[int]) -> list[Case]:
@@ -161,13 +163,13 @@ def device_batch(batch_np: dict) -> dict:
 
 
 def time_jax(model, cfg, batch_np: dict, case: Case, repeats: int,
-             interval: int) -> tuple[float, float, float, np.ndarray]:
+             interval: int, pack_weights: bool = False) -> tuple[float, float, float, np.ndarray]:
   """(median seconds per generate call, first-call seconds incl. compile, host seconds until the call returns,
   the log-probs of the first generated tokens (B,), to compare variants)."""
   sc = exact_tokens_config(case.new_tokens, interval)
   batch = device_batch(batch_np)
   key = jax.random.key(0)
-  sampler = sampling.Sampler(model, sc)
+  sampler = sampling.Sampler(model, sc, pack_weights=pack_weights)
   run = lambda: jax.block_until_ready(sampler(batch, key))
   t0 = time.perf_counter()
   out = run()
@@ -300,6 +302,7 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--decode-kernels", default=model_config.Qwen2VLConfig.decode_kernels,
                   help="comma list of Qwen2VLConfig.decode_kernels: how a batch-1 decode step runs "
                        f"({', '.join(model_config.DECODE_KERNELS)})")
+  ap.add_argument("--pack-weights", default="0", help="comma list of 0/1: Sampler(pack_weights=...)")
   ap.add_argument("--phases", action="store_true", help="also time the vision tower and the prefill alone")
   ap.add_argument("--tiny", action="store_true", help="tiny fp32 model on CPU (smoke test)")
   ap.add_argument("--repeats", type=int, default=5)
@@ -321,9 +324,9 @@ def main(argv: list[str] | None = None) -> None:
   print(f"device: {name} ({dev.platform}); peaks used for floors: {bandwidth / 1e12:.2f} TB/s, "
         f"{flops / 1e12:.0f} TFLOP/s; jax {jax.__version__}")
 
-  variants = [Variant(a, int(i), f, d) for a in args.attention.split(",")
+  variants = [Variant(a, int(i), f, d, bool(int(p))) for a in args.attention.split(",")
               for i in args.exit_check_interval.split(",") for f in args.single_row_matmul.split(",")
-              for d in args.decode_kernels.split(",")]
+              for d in args.decode_kernels.split(",") for p in args.pack_weights.split(",")]
   rows = []
   for size, cfg in model_configs(args.sizes.split(","), args.tiny).items():
     ids_t, source = prompt_ids(cfg, tokenizer, frame_grid)
@@ -342,7 +345,8 @@ def main(argv: list[str] | None = None) -> None:
                                       decode_kernels=variant.decode_kernels)), model[1])
       for case in cases:
         try:
-          sec, first, dispatch, logits = time_jax(vmodel, cfg, batches[case], case, args.repeats, variant.interval)
+          sec, first, dispatch, logits = time_jax(vmodel, cfg, batches[case], case, args.repeats, variant.interval,
+                                                  variant.pack_weights)
         except Exception as e:  # noqa: BLE001 - e.g. cuDNN without a kernel for this shape: report, go on
           print(f"[{size}] JAX   {variant} B={case.batch} N={case.new_tokens}: FAILED {type(e).__name__}: "
                 f"{str(e)[:300]}", flush=True)
@@ -386,15 +390,15 @@ def main(argv: list[str] | None = None) -> None:
   flags = os.environ.get("XLA_FLAGS", "")
   print(f"\n### Policy latency on {name} (random weights, bf16 unless --tiny, greedy, exactly N new tokens"
         f"{'; XLA_FLAGS=' + flags if flags else ''})\n")
-  print("| model | attention | exit check | single-row matmul | decode kernels | batch | new tokens | JAX frames/s | "
-        "JAX ms | floor frames/s | JAX / floor | torch frames/s | JAX / torch |")
-  print("|---|---|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+  print("| model | attention | exit check | single-row matmul | decode kernels | packed weights | batch | new tokens | "
+        "JAX frames/s | JAX ms | floor frames/s | JAX / floor | torch frames/s | JAX / torch |")
+  print("|---|---|---:|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
   for size, case, variant, r in sorted(rows, key=lambda x: (x[0], x[1].batch, -x[1].new_tokens)):
     fps = case.batch / r["jax"]
     floor_fps = case.batch / r["floor"]
     tfps = case.batch / r["torch"] if "torch" in r else None
     print(f"| {size} | {variant.attention} | {variant.interval} | {variant.single_row} | {variant.decode_kernels} | "
-          f"{case.batch} | "
+          f"{'yes' if variant.pack_weights else 'no'} | {case.batch} | "
           f"{case.new_tokens} | {fps:.1f} | "
           f"{r['jax'] * 1e3:.1f} | {floor_fps:.1f} | {fps / floor_fps:.2f} | "
           f"{'-' if tfps is None else f'{tfps:.2f}'} | {'-' if tfps is None else f'{fps / tfps:.1f}x'} |")

@@ -136,6 +136,37 @@ def test_batch_one_greedy_matches_transformers_for_each_decode_step_form(checkpo
   np.testing.assert_array_equal(np.asarray(out.tokens_bn)[:, :ref.shape[1]], ref)
 
 
+def test_pack_leaves_round_trip():
+  rng = np.random.default_rng(0)
+  leaves = [jnp.asarray(rng.standard_normal(shape), dtype) for shape, dtype in
+            [((3, 4), jnp.float32), ((4,), jnp.float32), ((3, 4), jnp.float32), ((3, 4), jnp.bfloat16),
+             ((2, 2), jnp.float32), ((3, 4), jnp.float32), ((4,), jnp.float32)]]
+  stacks, packing = sampling.pack_leaves(leaves)
+  # One array per distinct (shape, dtype): (3, 4) f32 x3, (4,) f32 x2, and the two singletons as they were.
+  assert sorted(tuple(x.shape) for x in stacks) == [(2, 2), (2, 4), (3, 3, 4), (3, 4)]
+  back = jax.jit(sampling.unpack_leaves, static_argnums=1)(stacks, packing)
+  for a, b in zip(leaves, back):
+    assert a.dtype == b.dtype and a.shape == b.shape
+    np.testing.assert_array_equal(np.asarray(a, np.float32), np.asarray(b, np.float32))
+
+
+def test_packed_weights_sample_the_same(model, processor):
+  """`Sampler(pack_weights=True)` passes the weights as a few stacks: same tokens and log-probs, new `state=`
+  still taken (unpacked)."""
+  config = sampling.SamplingConfig(max_new_tokens=6, temperature=1.0, exit_check_interval=0)
+  batch = model_batch(_image_prompts(processor), model.cfg)
+  plain, packed = sampling.Sampler(model, config), sampling.Sampler(model, config, pack_weights=True)
+  n_leaves = len(jax.tree.leaves(nnx.state(model)))
+  assert len(packed._packed[0]) < n_leaves // 2  # the tiny model has 2 layers a tower: 58 arrays -> 16
+  want, got = jax.device_get(plain(batch, jax.random.key(3))), jax.device_get(packed(batch, jax.random.key(3)))
+  for a, b in zip(want, got):
+    np.testing.assert_array_equal(a, b)
+  state = jax.tree.map(lambda x: x * 0.5 if jnp.issubdtype(x.dtype, jnp.floating) else x, nnx.state(model))
+  want, got = plain(batch, jax.random.key(3), state=state), packed(batch, jax.random.key(3), state=state)
+  np.testing.assert_array_equal(np.asarray(want.logprobs_bn), np.asarray(got.logprobs_bn))
+  assert not np.array_equal(np.asarray(want.logprobs_bn), np.asarray(plain(batch, jax.random.key(3)).logprobs_bn))
+
+
 def test_single_row_matmul_forms_agree():
   rng = np.random.default_rng(0)
   w = jnp.asarray(rng.standard_normal((48, 24)), jnp.float32)

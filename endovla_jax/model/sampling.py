@@ -261,16 +261,28 @@ class Sampler:
   With a `sharding.ShardingPlan`, the weights are placed by its parameter rules (a `state=` passed later must
   already be placed, e.g. the training state), each batch is split by rows over the data axes, and the model's
   activation constraints (KV cache by rows) apply: a batch whose size does not divide them runs replicated.
+
+  `pack_weights=True` (one device) stacks the weight arrays of equal shape and dtype, e.g. the 28 layers' q_proj
+  kernels, into one array each (`pack_leaves`), sliced back apart inside the jit: a call passes ~30 arrays
+  instead of ~730, which cuts the host's per-argument dispatch cost (~1.3 ms a call on an H100 host, session 7)
+  at the price of a second copy of the weights. Calls with `state=` run unpacked.
   """
 
   def __init__(self, model: nnx.Module | tuple[nnx.GraphDef, nnx.State], config: SamplingConfig,
-               plan: sharding.ShardingPlan | None = None):
+               plan: sharding.ShardingPlan | None = None, *, pack_weights: bool = False):
     graphdef, state = model if isinstance(model, tuple) else nnx.split(model)
     self.graphdef, self.config, self.plan = graphdef, config, plan
     if plan is not None:
       state = plan.put_state(state)
     self._leaves, self._treedef = jax.tree.flatten(state)
     self._fn = _generate_fn(graphdef, self._treedef, config, plan)
+    self._packed = None
+    if pack_weights:
+      if plan is not None:
+        raise ValueError("Sampler: pack_weights is for one device (the stacks would need their own shardings)")
+      stacks, packing = pack_leaves(self._leaves)
+      self._packed = (stacks, _generate_fn(graphdef, self._treedef, config, None, packing))
+      self._leaves = None  # the stacks hold the weights now (a second copy: the caller's model keeps its own)
 
   def __call__(self, batch: dict[str, Any], key: Array, *, constraint: Constraint | None = None,
                state: nnx.State | None = None) -> SampleOutput:
@@ -280,12 +292,12 @@ class Sampler:
     `rope.get_rope_index`), `pixel_values_np`, `image_pos_hw_n2`, `image_segment_n` (see `qwen2vl`), plus
     optionally the host `image_grid_thw`; other keys are ignored. Host (numpy) masks are checked for left padding.
     """
-    leaves = self._leaves
-    if state is not None:
-      leaves, treedef = jax.tree.flatten(state)
+    fn, leaves = (self._fn, self._leaves) if self._packed is None else self._packed[::-1]
+    if state is not None:  # new weights run unpacked: stacking them on every call would copy them all
+      fn, (leaves, treedef) = self._fn, jax.tree.flatten(state)
       if treedef != self._treedef:
         raise ValueError("Sampler: `state` does not have the structure of the model the sampler was built with")
-    return self._fn(leaves, _device_arrays(batch, self.plan), key, constraint, uniform_image_count(batch))
+    return fn(leaves, _device_arrays(batch, self.plan), key, constraint, uniform_image_count(batch))
 
 
 def generate(model: nnx.Module | tuple[nnx.GraphDef, nnx.State], batch: dict[str, Any], key: Array,
@@ -337,12 +349,42 @@ def encode_images(model: nnx.Module, arrays: dict[str, Array], n_images: int) ->
   return model.encode_images(per(px_nf), per(pos_n2), per(seg_n))
 
 
+@dataclasses.dataclass(frozen=True)
+class Packing:
+  """Where each weight leaf sits among `pack_leaves`' stacks (static, hashable: part of the compile key).
+  Leaf i is `stacks[stack_i[i]][row_i[i]]`, or the whole `stacks[stack_i[i]]` where `row_i[i]` is -1."""
+  stack_i: tuple[int, ...]
+  row_i: tuple[int, ...]
+
+
+def pack_leaves(leaves: Sequence[Array]) -> tuple[list[Array], Packing]:
+  """Stacks the arrays of equal shape and dtype along a new leading axis (a copy); unique ones stay as they are."""
+  groups: dict[tuple, list[int]] = {}
+  for i, x in enumerate(leaves):
+    groups.setdefault((tuple(x.shape), jnp.dtype(x.dtype)), []).append(i)
+  stacks, stack_i, row_i = [], [0] * len(leaves), [-1] * len(leaves)
+  for members in groups.values():
+    for r, i in enumerate(members):
+      stack_i[i], row_i[i] = len(stacks), (r if len(members) > 1 else -1)
+    stacks.append(jnp.stack([leaves[i] for i in members]) if len(members) > 1 else leaves[members[0]])
+  return stacks, Packing(tuple(stack_i), tuple(row_i))
+
+
+def unpack_leaves(stacks: Sequence[Array], packing: Packing) -> list[Array]:
+  """`pack_leaves`' inverse, inside the jit. Free only where XLA feeds each static slice to its consumer in place
+  rather than copying it out first (`benchmarks/gemv_forms.py --forms rows2,stacked` tells, per card)."""
+  return [stacks[s] if r < 0 else stacks[s][r] for s, r in zip(packing.stack_i, packing.row_i)]
+
+
 @functools.cache
 def _generate_fn(graphdef: nnx.GraphDef, treedef: Any, config: SamplingConfig,
-                 plan: sharding.ShardingPlan | None = None):
-  """The jitted prefill + decode for one model graph and sampling config (jit specialises on shapes)."""
+                 plan: sharding.ShardingPlan | None = None, packing: Packing | None = None):
+  """The jitted prefill + decode for one model graph and sampling config (jit specialises on shapes). With a
+  `Packing` the weights come as `pack_leaves`' stacks."""
 
   def run(leaves, arrays, key, constraint, n_images):
+    if packing is not None:
+      leaves = unpack_leaves(leaves, packing)
     model = nnx.merge(graphdef, jax.tree.unflatten(treedef, leaves))
     model.eval()  # LoRA dropout off: sampling is inference (the merged copy is local to this trace)
     cfg = model.cfg
