@@ -13,13 +13,14 @@ Rows: placing the batch (`sampling._device_arrays`) with latency.py's mix of dev
 numpy, with all on the device; a trivial jitted function of the weight leaves alone (dispatch cost of N
 arguments); the sampler's jitted call given placed arrays, given numpy straight (jit transfers them itself); the
 whole `Sampler.__call__` until it returns (the device runs on), and until its result is ready; the same with
-`pack_weights=True` (the weights as ~30 stacked arrays, sliced apart inside the jit).
+`pack_weights="vectors"` / `"all"` (1-D / all weights stacked by shape, sliced apart inside the jit).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import os
 import sys
 
@@ -65,14 +66,15 @@ def main(argv: list[str] | None = None) -> None:
   key = jax.random.key(0)
   n_images = sampling.uniform_image_count(batch_np)
   leaves = sampler._leaves
-  packed = sampling.Sampler(model, latency.exact_tokens_config(args.new_tokens, 0), pack_weights=True)
-  n_stacks = len(packed._packed[0])
+  packed = {how: sampling.Sampler(model, latency.exact_tokens_config(args.new_tokens, 0), pack_weights=how)
+            for how in sampling.PACK_WEIGHTS[1:]}
   print(f"{jax.devices()[0].device_kind}: {len(leaves)} weight arrays, {batch_np['pixel_values_np'].shape[0]} "
         f"patches, prompt {ids_t.shape[0]} tokens, {args.new_tokens} new tokens")
 
   jax.block_until_ready(sampler(mixed, key))  # compile
-  same = jax.tree.map(lambda a, b: bool((a == b).all()), sampler(mixed, key), packed(mixed, key))
-  print(f"packed weights ({n_stacks} arrays) give the same outputs: {all(jax.tree.leaves(same))}")
+  for how, other in packed.items():
+    same = jax.tree.map(lambda a, b: bool((a == b).all()), sampler(mixed, key), other(mixed, key))
+    print(f"pack_weights={how!r} ({len(other._packed[0])} arrays): same outputs {all(jax.tree.leaves(same))}")
   trivial = jax.jit(lambda ls: ls[0].ravel()[0])
   jax.block_until_ready(trivial(leaves))
   placed = sampling._device_arrays(mixed)
@@ -98,10 +100,10 @@ def main(argv: list[str] | None = None) -> None:
       ("Sampler.__call__ until it returns (latency.py mix)", returns_ms(lambda: sampler(mixed, key))),
       ("Sampler.__call__ until the result is ready", median_ms(lambda: jax.block_until_ready(sampler(mixed, key)),
                                                                args.repeats)),
-      (f"Sampler(pack_weights=True).__call__ until it returns ({n_stacks} arrays)",
-       returns_ms(lambda: packed(mixed, key))),
-      ("Sampler(pack_weights=True).__call__ until the result is ready",
-       median_ms(lambda: jax.block_until_ready(packed(mixed, key)), args.repeats)),
+      *((f"Sampler(pack_weights={how!r}).__call__ until it returns ({len(other._packed[0])} arrays)",
+         returns_ms(functools.partial(other, mixed, key))) for how, other in packed.items()),
+      *((f"Sampler(pack_weights={how!r}).__call__ until the result is ready",
+         median_ms(lambda: jax.block_until_ready(other(mixed, key)), args.repeats)) for how, other in packed.items()),
   ]
 
   print("\n| host step | median ms |\n|---|---:|")

@@ -65,10 +65,10 @@ class Variant:
   interval: int
   single_row: str = "rows2"
   decode_kernels: str = "xla"
-  pack_weights: bool = False  # Sampler(pack_weights=...): the weights as a few stacked arrays (host dispatch)
+  pack_weights: str = "none"  # Sampler(pack_weights=...): weights as a few stacked arrays (host dispatch)
 
   def __str__(self) -> str:
-    packed = "/packed" if self.pack_weights else ""
+    packed = "" if self.pack_weights == "none" else f"/packed-{self.pack_weights}"
     return f"{self.attention}/exit{self.interval}/{self.single_row}/{self.decode_kernels}{packed}"
 
 
@@ -163,7 +163,7 @@ def device_batch(batch_np: dict) -> dict:
 
 
 def time_jax(model, cfg, batch_np: dict, case: Case, repeats: int,
-             interval: int, pack_weights: bool = False) -> tuple[float, float, float, np.ndarray]:
+             interval: int, pack_weights: str = "none") -> tuple[float, float, float, np.ndarray]:
   """(median seconds per generate call, first-call seconds incl. compile, host seconds until the call returns,
   the log-probs of the first generated tokens (B,), to compare variants)."""
   sc = exact_tokens_config(case.new_tokens, interval)
@@ -302,7 +302,8 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--decode-kernels", default=model_config.Qwen2VLConfig.decode_kernels,
                   help="comma list of Qwen2VLConfig.decode_kernels: how a batch-1 decode step runs "
                        f"({', '.join(model_config.DECODE_KERNELS)})")
-  ap.add_argument("--pack-weights", default="0", help="comma list of 0/1: Sampler(pack_weights=...)")
+  ap.add_argument("--pack-weights", default="none",
+                  help=f"comma list of Sampler(pack_weights=...): {', '.join(sampling.PACK_WEIGHTS)}")
   ap.add_argument("--phases", action="store_true", help="also time the vision tower and the prefill alone")
   ap.add_argument("--tiny", action="store_true", help="tiny fp32 model on CPU (smoke test)")
   ap.add_argument("--repeats", type=int, default=5)
@@ -324,7 +325,7 @@ def main(argv: list[str] | None = None) -> None:
   print(f"device: {name} ({dev.platform}); peaks used for floors: {bandwidth / 1e12:.2f} TB/s, "
         f"{flops / 1e12:.0f} TFLOP/s; jax {jax.__version__}")
 
-  variants = [Variant(a, int(i), f, d, bool(int(p))) for a in args.attention.split(",")
+  variants = [Variant(a, int(i), f, d, p) for a in args.attention.split(",")
               for i in args.exit_check_interval.split(",") for f in args.single_row_matmul.split(",")
               for d in args.decode_kernels.split(",") for p in args.pack_weights.split(",")]
   rows = []
@@ -398,7 +399,7 @@ def main(argv: list[str] | None = None) -> None:
     floor_fps = case.batch / r["floor"]
     tfps = case.batch / r["torch"] if "torch" in r else None
     print(f"| {size} | {variant.attention} | {variant.interval} | {variant.single_row} | {variant.decode_kernels} | "
-          f"{'yes' if variant.pack_weights else 'no'} | {case.batch} | "
+          f"{variant.pack_weights} | {case.batch} | "
           f"{case.new_tokens} | {fps:.1f} | "
           f"{r['jax'] * 1e3:.1f} | {floor_fps:.1f} | {fps / floor_fps:.2f} | "
           f"{'-' if tfps is None else f'{tfps:.2f}'} | {'-' if tfps is None else f'{fps / tfps:.1f}x'} |")

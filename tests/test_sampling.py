@@ -144,18 +144,21 @@ def test_pack_leaves_round_trip():
   stacks, packing = sampling.pack_leaves(leaves)
   # One array per distinct (shape, dtype): (3, 4) f32 x3, (4,) f32 x2, and the two singletons as they were.
   assert sorted(tuple(x.shape) for x in stacks) == [(2, 2), (2, 4), (3, 3, 4), (3, 4)]
-  back = jax.jit(sampling.unpack_leaves, static_argnums=1)(stacks, packing)
-  for a, b in zip(leaves, back):
-    assert a.dtype == b.dtype and a.shape == b.shape
-    np.testing.assert_array_equal(np.asarray(a, np.float32), np.asarray(b, np.float32))
+  vec_stacks, vec_packing = sampling.pack_leaves(leaves, max_ndim=1)  # only the two (4,) f32 stacked
+  assert sorted(tuple(x.shape) for x in vec_stacks) == [(2, 2), (2, 4), (3, 4), (3, 4), (3, 4), (3, 4)]
+  for stacks, packing in ((stacks, packing), (vec_stacks, vec_packing)):
+    back = jax.jit(sampling.unpack_leaves, static_argnums=1)(stacks, packing)
+    for a, b in zip(leaves, back):
+      assert a.dtype == b.dtype and a.shape == b.shape
+      np.testing.assert_array_equal(np.asarray(a, np.float32), np.asarray(b, np.float32))
 
 
 def test_packed_weights_sample_the_same(model, processor):
-  """`Sampler(pack_weights=True)` passes the weights as a few stacks: same tokens and log-probs, new `state=`
+  """`Sampler(pack_weights="all")` passes the weights as a few stacks: same tokens and log-probs, new `state=`
   still taken (unpacked)."""
   config = sampling.SamplingConfig(max_new_tokens=6, temperature=1.0, exit_check_interval=0)
   batch = model_batch(_image_prompts(processor), model.cfg)
-  plain, packed = sampling.Sampler(model, config), sampling.Sampler(model, config, pack_weights=True)
+  plain, packed = sampling.Sampler(model, config), sampling.Sampler(model, config, pack_weights="all")
   n_leaves = len(jax.tree.leaves(nnx.state(model)))
   assert len(packed._packed[0]) < n_leaves // 2  # the tiny model has 2 layers a tower: 58 arrays -> 16
   want, got = jax.device_get(plain(batch, jax.random.key(3))), jax.device_get(packed(batch, jax.random.key(3)))
@@ -165,6 +168,8 @@ def test_packed_weights_sample_the_same(model, processor):
   want, got = plain(batch, jax.random.key(3), state=state), packed(batch, jax.random.key(3), state=state)
   np.testing.assert_array_equal(np.asarray(want.logprobs_bn), np.asarray(got.logprobs_bn))
   assert not np.array_equal(np.asarray(want.logprobs_bn), np.asarray(plain(batch, jax.random.key(3)).logprobs_bn))
+  with pytest.raises(ValueError, match="pack_weights='some'"):
+    sampling.Sampler(model, config, pack_weights="some")
 
 
 def test_single_row_matmul_forms_agree():

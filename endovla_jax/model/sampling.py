@@ -262,14 +262,16 @@ class Sampler:
   already be placed, e.g. the training state), each batch is split by rows over the data axes, and the model's
   activation constraints (KV cache by rows) apply: a batch whose size does not divide them runs replicated.
 
-  `pack_weights=True` (one device) stacks the weight arrays of equal shape and dtype, e.g. the 28 layers' q_proj
-  kernels, into one array each (`pack_leaves`), sliced back apart inside the jit: a call passes ~30 arrays
-  instead of ~730, which cuts the host's per-argument dispatch cost (~1.3 ms a call on an H100 host, session 7)
-  at the price of a second copy of the weights. Calls with `state=` run unpacked.
+  `pack_weights` (one device) cuts the host's per-argument dispatch cost (~1.3 ms a call for the 2B's ~730 weight
+  arrays on an H100 host, session 7) by stacking arrays of equal shape and dtype into one each (`pack_leaves`),
+  sliced back apart inside the jit: `"vectors"` packs the 1-D ones (biases, norm scales: ~400 of the 2B's, read
+  by fused elementwise kernels), `"all"` every one, e.g. the 28 layers' q_proj kernels (~30 arrays a call),
+  which is free only where XLA hands each slice to its GEMM in place. The stacks are a second copy of what they
+  hold. Calls with `state=` run unpacked.
   """
 
   def __init__(self, model: nnx.Module | tuple[nnx.GraphDef, nnx.State], config: SamplingConfig,
-               plan: sharding.ShardingPlan | None = None, *, pack_weights: bool = False):
+               plan: sharding.ShardingPlan | None = None, *, pack_weights: str = "none"):
     graphdef, state = model if isinstance(model, tuple) else nnx.split(model)
     self.graphdef, self.config, self.plan = graphdef, config, plan
     if plan is not None:
@@ -277,12 +279,14 @@ class Sampler:
     self._leaves, self._treedef = jax.tree.flatten(state)
     self._fn = _generate_fn(graphdef, self._treedef, config, plan)
     self._packed = None
-    if pack_weights:
+    if pack_weights not in PACK_WEIGHTS:
+      raise ValueError(f"Sampler: pack_weights={pack_weights!r}, expected one of {PACK_WEIGHTS}")
+    if pack_weights != "none":
       if plan is not None:
         raise ValueError("Sampler: pack_weights is for one device (the stacks would need their own shardings)")
-      stacks, packing = pack_leaves(self._leaves)
+      stacks, packing = pack_leaves(self._leaves, max_ndim=1 if pack_weights == "vectors" else None)
       self._packed = (stacks, _generate_fn(graphdef, self._treedef, config, None, packing))
-      self._leaves = None  # the stacks hold the weights now (a second copy: the caller's model keeps its own)
+      self._leaves = None  # the stacks hold the weights now (the caller's model keeps its own copy)
 
   def __call__(self, batch: dict[str, Any], key: Array, *, constraint: Constraint | None = None,
                state: nnx.State | None = None) -> SampleOutput:
@@ -349,6 +353,9 @@ def encode_images(model: nnx.Module, arrays: dict[str, Array], n_images: int) ->
   return model.encode_images(per(px_nf), per(pos_n2), per(seg_n))
 
 
+PACK_WEIGHTS = ("none", "vectors", "all")  # Sampler(pack_weights=...)
+
+
 @dataclasses.dataclass(frozen=True)
 class Packing:
   """Where each weight leaf sits among `pack_leaves`' stacks (static, hashable: part of the compile key).
@@ -357,11 +364,13 @@ class Packing:
   row_i: tuple[int, ...]
 
 
-def pack_leaves(leaves: Sequence[Array]) -> tuple[list[Array], Packing]:
-  """Stacks the arrays of equal shape and dtype along a new leading axis (a copy); unique ones stay as they are."""
+def pack_leaves(leaves: Sequence[Array], max_ndim: int | None = None) -> tuple[list[Array], Packing]:
+  """Stacks the arrays of equal shape and dtype (of at most `max_ndim` dimensions) along a new leading axis (a
+  copy); the others stay as they are."""
   groups: dict[tuple, list[int]] = {}
   for i, x in enumerate(leaves):
-    groups.setdefault((tuple(x.shape), jnp.dtype(x.dtype)), []).append(i)
+    packable = max_ndim is None or x.ndim <= max_ndim
+    groups.setdefault((tuple(x.shape), jnp.dtype(x.dtype)) if packable else ("alone", i), []).append(i)
   stacks, stack_i, row_i = [], [0] * len(leaves), [-1] * len(leaves)
   for members in groups.values():
     for r, i in enumerate(members):
