@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> None:
   jax.block_until_ready(sampler(mixed, key))  # compile
   for how, other in packed.items():
     same = jax.tree.map(lambda a, b: bool((a == b).all()), sampler(mixed, key), other(mixed, key))
-    print(f"pack_weights={how!r} ({len(other._packed[0])} arrays): same outputs {all(jax.tree.leaves(same))}")
+    print(f"pack_weights={how!r} ({len(other._bound[1])} arrays): same outputs {all(jax.tree.leaves(same))}")
   trivial = jax.jit(lambda ls: ls[0].ravel()[0])
   jax.block_until_ready(trivial(leaves))
   placed = sampling._device_arrays(mixed)
@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> None:
       ("Sampler.__call__ until it returns (latency.py mix)", returns_ms(lambda: sampler(mixed, key))),
       ("Sampler.__call__ until the result is ready", median_ms(lambda: jax.block_until_ready(sampler(mixed, key)),
                                                                args.repeats)),
-      *((f"Sampler(pack_weights={how!r}).__call__ until it returns ({len(other._packed[0])} arrays)",
+      *((f"Sampler(pack_weights={how!r}).__call__ until it returns ({len(other._bound[1])} arrays)",
          returns_ms(functools.partial(other, mixed, key))) for how, other in packed.items()),
       *((f"Sampler(pack_weights={how!r}).__call__ until the result is ready",
          median_ms(lambda: jax.block_until_ready(other(mixed, key)), args.repeats)) for how, other in packed.items()),

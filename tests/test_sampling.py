@@ -160,7 +160,7 @@ def test_packed_weights_sample_the_same(model, processor):
   batch = model_batch(_image_prompts(processor), model.cfg)
   plain, packed = sampling.Sampler(model, config), sampling.Sampler(model, config, pack_weights="all")
   n_leaves = len(jax.tree.leaves(nnx.state(model)))
-  assert len(packed._packed[0]) < n_leaves // 2  # the tiny model has 2 layers a tower: 58 arrays -> 16
+  assert len(packed._bound[1]) < n_leaves // 2  # the tiny model has 2 layers a tower: 58 arrays -> 16
   want, got = jax.device_get(plain(batch, jax.random.key(3))), jax.device_get(packed(batch, jax.random.key(3)))
   for a, b in zip(want, got):
     np.testing.assert_array_equal(a, b)

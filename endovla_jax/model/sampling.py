@@ -278,14 +278,14 @@ class Sampler:
       state = plan.put_state(state)
     self._leaves, self._treedef = jax.tree.flatten(state)
     self._fn = _generate_fn(graphdef, self._treedef, config, plan)
-    self._packed = None
+    self._bound = (self._fn, self._leaves)  # what a call without `state=` runs: the function and its weights
     if pack_weights not in PACK_WEIGHTS:
       raise ValueError(f"Sampler: pack_weights={pack_weights!r}, expected one of {PACK_WEIGHTS}")
     if pack_weights != "none":
       if plan is not None:
         raise ValueError("Sampler: pack_weights is for one device (the stacks would need their own shardings)")
       stacks, packing = pack_leaves(self._leaves, max_ndim=1 if pack_weights == "vectors" else None)
-      self._packed = (stacks, _generate_fn(graphdef, self._treedef, config, None, packing))
+      self._bound = (_generate_fn(graphdef, self._treedef, config, None, packing), stacks)
       self._leaves = None  # the stacks hold the weights now (the caller's model keeps its own copy)
 
   def __call__(self, batch: dict[str, Any], key: Array, *, constraint: Constraint | None = None,
@@ -296,7 +296,7 @@ class Sampler:
     `rope.get_rope_index`), `pixel_values_np`, `image_pos_hw_n2`, `image_segment_n` (see `qwen2vl`), plus
     optionally the host `image_grid_thw`; other keys are ignored. Host (numpy) masks are checked for left padding.
     """
-    fn, leaves = (self._fn, self._leaves) if self._packed is None else self._packed[::-1]
+    fn, leaves = self._bound
     if state is not None:  # new weights run unpacked: stacking them on every call would copy them all
       fn, (leaves, treedef) = self._fn, jax.tree.flatten(state)
       if treedef != self._treedef:
