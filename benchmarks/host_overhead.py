@@ -62,17 +62,17 @@ def main(argv: list[str] | None = None) -> None:
   on_device = {k: jax.device_put(v) for k, v in batch_np.items() if k != "image_grid_thw"}
   on_device["image_grid_thw"] = batch_np["image_grid_thw"]  # host metadata, as the processor gives it
   model = random_model(cfg, seed=0)
-  sampler = sampling.Sampler(model, latency.exact_tokens_config(args.new_tokens, 0))
+  samplers = {how: sampling.Sampler(model, latency.exact_tokens_config(args.new_tokens, 0), pack_weights=how)
+              for how in sampling.PACK_WEIGHTS}
+  sampler = samplers["none"]
   key = jax.random.key(0)
   n_images = sampling.uniform_image_count(batch_np)
-  leaves = sampler._leaves
-  packed = {how: sampling.Sampler(model, latency.exact_tokens_config(args.new_tokens, 0), pack_weights=how)
-            for how in sampling.PACK_WEIGHTS[1:]}
+  leaves = sampler._bound[1]
   print(f"{jax.devices()[0].device_kind}: {len(leaves)} weight arrays, {batch_np['pixel_values_np'].shape[0]} "
         f"patches, prompt {ids_t.shape[0]} tokens, {args.new_tokens} new tokens")
 
   jax.block_until_ready(sampler(mixed, key))  # compile
-  for how, other in packed.items():
+  for how, other in list(samplers.items())[1:]:
     same = jax.tree.map(lambda a, b: bool((a == b).all()), sampler(mixed, key), other(mixed, key))
     print(f"pack_weights={how!r} ({len(other._bound[1])} arrays): same outputs {all(jax.tree.leaves(same))}")
   trivial = jax.jit(lambda ls: ls[0].ravel()[0])
@@ -97,14 +97,13 @@ def main(argv: list[str] | None = None) -> None:
       (f"jit dispatch, trivial fn of {len(leaves)} arrays", returns_ms(lambda: trivial(leaves))),
       ("sampler jit call until it returns: placed arrays", returns_ms(call(placed))),
       ("sampler jit call until it returns: numpy straight to jit", returns_ms(call(numpy_args))),
-      ("Sampler.__call__ until it returns (latency.py mix)", returns_ms(lambda: sampler(mixed, key))),
-      ("Sampler.__call__ until the result is ready", median_ms(lambda: jax.block_until_ready(sampler(mixed, key)),
-                                                               args.repeats)),
-      *((f"Sampler(pack_weights={how!r}).__call__ until it returns ({len(other._bound[1])} arrays)",
-         returns_ms(functools.partial(other, mixed, key))) for how, other in packed.items()),
-      *((f"Sampler(pack_weights={how!r}).__call__ until the result is ready",
-         median_ms(lambda: jax.block_until_ready(other(mixed, key)), args.repeats)) for how, other in packed.items()),
   ]
+  for how, other in samplers.items():  # latency.py's batch mix; the weights as 729 arrays or packed
+    run = functools.partial(other, mixed, key)
+    rows += [(f"Sampler(pack_weights={how!r}).__call__ until it returns ({len(other._bound[1])} arrays)",
+              returns_ms(run)),
+             (f"Sampler(pack_weights={how!r}).__call__ until the result is ready",
+              median_ms(lambda: jax.block_until_ready(run()), args.repeats))]
 
   print("\n| host step | median ms |\n|---|---:|")
   for name, ms in rows:

@@ -276,17 +276,17 @@ class Sampler:
     self.graphdef, self.config, self.plan = graphdef, config, plan
     if plan is not None:
       state = plan.put_state(state)
-    self._leaves, self._treedef = jax.tree.flatten(state)
+    leaves, self._treedef = jax.tree.flatten(state)
     self._fn = _generate_fn(graphdef, self._treedef, config, plan)
-    self._bound = (self._fn, self._leaves)  # what a call without `state=` runs: the function and its weights
+    self._bound = (self._fn, leaves)  # what a call without `state=` runs: the function and its weights
     if pack_weights not in PACK_WEIGHTS:
       raise ValueError(f"Sampler: pack_weights={pack_weights!r}, expected one of {PACK_WEIGHTS}")
     if pack_weights != "none":
       if plan is not None:
         raise ValueError("Sampler: pack_weights is for one device (the stacks would need their own shardings)")
-      stacks, packing = pack_leaves(self._leaves, max_ndim=1 if pack_weights == "vectors" else None)
+      stacks, packing = pack_leaves(leaves, max_ndim=1 if pack_weights == "vectors" else None)
+      # The sampler holds the stacks only (the caller's model keeps its own copy of the weights).
       self._bound = (_generate_fn(graphdef, self._treedef, config, None, packing), stacks)
-      self._leaves = None  # the stacks hold the weights now (the caller's model keeps its own copy)
 
   def __call__(self, batch: dict[str, Any], key: Array, *, constraint: Constraint | None = None,
                state: nnx.State | None = None) -> SampleOutput:
