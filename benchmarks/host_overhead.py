@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> None:
         f"patches, prompt {ids_t.shape[0]} tokens, {args.new_tokens} new tokens")
 
   jax.block_until_ready(sampler(mixed, key))  # compile
-  for how, other in ((h, s) for h, s in samplers.items() if h != "none"):
+  for how, other in ((h, s) for h, s in samplers.items() if s is not sampler):
     same = jax.tree.map(lambda a, b: bool((a == b).all()), sampler(mixed, key), other(mixed, key))
     print(f"pack_weights={how!r} ({len(other._bound[1])} arrays): same outputs {all(jax.tree.leaves(same))}")
   trivial = jax.jit(lambda ls: ls[0].ravel()[0])
