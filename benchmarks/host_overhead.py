@@ -71,9 +71,11 @@ def main(argv: list[str] | None = None) -> None:
   print(f"{jax.devices()[0].device_kind}: {len(leaves)} weight arrays, {batch_np['pixel_values_np'].shape[0]} "
         f"patches, prompt {ids_t.shape[0]} tokens, {args.new_tokens} new tokens")
 
-  jax.block_until_ready(sampler(mixed, key))  # compile
-  for how, other in ((h, s) for h, s in samplers.items() if s is not sampler):
-    same = jax.tree.map(lambda a, b: bool((a == b).all()), sampler(mixed, key), other(mixed, key))
+  reference = jax.block_until_ready(sampler(mixed, key))  # also compiles
+  for how, other in samplers.items():
+    if other is sampler:
+      continue
+    same = jax.tree.map(lambda a, b: bool((a == b).all()), reference, other(mixed, key))
     print(f"pack_weights={how!r} ({len(other._bound[1])} arrays): same outputs {all(jax.tree.leaves(same))}")
   trivial = jax.jit(lambda ls: ls[0].ravel()[0])
   jax.block_until_ready(trivial(leaves))
