@@ -216,12 +216,12 @@ def main(argv: list[str] | None = None) -> None:
   ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   ap.add_argument("--sizes", default="2b")
   ap.add_argument("--tiny", action="store_true")
-  ap.add_argument("--variants", default=",".join(DECODE_KERNELS),
+  ap.add_argument("--variants", default=",".join(k for k in DECODE_KERNELS if k != "auto"),
                   help=f"comma list of Qwen2VLConfig.decode_kernels ({', '.join(DECODE_KERNELS)}), each optionally "
                        "@N: its split-K GEMVs aim for N programs (decode_kernels.TARGET_PROGRAMS), +norm: the input "
-                       "norm as its own kernel (decode_kernels.FOLD_INPUT_NORM off), +rows1: pallas_attention's XLA "
-                       "MLP on one row as the model runs it (decode_kernels.XLA_MLP_TWO_ROWS off), e.g. "
-                       "pallas_attention@96+norm+rows1; xla is the reference")
+                       "norm as its own kernel (decode_kernels.FOLD_INPUT_NORM off), +rows2: pallas_attention's XLA "
+                       "MLP on two rows, the second zeros (decode_kernels.XLA_MLP_TWO_ROWS on), e.g. "
+                       "pallas_attention@96+norm+rows2; xla is the reference")
   ap.add_argument("--step-trace", action="store_true", help="per-kernel device time of each variant's decode step")
   ap.add_argument("--no-sweep", action="store_true", help="kernels at their default launch parameters only")
   ap.add_argument("--no-kernels", action="store_true", help="skip the per-kernel trace of the kernels alone")
@@ -242,13 +242,13 @@ def main(argv: list[str] | None = None) -> None:
     results = {}
     for variant in variants:
       spec, *flags = variant.split("+")
-      if set(flags) - {"norm", "rows1"}:
-        raise SystemExit(f"--variants: {variant!r} has an unknown +flag (norm, rows1)")
+      if set(flags) - {"norm", "rows2"}:
+        raise SystemExit(f"--variants: {variant!r} has an unknown +flag (norm, rows2)")
       kernels, _, target = spec.partition("@")
       gd = graph_def(cfg.replace(decode_kernels=kernels))
       one, many = steps_fn(gd, 1), steps_fn(gd, STEPS)
       dk.TARGET_PROGRAMS = int(target or default_target)  # read while the two loops are traced (first calls)
-      dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS = "norm" not in flags, "rows1" not in flags
+      dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS = "norm" not in flags, "rows2" in flags
       try:
         c1, _, logits = one(model[1], cache, tok)
         t1 = median_seconds(lambda: one(model[1], cache, tok))
@@ -257,7 +257,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"[{size}] {variant}: FAILED {type(e).__name__}: {str(e)[:2000]}", flush=True)
         continue
       finally:
-        dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS = default_target, True, True
+        dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS = default_target, True, False
       per_step = (tn - t1) / (STEPS - 1)
       print(f"[{size}] {variant}: {STEPS} steps {tn * 1e3:.2f} ms, 1 step {t1 * 1e3:.2f} ms -> "
             f"{per_step * 1e3:.3f} ms per step (floor {floor * 1e3:.3f})", flush=True)

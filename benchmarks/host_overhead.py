@@ -75,8 +75,12 @@ def main(argv: list[str] | None = None) -> None:
   for how, other in samplers.items():
     if other is sampler:
       continue
-    same = jax.tree.map(lambda a, b: bool((a == b).all()), reference, other(mixed, key))
-    print(f"pack_weights={how!r} ({len(other._bound[1])} arrays): same outputs {all(jax.tree.leaves(same))}")
+    # Packing changes how XLA fuses the weight reads, so bf16 log-probs may differ in their last bits on a GPU.
+    got = jax.device_get(other(mixed, key))
+    want = jax.device_get(reference)
+    print(f"pack_weights={how!r} ({len(other._bound[1])} arrays): same tokens "
+          f"{bool((want.tokens_bn == got.tokens_bn).all())}, max |log-prob diff| "
+          f"{float(abs(want.logprobs_bn - got.logprobs_bn).max()):.3g}", flush=True)
   trivial = jax.jit(lambda ls: ls[0].ravel()[0])
   jax.block_until_ready(trivial(leaves))
   placed = sampling._device_arrays(mixed)

@@ -64,7 +64,7 @@ class Variant:
   attention: str
   interval: int
   single_row: str = "rows2"
-  decode_kernels: str = "xla"
+  decode_kernels: str = "auto"
   pack_weights: str = "none"  # Sampler(pack_weights=...): weights as a few stacked arrays (host dispatch)
 
   def __str__(self) -> str:

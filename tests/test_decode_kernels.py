@@ -220,6 +220,19 @@ def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, two_rows):
   np.testing.assert_array_equal(np.asarray(cp.valid_bs), np.asarray(cx.valid_bs))
 
 
+def test_auto_resolves_to_pallas_attention_on_a_gpu_for_16_bit_models_only(monkeypatch):
+  assert dk.resolve("auto", jnp.bfloat16, "gpu") == dk.resolve("auto", jnp.float16, "gpu") == "pallas_attention"
+  assert dk.resolve("auto", jnp.float32, "gpu") == "xla"  # never timed; the tiny preset is float32
+  assert dk.resolve("auto", jnp.bfloat16, "cpu") == dk.resolve("auto", jnp.bfloat16, "tpu") == "xla"
+  for name in ("xla", "pallas", "pallas_attention"):  # explicit choices stand on every backend
+    assert dk.resolve(name, jnp.float32, "cpu") == name
+  assert model_config.Qwen2VLConfig().decode_kernels == "auto"
+  monkeypatch.setattr(jax, "default_backend", lambda: "gpu")  # the backend is read when a step is traced
+  text_of = lambda dtype: random_model(_tiny(dtype=dtype, param_dtype=dtype)).language_model  # noqa: E731
+  assert text_of("bfloat16").decode_kernels_in_use() == "pallas_attention"
+  assert text_of("float32").decode_kernels_in_use() == "xla"
+
+
 def test_supports_one_row_without_active_lora_only():
   cfg = _tiny(decode_kernels="pallas")
   model = random_model(cfg)
@@ -234,11 +247,14 @@ def test_supports_one_row_without_active_lora_only():
     _tiny(decode_kernels="triton")
 
 
-@pytest.mark.parametrize("kernels", ["pallas", "pallas_attention"])
+@pytest.mark.parametrize("kernels", ["pallas", "pallas_attention", "auto"])
 def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   """Lowered for a GPU from this CPU (no compile): every kernel passes Pallas' Triton lowering (power-of-two
-  blocks, supported ops) at the real shapes."""
+  blocks, supported ops) at the real shapes. "auto", traced as if the default backend were a GPU, is
+  "pallas_attention" for this bf16 model."""
   monkeypatch.setattr(dk, "INTERPRET", False)
+  if kernels == "auto":
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
   cfg = model_config.qwen2vl_2b(dtype="bfloat16", param_dtype="bfloat16", decode_kernels=kernels)
   cfg = cfg.replace(text=dataclasses.replace(cfg.text, num_layers=2))  # the 2B layer shapes, two of them
   graphdef, abstract = nnx.split(nnx.eval_shape(lambda: Qwen2VL(cfg, rngs=nnx.Rngs(0))))

@@ -15,8 +15,8 @@ import jax.numpy as jnp
 
 ATTENTION_IMPLS = ("xla", "cudnn")
 # How a one-row decode step runs: XLA's ops, model/decode_kernels.py throughout, or its attention block + norms
-# with XLA's MLP GEMMs.
-DECODE_KERNELS = ("xla", "pallas", "pallas_attention")
+# with XLA's MLP GEMMs; "auto" picks by backend and dtype when traced (decode_kernels.resolve).
+DECODE_KERNELS = ("auto", "xla", "pallas", "pallas_attention")
 SINGLE_ROW_MATMULS = ("plain", "rows2", "rows2_opaque")  # how Linear multiplies one row: layers.single_row_matmul
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
@@ -99,9 +99,10 @@ class Qwen2VLConfig:
   # keeps XLA GPU from strength-reducing them into a materialised product (benchmarks/gemv_forms.py).
   single_row_matmul: str = "rows2"
   # A decode step of one row (batch 1, the real-time policy): "xla", "pallas" = 7 fused kernels per decoder layer
-  # (endovla_jax/model/decode_kernels.py; Triton on a GPU, interpreted elsewhere), or "pallas_attention" = those
-  # for the norms and the attention block, XLA's GEMMs for the MLP. Other calls keep XLA's ops.
-  decode_kernels: str = "xla"
+  # (endovla_jax/model/decode_kernels.py; Triton on a GPU, interpreted elsewhere), "pallas_attention" = those
+  # for the norms and the attention block, XLA's GEMMs for the MLP, or "auto" = "pallas_attention" on a GPU for a
+  # bf16/fp16 model (faster there, benchmarks/RESULTS.md), else "xla". Other calls keep XLA's ops.
+  decode_kernels: str = "auto"
 
   def __post_init__(self):
     as_jnp_dtype(self.dtype)

@@ -27,15 +27,16 @@ On a GPU the kernels lower through Triton; elsewhere they run in Pallas' interpr
 Only the one-row decode step uses them: prefill, training and batches > 1 keep the XLA path (`TextModel`), and so
 does a model with active LoRA adapters (merge them first). Numerics equal the XLA path's up to rounding order.
 
-Status: off by default. Session 11 (H100, `benchmarks/decode_step.py --step-trace`): session 10's version was 1.37x
-slower than XLA's step (2.74 vs 2.00 ms at 2B): in the sampler, with weights cold in HBM, `swiglu` streams at
-1.6 TB/s (XLA's gate+up GEMM 2.6), the down GEMV at 1.35, and `attend` took 16 us per layer with one program per
-KV head. Since then `attend` runs one program per query head, and `decode_kernels="pallas_attention"` keeps XLA's
-MLP GEMMs (the attention block and the norms fused: 4 kernels per layer with the folded norm). Session 12 (not yet
-timed): split-K counts need not be powers of two. Session 17 (not yet timed): with "pallas_attention" the
-post-attention norm hands XLA's MLP GEMMs two rows (the second zeros) and the next norm takes their two-row output
-as its partials, so no pad / slice / convert kernels run around the MLP (`XLA_MLP_TWO_ROWS`). benchmarks/RESULTS.md
-has the figures.
+Status: the GPU default for bf16/fp16 models since session 35 (`decode_kernels="auto"` resolves to
+"pallas_attention" there, to "xla" on other backends and for float32 models: `resolve`). Session 11 (H100,
+`benchmarks/decode_step.py --step-trace`): session 10's version was 1.37x slower than XLA's step (2.74 vs 2.00 ms
+at 2B): in the sampler, with weights cold in HBM, `swiglu` streams at 1.6 TB/s (XLA's gate+up GEMM 2.6), the down
+GEMV at 1.35, and `attend` took 16 us per layer with one program per KV head. Since then `attend` runs one program
+per query head, and `decode_kernels="pallas_attention"` keeps XLA's MLP GEMMs (the attention block and the norms
+fused: 4 kernels per layer with the folded norm). Session 35 (H100, 2B bf16): "pallas_attention" 1.700 ms per step
+against XLA's 1.985 (same greedy token); end to end 22.6 vs 20.7 frames/s at batch 1 x 20 new tokens (timed with the
+two-row MLP). Handing XLA's MLP two rows (`XLA_MLP_TWO_ROWS`, session 17) measured slower (1.742 ms), so it is
+off. benchmarks/RESULTS.md has the figures.
 """
 
 from __future__ import annotations
@@ -63,12 +64,24 @@ _MAX_SPLITS = 16
 FOLD_INPUT_NORM = True
 # With decode_kernels="pallas_attention", hand XLA's MLP GEMMs the post-attention norm's output as two rows (the
 # second zeros) and take their two-row output as the next norm's partials: no pad / slice / convert kernels around
-# the MLP (see `decode_step`). Read at trace time (decode_step.py NAME+rows1 sets it False).
-XLA_MLP_TWO_ROWS = True
+# the MLP (see `decode_step`). Off: on an H100 (session 35) the one-row MLP step was 1.700 ms, two rows 1.742. Read
+# at trace time (decode_step.py NAME+rows2 sets it True).
+XLA_MLP_TWO_ROWS = False
 _MIN_TILE_ROWS = 32  # rows a split-K program streams per tile (fewer: too little in flight per load)
 # None: Pallas' interpreter unless the default backend is a GPU. False forces the Triton lowering (to lower for a
 # GPU from a CPU-only machine, e.g. `jit(...).trace(...).lower(lowering_platforms=("cuda",))`).
 INTERPRET: bool | None = None
+
+
+def resolve(decode_kernels: str, compute_dtype, backend: str | None = None) -> str:
+  """The decode form that `Qwen2VLConfig.decode_kernels` names on `backend` (default: JAX's default backend).
+  "auto" is "pallas_attention" on a GPU with a bf16/fp16 compute dtype (measured faster than XLA's step there,
+  benchmarks/RESULTS.md) and "xla" otherwise: elsewhere the kernels only run in Pallas' interpreter, and float32
+  models (the CPU-sized tiny preset) were never timed with them. Other names are returned as they are."""
+  if decode_kernels != "auto":
+    return decode_kernels
+  backend = backend or jax.default_backend()
+  return "pallas_attention" if backend == "gpu" and jnp.dtype(compute_dtype).itemsize == 2 else "xla"
 
 
 def cache_length(n_slots: int) -> int:
@@ -481,13 +494,13 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
                 valid_s: Array, index: Array) -> tuple[Array, Array, Array]:
   """One token (x (D,) in the compute dtype) through every decoder layer and the final norm: (hidden (D,),
   k_cache, v_cache), the caches (L, S, m, head_dim) with the token's keys/values at slot `index`. `valid_s`: slots
-  holding real tokens, the new one included. `text_model` is an `endovla_jax.model.text.TextModel`; with its
-  `decode_kernels="pallas_attention"` the MLP runs as XLA's GEMMs (the attention block and norms stay fused, the
+  holding real tokens, the new one included. `text_model` is an `endovla_jax.model.text.TextModel`; when its
+  decode form is "pallas_attention" the MLP runs as XLA's GEMMs (the attention block and norms stay fused, the
   input norm inside the q/k/v GEMV)."""
   cfg = text_model.cfg
   dtype = text_model.dtype
   hd, n, m = cfg.head_dim, cfg.num_heads, cfg.num_kv_heads
-  xla_mlp = text_model.decode_kernels == "pallas_attention"
+  xla_mlp = text_model.decode_kernels_in_use() == "pallas_attention"
   w = lambda lin: lin.kernel[...]  # noqa: E731 - stored dtype; the kernels compute in float32
   parts = None
   for i, layer in enumerate(text_model.layers):

@@ -103,7 +103,7 @@ class TextModel(nnx.Module):
   """Token embedding, decoder layers and final norm (transformers' `Qwen2VLTextModel`)."""
 
   def __init__(self, cfg: TextConfig, *, dtype=jnp.float32, param_dtype=jnp.float32, rngs: nnx.Rngs,
-               attention: str = "xla", single_row: str = "plain", decode_kernels: str = "xla"):
+               attention: str = "xla", single_row: str = "plain", decode_kernels: str = "auto"):
     """`single_row`: how the projections multiply a one-row input (`Qwen2VLConfig.single_row_matmul`);
     `decode_kernels`: how a one-row decode step runs (`Qwen2VLConfig.decode_kernels`)."""
     self.cfg = cfg
@@ -128,7 +128,7 @@ class TextModel(nnx.Module):
     if kv_cache is not None:
       cache_index = jnp.asarray(cache_index, jnp.int32)
       valid_bs = jax.lax.dynamic_update_slice(kv_cache.valid_bs, mask_bt, (0, cache_index))
-      if self.decode_kernels != "xla" and pallas_decode.supports(self, b, t):
+      if self.decode_kernels_in_use() != "xla" and pallas_decode.supports(self, b, t):
         return self._pallas_step(x_btd, cos, sin, valid_bs, kv_cache, cache_index)
     cos, sin = cos.astype(self.dtype), sin.astype(self.dtype)  # as transformers: rotary in the compute dtype
     if kv_cache is None:
@@ -152,6 +152,10 @@ class TextModel(nnx.Module):
       x_btd = constrain(x_btd, ("batch", "length", "act_embed"))
     out_cache = None if kv_cache is None else KVCache(new_k, new_v, valid_bs, kv_cache.rope_delta_b)
     return self.norm(x_btd), out_cache
+
+  def decode_kernels_in_use(self) -> str:
+    """The decode form this model's one-row steps take on the current backend ("auto" resolved)."""
+    return pallas_decode.resolve(self.decode_kernels, self.dtype)
 
   def _pallas_step(self, x_btd: Array, cos_btk: Array, sin_btk: Array, valid_bs: Array, kv_cache: KVCache,
                    index: Array) -> tuple[Array, KVCache]:

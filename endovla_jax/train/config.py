@@ -36,7 +36,8 @@ class ModelConfig:
   dtype: str = "float32"                  # compute dtype
   param_dtype: str = "float32"            # storage dtype of base weights
   attention: str = "xla"                  # xla | cudnn (fused flash attention on NVIDIA GPUs, bf16 only)
-  decode_kernels: str = "xla"             # xla | pallas | pallas_attention: batch-1 decode step (decode_kernels.py)
+  decode_kernels: str = "auto"            # auto | xla | pallas | pallas_attention: batch-1 decode step
+                                          # (decode_kernels.py; auto = pallas_attention on a GPU for bf16/fp16)
   # tiny preset only: where the random-initialised tiny checkpoint (weights + tokenizer) is built and cached
   tiny_seed: int = 0
   tiny_layers: int = 2                    # tiny preset only: decoder layers
