@@ -229,6 +229,7 @@ def main(argv: list[str] | None = None) -> None:
   args = ap.parse_args(argv)
   variants = ["xla"] + [v for v in args.variants.split(",") if v != "xla"]
   default_target = dk.TARGET_PROGRAMS
+  module_flags = dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS  # restored after each variant
   dev = jax.devices()[0]
   name = getattr(dev, "device_kind", str(dev))
   bandwidth, _ = next((p for k, p in L.DEVICE_PEAKS.items() if k in name), L.DEVICE_PEAKS["H100"])
@@ -257,7 +258,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"[{size}] {variant}: FAILED {type(e).__name__}: {str(e)[:2000]}", flush=True)
         continue
       finally:
-        dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS = default_target, True, False
+        dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS = module_flags
       per_step = (tn - t1) / (STEPS - 1)
       print(f"[{size}] {variant}: {STEPS} steps {tn * 1e3:.2f} ms, 1 step {t1 * 1e3:.2f} ms -> "
             f"{per_step * 1e3:.3f} ms per step (floor {floor * 1e3:.3f})", flush=True)

@@ -71,13 +71,12 @@ def main(argv: list[str] | None = None) -> None:
   print(f"{jax.devices()[0].device_kind}: {len(leaves)} weight arrays, {batch_np['pixel_values_np'].shape[0]} "
         f"patches, prompt {ids_t.shape[0]} tokens, {args.new_tokens} new tokens")
 
-  reference = jax.block_until_ready(sampler(mixed, key))  # also compiles
+  want = jax.device_get(sampler(mixed, key))  # also compiles
   for how, other in samplers.items():
     if other is sampler:
       continue
     # Packing changes how XLA fuses the weight reads, so bf16 log-probs may differ in their last bits on a GPU.
     got = jax.device_get(other(mixed, key))
-    want = jax.device_get(reference)
     print(f"pack_weights={how!r} ({len(other._bound[1])} arrays): same tokens "
           f"{bool((want.tokens_bn == got.tokens_bn).all())}, max |log-prob diff| "
           f"{float(abs(want.logprobs_bn - got.logprobs_bn).max()):.3g}", flush=True)

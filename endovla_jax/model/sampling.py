@@ -404,7 +404,7 @@ def _generate_fn(graphdef: nnx.GraphDef, treedef: Any, config: SamplingConfig,
     # Later tokens continue after the prompt's largest position: pos = n_valid + delta + j (transformers).
     delta_b = jnp.max(pos_3bt, axis=(0, 2)) + 1 - jnp.sum(mask_bt, axis=1)
     slots = t + decode_steps(config)
-    if decode_kernels.resolve(cfg.decode_kernels, cfg.compute_dtype) != "xla" and b == 1:
+    if model.language_model.decode_kernels_in_use() != "xla" and b == 1:
       slots = decode_kernels.cache_length(slots)  # whole attention chunks; the extra slots stay invalid
     cache = init_cache(cfg.text, b, slots, dtype=cfg.compute_dtype, rope_delta_b=delta_b)
     image_embeds_md = encode_images(model, arrays, n_images) if "pixel_values_np" in arrays else None
