@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|10  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|11  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -15,8 +15,9 @@
 #               sampler at batch 1 with either step, the host time of a call before the device runs
 #            8: batch 64's prefill hot spots in other forms: ViT attention head_dim padded, MLPs in row chunks
 #            9: session 36's open questions: early loads in the fused kernels (interleaved rounds), q/k/v and
-#               gate/up as separate GEMMs (sibling_projections), pack_weights="vectors" end to end
+#               gate/up merged or apart by row count (prefill_forms.py --parts siblings, sibling_projections)
 #           10: the fused MLP: XLA's GEMV tiles in the step, the split-K Pallas MLP in the step and swept alone
+#           11: the post-attention norm prefetching the MLP's first weight rows into L2 (PREFETCH_MLP_ROWS)
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -116,20 +117,21 @@ case $part in
     # ~240 TFLOP/s, 31.6 ms a call), the ViT and decoder MLPs over L2-sized row chunks (their activation passes).
     run prefill_forms 150 python benchmarks/prefill_forms.py ;;
   9)
-    # Needs no .whl (~550 s). Session 36 (H100): in the sampler the fused step's small kernels take 2-3x their time
+    # Needs no .whl (~500 s). Session 36 (H100): in the sampler the fused step's small kernels take 2-3x their time
     # alone; EARLY_LOADS (default on) issues their independent loads before their reductions, +late is the old
     # order. Steps drift ~0.05 ms between runs on one machine, so the variants are timed in interleaved rounds.
     # @128: o_proj in 6 splits (8 partials for the one-program norm to sum, not 16), q/k/v in 4.
-    run decode_step_early 230 python benchmarks/decode_step.py --sizes 2b --no-sweep --no-kernels --rounds 5 \
+    # Session 37: no effect (1.748 vs 1.750 ms per step).
+    run decode_step_early 170 python benchmarks/decode_step.py --sizes 2b --no-sweep --no-kernels --rounds 3 \
       --step-trace --variants xla,pallas_attention,pallas_attention+late,pallas_attention+rows2,pallas_attention@128
     # The batch-1 prefill's largest kernel is gate + up merged by XLA's dot merger into one GEMM (56 us of 3.8 ms,
     # 28 layers; its weights concatenated: a 35 us copy when cuBLAS runs it). sibling_projections=separate keeps
     # q/k/v and gate/up of multi-row inputs as separate GEMMs (an optimization barrier the merger cannot see through).
-    run latency_2b_siblings 220 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6,64x20 \
-      --phases --attention cudnn --exit-check-interval 0 --sibling-projections xla,separate --repeats 3 \
+    # Session 37: apart wins from ~256 rows (the prefill), merged below (batched decode): the default "auto".
+    run prefill_siblings 60 python benchmarks/prefill_forms.py --parts siblings
+    run latency_2b_siblings 280 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6,64x20 \
+      --phases --attention cudnn --exit-check-interval 0 --sibling-projections auto,xla,separate --repeats 3 \
       --tokenizer "$tok"
-    run latency_2b_vectors 100 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6 \
-      --attention cudnn --exit-check-interval 0 --pack-weights none,vectors --repeats 3 --tokenizer "$tok"
     if [ -n "${PART9_NO_DOT_MERGER:-}" ]; then  # the merger off everywhere (vision tower, one-row decode too)
       XLA_FLAGS="${XLA_FLAGS:-} --xla_disable_hlo_passes=dot-merger,dot_merger" \
         run latency_2b_no_dot_merger 110 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6 \
@@ -142,7 +144,14 @@ case $part in
     # gate/up aims at 2 x TARGET_PROGRAMS (512: 2 splits, 560 programs; @512: 4). The sweep includes both GEMVs.
     run decode_step_mlp 420 python benchmarks/decode_step.py --sizes 2b --gemm-configs --rounds 3 \
       --variants xla,pallas_attention,pallas,pallas+splitk,pallas@512+splitk --out /tmp/mlp_trace ;;
-  *) echo "part must be 1 to 10"; exit 2 ;;
+  11)
+    # Needs no .whl (~300 s). The post-attention norm is one latency-bound program (~3.8 us in the step) while HBM
+    # idles; +prefetchN gives it 128 more programs that read gate's and up's first N rows (N x 35 KB at 2B) into L2
+    # for XLA's gate/up GEMV next (PREFETCH_MLP_ROWS). Does the GEMV get faster by more than the norm gets slower?
+    run decode_step_prefetch 300 python benchmarks/decode_step.py --sizes 2b --no-sweep --no-kernels --rounds 5 \
+      --step-trace --variants pallas_attention,pallas_attention+prefetch128,pallas_attention+prefetch256,\
+pallas_attention+prefetch512 --out /tmp/prefetch_trace ;;
+  *) echo "part must be 1 to 11"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

@@ -66,12 +66,14 @@ class Variant:
   single_row: str = "rows2"
   decode_kernels: str = "auto"
   pack_weights: str = "none"  # Sampler(pack_weights=...): weights as a few stacked arrays (host dispatch)
-  siblings: str = "xla"       # Qwen2VLConfig.sibling_projections: q/k/v and gate/up as one GEMM each or apart
+  siblings: str = "auto"      # Qwen2VLConfig.sibling_projections: q/k/v and gate/up as one GEMM each or apart
+  pad: int = 1                # prompts left-padded to a multiple of this many tokens (Policy: 64)
 
   def __str__(self) -> str:
     packed = "" if self.pack_weights == "none" else f"/packed-{self.pack_weights}"
-    siblings = "" if self.siblings == "xla" else f"/siblings-{self.siblings}"
-    return f"{self.attention}/exit{self.interval}/{self.single_row}/{self.decode_kernels}{packed}{siblings}"
+    siblings = "" if self.siblings == "auto" else f"/siblings-{self.siblings}"
+    pad = "" if self.pad == 1 else f"/pad{self.pad}"
+    return f"{self.attention}/exit{self.interval}/{self.single_row}/{self.decode_kernels}{packed}{siblings}{pad}"
 
 
 def default_cases(batches: list[int]) -> list[Case]:
@@ -121,11 +123,14 @@ def prompt_ids(cfg: model_config.Qwen2VLConfig, tokenizer, grid_thw: tuple[int, 
   return np.asarray(ids, np.int32), "synthetic ids"
 
 
-def build_batch(cfg: model_config.Qwen2VLConfig, ids_t: np.ndarray, grid_thw, batch: int) -> dict[str, np.ndarray]:
-  """`batch` copies of one prompt and one random frame's patches, as `sampling.generate` takes them."""
+def build_batch(cfg: model_config.Qwen2VLConfig, ids_t: np.ndarray, grid_thw, batch: int,
+                pad_to_multiple: int = 1) -> dict[str, np.ndarray]:
+  """`batch` copies of one prompt (left-padded to a multiple of `pad_to_multiple` tokens, as `Policy` pads) and one
+  random frame's patches, as `sampling.generate` takes them."""
   grid_bg = np.asarray([grid_thw] * batch, np.int32)
-  ids_bt = np.tile(ids_t[None], (batch, 1)).astype(np.int32)
-  mask_bt = np.ones_like(ids_bt)
+  pad = -len(ids_t) % pad_to_multiple
+  ids_bt = np.tile(np.pad(ids_t, (pad, 0), constant_values=cfg.pad_token_id)[None], (batch, 1)).astype(np.int32)
+  mask_bt = np.tile((np.arange(pad + len(ids_t)) >= pad).astype(np.int32)[None], (batch, 1))
   pos_3bt, _ = get_rope_index(ids_bt, grid_bg, image_token_id=cfg.image_token_id,
                               spatial_merge_size=cfg.vision.spatial_merge_size, attention_mask_bt=mask_bt)
   n = int(np.prod(grid_thw))
@@ -309,6 +314,8 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--sibling-projections", default=model_config.Qwen2VLConfig.sibling_projections,
                   help="comma list of Qwen2VLConfig.sibling_projections: whether XLA may merge q/k/v and gate/up "
                        f"of a multi-row input into one GEMM each ({', '.join(model_config.SIBLING_PROJECTIONS)})")
+  ap.add_argument("--pad-to-multiple", default="1",
+                  help="comma list: prompts left-padded to a multiple of this many tokens (Policy pads to 64)")
   ap.add_argument("--phases", action="store_true", help="also time the vision tower and the prefill alone")
   ap.add_argument("--tiny", action="store_true", help="tiny fp32 model on CPU (smoke test)")
   ap.add_argument("--repeats", type=int, default=5)
@@ -330,10 +337,10 @@ def main(argv: list[str] | None = None) -> None:
   print(f"device: {name} ({dev.platform}); peaks used for floors: {bandwidth / 1e12:.2f} TB/s, "
         f"{flops / 1e12:.0f} TFLOP/s; jax {jax.__version__}")
 
-  variants = [Variant(a, int(i), f, d, p, s) for a in args.attention.split(",")
+  variants = [Variant(a, int(i), f, d, p, s, int(m)) for a in args.attention.split(",")
               for i in args.exit_check_interval.split(",") for f in args.single_row_matmul.split(",")
               for d in args.decode_kernels.split(",") for p in args.pack_weights.split(",")
-              for s in args.sibling_projections.split(",")]
+              for s in args.sibling_projections.split(",") for m in args.pad_to_multiple.split(",")]
   rows = []
   for size, cfg in model_configs(args.sizes.split(","), args.tiny).items():
     ids_t, source = prompt_ids(cfg, tokenizer, frame_grid)
@@ -345,7 +352,9 @@ def main(argv: list[str] | None = None) -> None:
     print(f"[{size}] params {counts} (init {time.perf_counter() - t0:.1f}s)")
     results = {}
     first_logits = {}
-    batches = {case: build_batch(cfg, ids_t, frame_grid, case.batch) for case in cases}  # host arrays, built once
+    pads = sorted({v.pad for v in variants})
+    batches = {(case, m): build_batch(cfg, ids_t, frame_grid, case.batch, m)  # host arrays, built once
+               for case in cases for m in pads}
     for variant in variants:
       # Same weights under another graph definition: only the attention kernel / decode-step forms differ.
       vmodel = (graph_def(cfg.replace(attention=variant.attention, single_row_matmul=variant.single_row,
@@ -353,8 +362,8 @@ def main(argv: list[str] | None = None) -> None:
                                       sibling_projections=variant.siblings)), model[1])
       for case in cases:
         try:
-          sec, first, dispatch, logits = time_jax(vmodel, cfg, batches[case], case, args.repeats, variant.interval,
-                                                  variant.pack_weights)
+          sec, first, dispatch, logits = time_jax(vmodel, cfg, batches[case, variant.pad], case, args.repeats,
+                                                  variant.interval, variant.pack_weights)
         except Exception as e:  # noqa: BLE001 - e.g. cuDNN without a kernel for this shape: report, go on
           print(f"[{size}] JAX   {variant} B={case.batch} N={case.new_tokens}: FAILED {type(e).__name__}: "
                 f"{str(e)[:300]}", flush=True)
@@ -369,7 +378,7 @@ def main(argv: list[str] | None = None) -> None:
               f"floor {floor * 1e3:.2f} ms = prefill {pre * 1e3:.2f} + {case.new_tokens - 1} x step "
               f"{step * 1e3:.3f}; max |first-token log-prob - first variant's| {drift:.3g})", flush=True)
       if args.phases:
-        phases = time_phases(vmodel, build_batch(cfg, ids_t, frame_grid, 1), args.repeats)
+        phases = time_phases(vmodel, build_batch(cfg, ids_t, frame_grid, 1, variant.pad), args.repeats)
         print(f"[{size}] JAX {variant} B=1 phases: vision tower {phases['vision'] * 1e3:.2f} ms, decoder prefill "
               f"{phases['prefill'] * 1e3:.2f} ms")
       one = {c.new_tokens: r["jax"] for (c, v), r in results.items() if c.batch == 1 and v == variant}
@@ -385,7 +394,8 @@ def main(argv: list[str] | None = None) -> None:
       import torch
       tmodel = torch_model(cfg, torch_device)
       for case in cases:
-        torch_sec[case] = sec = time_torch(tmodel, cfg, batches[case], case, max(2, args.repeats // 2), torch_device)
+        torch_sec[case] = sec = time_torch(tmodel, cfg, batches[case, pads[0]], case, max(2, args.repeats // 2),
+                                           torch_device)
         print(f"[{size}] torch B={case.batch:<3} N={case.new_tokens:<3} {sec * 1e3:9.2f} ms  "
               f"{case.batch / sec:9.1f} frames/s", flush=True)
       del tmodel
@@ -399,14 +409,15 @@ def main(argv: list[str] | None = None) -> None:
   print(f"\n### Policy latency on {name} (random weights, bf16 unless --tiny, greedy, exactly N new tokens"
         f"{'; XLA_FLAGS=' + flags if flags else ''})\n")
   print("| model | attention | exit check | single-row matmul | decode kernels | packed weights | sibling projections "
-        "| batch | new tokens | JAX frames/s | JAX ms | floor frames/s | JAX / floor | torch frames/s | JAX / torch |")
-  print("|---|---|---:|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+        "| prompt pad to | batch | new tokens | JAX frames/s | JAX ms | floor frames/s | JAX / floor | torch frames/s "
+        "| JAX / torch |")
+  print("|---|---|---:|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
   for size, case, variant, r in sorted(rows, key=lambda x: (x[0], x[1].batch, -x[1].new_tokens)):
     fps = case.batch / r["jax"]
     floor_fps = case.batch / r["floor"]
     tfps = case.batch / r["torch"] if "torch" in r else None
     print(f"| {size} | {variant.attention} | {variant.interval} | {variant.single_row} | {variant.decode_kernels} | "
-          f"{variant.pack_weights} | {variant.siblings} | {case.batch} | "
+          f"{variant.pack_weights} | {variant.siblings} | {variant.pad} | {case.batch} | "
           f"{case.new_tokens} | {fps:.1f} | "
           f"{r['jax'] * 1e3:.1f} | {floor_fps:.1f} | {fps / floor_fps:.2f} | "
           f"{'-' if tfps is None else f'{tfps:.2f}'} | {'-' if tfps is None else f'{fps / tfps:.1f}x'} |")

@@ -11,6 +11,9 @@ Background (RESULTS.md, session 7 profile, H100, 2B batch 64 x 20, 306 ms of ker
              activation pass and fc2's input stay in the 50 MB L2 instead of HBM (the weights are re-read per chunk).
   text_mlp   the same for the decoder prefill's silu(gate) * up pass ([20928, 8960], 361 us a layer), at 327
              prompt tokens per frame.
+  siblings   silu(x @ gate) * (x @ up) over N rows as `layers.sibling_inputs` hands x to the two projections:
+             xla (XLA's dot merger may run them as one GEMM over the concatenated weights) or separate (two GEMMs);
+             `--sibling-rows` picks N (batch-1 prefill: 327 rows, batch 64: 20928, batched decode: the batch).
 Each form is timed as a chain of `--layers` calls per jitted call (output fed back), and compared with the first
 form of its part (max abs difference, bf16).
 
@@ -31,7 +34,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from decode_step import median_seconds  # noqa: E402
-from endovla_jax.model.layers import dot_product_attention  # noqa: E402
+from endovla_jax.model.layers import dot_product_attention, sibling_inputs  # noqa: E402
 from endovla_jax.model.vision import quick_gelu  # noqa: E402
 
 
@@ -61,6 +64,17 @@ def text_mlp(x_nd, wg, wu, wd, form: str):
   def block(x):
     return (jax.nn.silu(x @ wg) * (x @ wu)) @ wd
   return _over_rows(block, x_nd, form)
+
+
+def gate_up(x_nd, wg, wu, form: str):
+  """silu(x @ gate) * (x @ up) on (N, D) rows, x handed to the two projections as `sibling_inputs(x, 2, form)`."""
+  x_gate, x_up = sibling_inputs(x_nd, 2, form)
+  return jax.nn.silu(x_gate @ wg) * (x_up @ wu)
+
+
+def gate_up_chainable(x_nd, wg, wu, form: str):
+  """x plus the row means of `gate_up` (x's shape, so calls chain; every output column is still computed)."""
+  return x_nd + jnp.mean(gate_up(x_nd, wg, wu, form), axis=-1, keepdims=True).astype(x_nd.dtype)
 
 
 def _over_rows(block, x_nd, form: str):
@@ -121,6 +135,9 @@ def main(argv=None) -> None:
   p.add_argument("--text-hidden", type=int, default=8960)
   p.add_argument("--text-mlp-forms", default="full,chunk2616,chunk5232,chunk10464",
                  help="as --mlp-forms (defaults: 8, 16, 32 frames)")
+  p.add_argument("--sibling-rows", default="64,327,654,1308,2616,5232,20928",
+                 help="rows of the siblings part (independent of --images)")
+  p.add_argument("--sibling-forms", default="xla,separate")
   p.add_argument("--layers", type=int, default=8, help="calls chained per timed call")
   p.add_argument("--repeats", type=int, default=10)
   args = p.parse_args(argv)
@@ -152,6 +169,13 @@ def main(argv=None) -> None:
       wd = (jax.random.normal(next(keys), (hidden, d)) * hidden ** -0.5).astype(jnp.bfloat16)
       rows += time_forms("text_mlp", f"{n} x {d} -> {hidden}", text_mlp, (x, wg, wu, wd),
                          chunk_forms(args.text_mlp_forms, n), 6 * n * d * hidden, args.layers, args.repeats)
+  if "siblings" in parts:
+    d, hidden = args.text_dim, args.text_hidden
+    wg, wu = ((jax.random.normal(next(keys), (d, hidden)) * d ** -0.5).astype(jnp.bfloat16) for _ in range(2))
+    for n in (int(s) for s in args.sibling_rows.split(",")):
+      x = jax.random.normal(next(keys), (n, d), jnp.bfloat16)
+      rows += time_forms("siblings", f"{n} x {d} -> 2 x {hidden}", gate_up_chainable, (x, wg, wu),
+                         args.sibling_forms.split(","), 4 * n * d * hidden, args.layers, args.repeats)
   print("\n| part | shape | form | ms per call | TFLOP/s (useful) | max abs diff vs first form |")
   print("|---|---|---|---:|---:|---|")
   for part, shape, form, ms, tflops, diff in rows:

@@ -128,6 +128,28 @@ def test_residual_rmsnorm_two_rows_and_partials_in_the_compute_dtype():
   np.testing.assert_array_equal(_f64(x_one), _f64(ref))
 
 
+def test_norm_with_prefetch_programs_equals_the_norm_and_reads_the_rows():
+  """The post-attention norm with programs that read the MLP's first rows into L2 (PREFETCH_MLP_ROWS): the same
+  norm outputs, and each extra program's sum is that of its own rows of gate and up (numpy), so the reads happen."""
+  rng = np.random.default_rng(5)
+  x, w, parts = _rand(rng, 512), _rand(rng, 512), _rand(rng, 2, 512)
+  gate, up = _rand(rng, 64, 192), _rand(rng, 64, 192)  # 192 = 3 x 64 columns: three column blocks a row
+  for two_rows in (False, True):
+    want = dk.residual_rmsnorm(x, parts, w, 1e-6, two_rows=two_rows)
+    x_new, h, touched = dk.residual_rmsnorm_touching(x, parts, w, 1e-6, (gate, up), 32, programs=16,
+                                                     two_rows=two_rows)
+    np.testing.assert_array_equal(_f64(x_new), _f64(want[0]))
+    np.testing.assert_array_equal(_f64(h), _f64(want[1]))
+  np.testing.assert_allclose(_f64(touched), (_f64(gate)[:32] + _f64(up)[:32]).reshape(16, 2, 192).sum((1, 2)),
+                             rtol=1e-5, atol=1e-4)
+  with pytest.raises(ValueError, match="not a multiple of 16 programs"):
+    dk.residual_rmsnorm_touching(x, parts, w, 1e-6, (gate, up), 24, programs=16)
+  with pytest.raises(ValueError, match="within the weights' 64 rows"):
+    dk.residual_rmsnorm_touching(x, parts, w, 1e-6, (gate, up), 128, programs=16)
+  with pytest.raises(ValueError, match="rows per program"):
+    dk.residual_rmsnorm_touching(x, parts, w, 1e-6, (gate, up), 48, programs=16)
+
+
 @pytest.mark.parametrize("n_parts", [0, 1])
 def test_norm_folded_into_the_gemv_equals_the_two_kernels(n_parts):
   """rmsnorm_gemv_partials == residual_rmsnorm then gemv_partials: bit for bit in float32 (same op order), and in
@@ -206,15 +228,18 @@ def _tiny(**kw):
                            vision_end_token_id=503, eos_token_ids=(504, 505), pad_token_id=505, **kw)
 
 
-@pytest.mark.parametrize("kernels,two_rows,early,split_k", [
-    ("pallas", True, True, False), ("pallas_attention", True, True, False), ("pallas_attention", False, True, False),
-    ("pallas", False, False, False), ("pallas", False, True, True)])
-def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, two_rows, early, split_k):
+@pytest.mark.parametrize("kernels,two_rows,early,split_k,prefetch", [
+    ("pallas", True, True, False, 0), ("pallas_attention", True, True, False, 0),
+    ("pallas_attention", False, True, False, 16), ("pallas", False, False, False, 0), ("pallas", False, True, True, 0)])
+def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, two_rows, early, split_k, prefetch):
   """From one prefilled cache, two decode steps through the fused kernels (all of them, or the attention block's
   with XLA's MLP, on two rows or on the model's one; independent loads first or in program order; the fused MLP
-  as `swiglu` + GEMV or as two split-K GEMVs) give the XLA path's hidden states and caches (float32). An MLP width
-  of 192 = 3 x 64 makes the down GEMV take 12 splits (padded to 16 partials), 2 with `SPLIT_K_MLP` (the next input
-  norm then folded into the q/k/v GEMV with two partials)."""
+  as `swiglu` + GEMV or as two split-K GEMVs; the post-attention norm with programs prefetching the MLP's first
+  rows) give the XLA path's hidden states and caches (float32). An MLP width of 192 = 3 x 64 makes the down GEMV
+  take 12 splits (padded to 16 partials), 2 with `SPLIT_K_MLP` (the next input norm then folded into the q/k/v
+  GEMV with two partials)."""
+  monkeypatch.setattr(dk, "PREFETCH_MLP_ROWS", prefetch)
+  monkeypatch.setattr(dk, "PREFETCH_PROGRAMS", 8)
   monkeypatch.setattr(dk, "XLA_MLP_TWO_ROWS", two_rows)
   monkeypatch.setattr(dk, "EARLY_LOADS", early)
   monkeypatch.setattr(dk, "SPLIT_K_MLP", split_k)
@@ -275,14 +300,17 @@ def test_supports_one_row_without_active_lora_only():
     _tiny(decode_kernels="triton")
 
 
-@pytest.mark.parametrize("kernels", ["pallas", "pallas+splitk", "pallas_attention", "auto"])
+@pytest.mark.parametrize("kernels", ["pallas", "pallas+splitk", "pallas_attention", "auto", "auto+prefetch256"])
 def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   """Lowered for a GPU from this CPU (no compile): every kernel passes Pallas' Triton lowering (power-of-two
   blocks, supported ops) at the real shapes. "auto", traced as if the default backend were a GPU, is
-  "pallas_attention" for this bf16 model; "+splitk" is the MLP as two split-K GEMVs (SPLIT_K_MLP)."""
+  "pallas_attention" for this bf16 model; "+splitk" is the MLP as two split-K GEMVs (SPLIT_K_MLP); "+prefetch256"
+  the post-attention norm with 128 programs reading gate's and up's first 256 rows (PREFETCH_MLP_ROWS)."""
   monkeypatch.setattr(dk, "INTERPRET", False)
-  kernels, split_k = kernels.partition("+")[0], kernels.endswith("+splitk")
+  kernels, _, flag = kernels.partition("+")
+  split_k = flag == "splitk"
   monkeypatch.setattr(dk, "SPLIT_K_MLP", split_k)
+  monkeypatch.setattr(dk, "PREFETCH_MLP_ROWS", int(flag[len("prefetch"):]) if flag.startswith("prefetch") else 0)
   if kernels == "auto":
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
   cfg = model_config.qwen2vl_2b(dtype="bfloat16", param_dtype="bfloat16", decode_kernels=kernels)
@@ -304,4 +332,6 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
     expected = 6 * n_layers + 1 if split_k else 7 * n_layers
   else:
     expected = 4 * n_layers + 1
-  assert lowered.as_text().count("__gpu$xla.gpu.triton") == expected
+  text = lowered.as_text()
+  assert text.count("__gpu$xla.gpu.triton") == expected
+  assert text.count('name = "decode_norm_prefetch"') == (n_layers if flag.startswith("prefetch") else 0)

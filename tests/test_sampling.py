@@ -18,7 +18,7 @@ from endovla_jax.model import sampling
 from endovla_jax.model.batch import model_batch
 from endovla_jax.model.config import SIBLING_PROJECTIONS, SINGLE_ROW_MATMULS, Qwen2VLConfig
 from endovla_jax.model.hf_io import load_pretrained
-from endovla_jax.model.layers import sibling_inputs, single_row_matmul
+from endovla_jax.model.layers import SEPARATE_SIBLINGS_MIN_ROWS, sibling_inputs, single_row_matmul
 from endovla_jax.model.qwen2vl import graph_def
 from endovla_jax.model.tokenizer import TINY_VOCAB_SIZE, build_tiny_tokenizer, save_tiny_tokenizer
 from endovla_jax.policy import Policy
@@ -99,7 +99,7 @@ def _torch_inputs(collated, image_token_id):
   return out
 
 
-@pytest.mark.parametrize("siblings", SIBLING_PROJECTIONS)
+@pytest.mark.parametrize("siblings", ["xla", "separate"])  # "auto" is one of the two by shape (test below)
 def test_greedy_matches_transformers_generate(checkpoint, model, processor, siblings):
   """A batch of prompts of different lengths and image sizes; with `sibling_projections="separate"` q/k/v and
   gate/up of the prefill and of the batched decode steps read their input through an optimization barrier."""
@@ -209,6 +209,10 @@ def test_separate_sibling_inputs_give_the_same_values_and_gradients():
     np.testing.assert_allclose(np.asarray(grad), np.asarray(jax.grad(swiglu)(x, "xla")), rtol=1e-5, atol=1e-5)
   assert "optimization_barrier" in jax.jit(swiglu, static_argnums=1).lower(x, "separate").as_text()
   assert "optimization_barrier" not in jax.jit(swiglu, static_argnums=1).lower(x[:1, :1], "separate").as_text()
+  # "auto": merged below SEPARATE_SIBLINGS_MIN_ROWS rows (batched decode), apart from there on (prefill).
+  for rows, barrier in ((SEPARATE_SIBLINGS_MIN_ROWS - 1, False), (SEPARATE_SIBLINGS_MIN_ROWS, True)):
+    x_rows = jnp.ones((1, rows, 8), jnp.float32)
+    assert ("optimization_barrier" in jax.jit(swiglu, static_argnums=1).lower(x_rows, "auto").as_text()) == barrier
   with pytest.raises(ValueError, match="'apart'"):
     sibling_inputs(x, 2, "apart")
 

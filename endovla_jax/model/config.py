@@ -18,7 +18,7 @@ ATTENTION_IMPLS = ("xla", "cudnn")
 # with XLA's MLP GEMMs; "auto" picks by backend and dtype when traced (decode_kernels.resolve).
 DECODE_KERNELS = ("auto", "xla", "pallas", "pallas_attention")
 SINGLE_ROW_MATMULS = ("plain", "rows2", "rows2_opaque")  # how Linear multiplies one row: layers.single_row_matmul
-SIBLING_PROJECTIONS = ("xla", "separate")  # q/k/v and gate/up on one multi-row input: layers.sibling_inputs
+SIBLING_PROJECTIONS = ("auto", "xla", "separate")  # q/k/v and gate/up on one multi-row input: layers.sibling_inputs
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
 
@@ -101,8 +101,9 @@ class Qwen2VLConfig:
   single_row_matmul: str = "rows2"
   # The decoder's projections that read one multi-row input (q/k/v, gate/up; prefill, training, batched decode):
   # SIBLING_PROJECTIONS. "xla" lets XLA's dot merger run them as one GEMM over their concatenated weights,
-  # "separate" keeps each its own GEMM (layers.sibling_inputs).
-  sibling_projections: str = "xla"
+  # "separate" keeps each its own GEMM, "auto" = "separate" from layers.SEPARATE_SIBLINGS_MIN_ROWS rows on
+  # (the batch-1 prefill's merged gate/up GEMM is 2x slower on an H100), else "xla" (layers.sibling_inputs).
+  sibling_projections: str = "auto"
   # A decode step of one row (batch 1, the real-time policy): "xla", "pallas" = 7 fused kernels per decoder layer
   # (endovla_jax/model/decode_kernels.py; Triton on a GPU, interpreted elsewhere), "pallas_attention" = those
   # for the norms and the attention block, XLA's GEMMs for the MLP, or "auto" = "pallas_attention" on a GPU for a

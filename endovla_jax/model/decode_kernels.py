@@ -38,11 +38,11 @@ against XLA's 1.985 (same greedy token); end to end 22.6 vs 20.7 frames/s at bat
 two-row MLP). Handing XLA's MLP two rows (`XLA_MLP_TWO_ROWS`, session 17) measured slower (1.742 ms; within the
 ~0.05 ms drift between runs seen in session 36), so it is off. Session 36 (H100): 23.8 frames/s at 1 x 20 with
 "auto"; in the sampler the small kernels take 2-3x their time alone (norm 4.7 vs 1.97 us, attend 5.7 vs 0.90), so
-each now issues its independent loads before its reductions (`EARLY_LOADS`, not yet timed on a GPU); `swiglu`
-streams at 57% of HBM bandwidth against XLA's gate+up GEMV at 78%, so "pallas" can run its MLP as two split-K
-GEMVs instead (`SPLIT_K_MLP`, off until timed: gate/up as `gemv_partials`, then `swiglu_gemv_partials`, whose two
-partials let the next input norm fold into its q/k/v GEMV: 6 kernels per layer). benchmarks/RESULTS.md has the
-figures.
+each issues its independent loads before its reductions (`EARLY_LOADS`; session 37: no effect, the wait moves to
+the next kernel); `swiglu` streams at 57% of HBM bandwidth against XLA's gate+up GEMV at 78%, so "pallas" can run
+its MLP as two split-K GEMVs instead (`SPLIT_K_MLP`: gate/up as `gemv_partials`, then `swiglu_gemv_partials`,
+whose two partials let the next input norm fold into its q/k/v GEMV: 6 kernels per layer; session 37: slower,
+2.48 vs 2.11 ms per step, so off). benchmarks/RESULTS.md has the figures.
 """
 
 from __future__ import annotations
@@ -83,11 +83,18 @@ EARLY_LOADS = True
 # per SM of an H100, so a third of the SMs run a third wave; 2 splits give 560), then the down GEMV, which sums
 # those partials and applies SwiGLU as it reads its rows, in at most DOWN_MAX_SPLITS splits of DOWN_BN columns so
 # that the next layer's input norm folds into its q/k/v GEMV (one kernel less per layer). Read at trace time
-# (decode_step.py NAME+splitk sets it).
+# (decode_step.py NAME+splitk sets it). Off: on an H100 its two GEMVs take 22.7 + 29.7 us against XLA's 20.9 + 11.5.
 SPLIT_K_MLP = False
 DOWN_BN = 16
 DOWN_MAX_SPLITS = 2
 _MIN_TILE_ROWS = 32  # rows a split-K program streams per tile (fewer: too little in flight per load)
+# The post-attention norm is one program waiting on loads (~3.8 us in the 2B step on an H100, session 36) while the
+# other SMs idle and HBM is quiet; the MLP after it streams its weights at full bandwidth. With PREFETCH_MLP_ROWS > 0
+# the norm kernel gets PREFETCH_PROGRAMS more programs that read the first PREFETCH_MLP_ROWS rows of gate and up
+# (and discard them), so part of the MLP's weights is in the 50 MB L2 when its GEMV starts. Off until timed; read
+# at trace time (decode_step.py NAME+prefetchN sets it to N).
+PREFETCH_MLP_ROWS = 0
+PREFETCH_PROGRAMS = 128
 # None: Pallas' interpreter unless the default backend is a GPU. False forces the Triton lowering (to lower for a
 # GPU from a CPU-only machine, e.g. `jit(...).trace(...).lower(lowering_platforms=("cuda",))`).
 INTERPRET: bool | None = None
@@ -265,6 +272,51 @@ def residual_rmsnorm(x_d: Array, parts_sd: Array | None, weight_d: Array, eps: f
   out = (jax.ShapeDtypeStruct(x_d.shape, x_d.dtype),
          jax.ShapeDtypeStruct(((2,) if two_rows else ()) + x_d.shape, x_d.dtype))
   return _call(kernel, out, (1,), n_in=len(args), name="decode_norm")(*args)
+
+
+def _touch_rows(p, weight_refs, touched_ref, rows_per_program: int):
+  """Program p reads rows [p * r, (p + 1) * r) of each (K, N) weight, whole width (so they are in L2 for a later
+  kernel), and stores their sum (something the loads feed, so the compiler keeps them)."""
+  rows = pl.ds(pl.multiple_of(p * rows_per_program, rows_per_program), rows_per_program)
+  total = jnp.zeros((), F32)
+  for ref in weight_refs:
+    block = _pow2_divisor(ref.shape[1], 512)
+
+    def add(c, acc, ref=ref, block=block):
+      return acc + ref[rows, pl.ds(pl.multiple_of(c * block, block), block)].astype(F32)
+
+    acc = jax.lax.fori_loop(0, ref.shape[1] // block, add, jnp.zeros((rows_per_program, block), F32))
+    total = total + jnp.sum(acc)
+  touched_ref[p] = total
+
+
+def _norm_touch_kernel(*refs, n_norm_in: int, n_touch: int, rows_per_program: int, **norm_kw):
+  norm_in, touch_in = refs[:n_norm_in], refs[n_norm_in:n_norm_in + n_touch]
+  x_out_ref, h_out_ref, touched_ref = refs[n_norm_in + n_touch:]
+  p = pl.program_id(0)
+  pl.when(p == 0)(lambda: _norm_kernel(*norm_in, x_out_ref, h_out_ref, **norm_kw))
+  pl.when(p > 0)(lambda: _touch_rows(p - 1, touch_in, touched_ref, rows_per_program))
+
+
+def residual_rmsnorm_touching(x_d: Array, parts_sd: Array | None, weight_d: Array, eps: float,
+                              touch_kn: tuple[Array, ...], rows: int, *, programs: int = 128,
+                              two_rows: bool = False) -> tuple[Array, Array, Array]:
+  """`residual_rmsnorm` in program 0, while `programs` more programs read the first `rows` rows of each weight in
+  `touch_kn` (K, N) into L2 (see PREFETCH_MLP_ROWS). Returns (x, h, touched (programs,)): touched[p] is the sum of
+  the rows program p read, over all the weights."""
+  if rows % programs or rows > min(w.shape[0] for w in touch_kn):
+    raise ValueError(f"prefetch: {rows} rows is not a multiple of {programs} programs within the weights' "
+                     f"{min(w.shape[0] for w in touch_kn)} rows")
+  _check_pow2("prefetch: rows per program", rows // programs)
+  norm = _NormSpec.of(x_d, parts_sd, eps)
+  args = norm.inputs(x_d, parts_sd, weight_d)
+  kernel = functools.partial(_norm_touch_kernel, n_norm_in=len(args), n_touch=len(touch_kn),
+                             rows_per_program=rows // programs, norm=norm, two_rows=two_rows, early=EARLY_LOADS)
+  out = (jax.ShapeDtypeStruct(x_d.shape, x_d.dtype),
+         jax.ShapeDtypeStruct(((2,) if two_rows else ()) + x_d.shape, x_d.dtype),
+         jax.ShapeDtypeStruct((programs,), F32))
+  return _call(kernel, out, (1 + programs,), n_in=len(args) + len(touch_kn), name="decode_norm_prefetch")(
+      *args, *touch_kn)
 
 
 # --- gemv: split-K partials of one row times one or more matrices ----------------------------------------------
@@ -575,7 +627,13 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
         layer=i, n_heads=n)
     parts = o_proj_partials(o, top, total, w(attn.o_proj), dtype=dtype)
     norm = layer.post_attention_layernorm
-    x_d, h_d = residual_rmsnorm(x_d, parts, norm.weight[...], norm.eps, two_rows=xla_mlp and XLA_MLP_TWO_ROWS)
+    two_rows = xla_mlp and XLA_MLP_TWO_ROWS
+    if PREFETCH_MLP_ROWS:
+      x_d, h_d, _ = residual_rmsnorm_touching(x_d, parts, norm.weight[...], norm.eps,
+                                              (w(mlp.gate_proj), w(mlp.up_proj)), PREFETCH_MLP_ROWS,
+                                              programs=PREFETCH_PROGRAMS, two_rows=two_rows)
+    else:
+      x_d, h_d = residual_rmsnorm(x_d, parts, norm.weight[...], norm.eps, two_rows=two_rows)
     if not xla_mlp and SPLIT_K_MLP:
       gate, up, down = w(mlp.gate_proj), w(mlp.up_proj), w(mlp.down_proj)
       gate_up = gemv_partials(h_d, (gate, up), gemv_plan(gate.shape[0], 2 * gate.shape[1], target=2 * TARGET_PROGRAMS))

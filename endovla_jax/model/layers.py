@@ -63,6 +63,12 @@ def single_row_matmul(x: Array, w: Array, form: str) -> Array:
   return (x_2i @ w)[0].reshape(*x.shape[:-1], w.shape[-1])
 
 
+# "auto" keeps projections of fewer rows mergeable. H100, 2B gate + up (`prefill_forms.py --parts siblings`, session
+# 37): merged vs separate 68 vs 92 us at 64 rows, 174 vs 82 at 327 (the batch-1 prefill), 239 vs 229 at 1308, equal
+# from 5232 rows on.
+SEPARATE_SIBLINGS_MIN_ROWS = 256
+
+
 def sibling_inputs(x: Array, n: int, form: str) -> tuple[Array, ...]:
   """x once for each of `n` projections that read it (q/k/v, gate/up), as `form` (`Qwen2VLConfig.sibling_projections`):
     xla       the same array n times. XLA's dot merger may then run the n dots as one GEMM over their concatenated
@@ -70,10 +76,12 @@ def sibling_inputs(x: Array, n: int, form: str) -> tuple[Array, ...]:
               (benchmarks/RESULTS.md, session 36), and where cuBLAS runs such a GEMM the concatenation is a copy.
     separate  the n outputs of one optimization barrier: distinct values, so each dot stays its own GEMM (no copy
               is made). One-row inputs (batch-1 decode) are returned as under "xla".
+    auto      "separate" for inputs of at least SEPARATE_SIBLINGS_MIN_ROWS rows (a static shape), else "xla".
   """
   if form not in SIBLING_PROJECTIONS:
     raise ValueError(f"sibling projections form {form!r}; expected one of {SIBLING_PROJECTIONS}")
-  if form == "xla" or math.prod(x.shape[:-1]) == 1:
+  rows = math.prod(x.shape[:-1])
+  if form == "xla" or rows == 1 or (form == "auto" and rows < SEPARATE_SIBLINGS_MIN_ROWS):
     return (x,) * n
   return tuple(jax.lax.optimization_barrier((x,) * n))
 

@@ -53,7 +53,7 @@ def attend(q_btnk: Array, k_bsmk: Array, v_bsmk: Array, allowed_bts: Array, impl
 class Attention(nnx.Module):
 
   def __init__(self, cfg: TextConfig, *, dtype, param_dtype, rngs: nnx.Rngs, attention: str = "xla",
-               single_row: str = "plain", siblings: str = "xla"):
+               single_row: str = "plain", siblings: str = "auto"):
     d, hd = cfg.hidden_size, cfg.head_dim
     self.attention = attention
     self.siblings = siblings
@@ -80,7 +80,7 @@ class Attention(nnx.Module):
 class Mlp(nnx.Module):
 
   def __init__(self, cfg: TextConfig, *, dtype, param_dtype, rngs: nnx.Rngs, single_row: str = "plain",
-               siblings: str = "xla"):
+               siblings: str = "auto"):
     kw = dict(use_bias=False, dtype=dtype, param_dtype=param_dtype, rngs=rngs, single_row=single_row)
     self.siblings = siblings
     self.gate_proj = Linear(cfg.hidden_size, cfg.intermediate_size, **kw)
@@ -96,7 +96,7 @@ class Mlp(nnx.Module):
 class DecoderLayer(nnx.Module):
 
   def __init__(self, cfg: TextConfig, *, dtype, param_dtype, rngs: nnx.Rngs, attention: str = "xla",
-               single_row: str = "plain", siblings: str = "xla"):
+               single_row: str = "plain", siblings: str = "auto"):
     self.input_layernorm = RMSNorm(cfg.hidden_size, eps=cfg.rms_norm_eps, param_dtype=param_dtype)
     self.post_attention_layernorm = RMSNorm(cfg.hidden_size, eps=cfg.rms_norm_eps, param_dtype=param_dtype)
     self.self_attn = Attention(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=attention,
@@ -109,7 +109,7 @@ class TextModel(nnx.Module):
 
   def __init__(self, cfg: TextConfig, *, dtype=jnp.float32, param_dtype=jnp.float32, rngs: nnx.Rngs,
                attention: str = "xla", single_row: str = "plain", decode_kernels: str = "auto",
-               sibling_projections: str = "xla"):
+               sibling_projections: str = "auto"):
     """`single_row`: how the projections multiply a one-row input (`Qwen2VLConfig.single_row_matmul`);
     `decode_kernels`: how a one-row decode step runs (`Qwen2VLConfig.decode_kernels`); `sibling_projections`:
     whether q/k/v and gate/up may run as one GEMM each (`Qwen2VLConfig.sibling_projections`)."""
