@@ -240,8 +240,9 @@ def main(argv: list[str] | None = None) -> None:
                        "independent loads in program order, after its reductions (decode_kernels.EARLY_LOADS off), "
                        "+splitk: pallas's MLP as two split-K GEMVs (decode_kernels.SPLIT_K_MLP on), +prefetchN: the "
                        "post-attention norm's extra programs read gate's and up's first N rows into L2 "
-                       "(decode_kernels.PREFETCH_MLP_ROWS = N), e.g. pallas_attention@96+norm+rows2, "
-                       "pallas@512+splitk, pallas_attention+prefetch256; xla is the reference")
+                       "(decode_kernels.PREFETCH_MLP_ROWS = N), +prefetcho: attend's extra programs read o_proj's "
+                       "weight (decode_kernels.PREFETCH_O_PROJ), e.g. pallas_attention@96+norm+rows2, "
+                       "pallas@512+splitk, pallas_attention+prefetcho+prefetch256; xla is the reference")
   ap.add_argument("--step-trace", action="store_true", help="per-kernel device time of each variant's decode step")
   ap.add_argument("--no-sweep", action="store_true", help="kernels at their default launch parameters only")
   ap.add_argument("--no-kernels", action="store_true", help="skip the per-kernel trace of the kernels alone")
@@ -256,7 +257,7 @@ def main(argv: list[str] | None = None) -> None:
   variants = ["xla"] + [v for v in args.variants.split(",") if v != "xla"]
   default_target = dk.TARGET_PROGRAMS
   module_flags = (dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS, dk.EARLY_LOADS,
-                  dk.SPLIT_K_MLP, dk.PREFETCH_MLP_ROWS)  # restored after each variant
+                  dk.SPLIT_K_MLP, dk.PREFETCH_MLP_ROWS, dk.PREFETCH_O_PROJ)  # restored after each variant
   dev = jax.devices()[0]
   name = getattr(dev, "device_kind", str(dev))
   bandwidth, _ = next((p for k, p in L.DEVICE_PEAKS.items() if k in name), L.DEVICE_PEAKS["H100"])
@@ -271,15 +272,16 @@ def main(argv: list[str] | None = None) -> None:
     for variant in variants:
       spec, *flags = variant.split("+")
       prefetch = [int(f[len("prefetch"):]) for f in flags if f.startswith("prefetch") and f[len("prefetch"):].isdigit()]
-      if set(flags) - {"norm", "rows2", "late", "splitk"} - {f"prefetch{n}" for n in prefetch}:
-        raise SystemExit(f"--variants: {variant!r} has an unknown +flag (norm, rows2, late, splitk, prefetchN)")
+      if set(flags) - {"norm", "rows2", "late", "splitk", "prefetcho"} - {f"prefetch{n}" for n in prefetch}:
+        raise SystemExit(f"--variants: {variant!r} has an unknown +flag (norm, rows2, late, splitk, prefetchN, "
+                         "prefetcho)")
       kernels, _, target = spec.partition("@")
       gd = graph_def(cfg.replace(decode_kernels=kernels))
       one, many = steps_fn(gd, 1), steps_fn(gd, STEPS)
       dk.TARGET_PROGRAMS = int(target or default_target)  # read while the two loops are traced (first calls)
       dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS = "norm" not in flags, "rows2" in flags
       dk.EARLY_LOADS, dk.SPLIT_K_MLP = "late" not in flags, "splitk" in flags
-      dk.PREFETCH_MLP_ROWS = prefetch[0] if prefetch else 0
+      dk.PREFETCH_MLP_ROWS, dk.PREFETCH_O_PROJ = (prefetch[0] if prefetch else 0), "prefetcho" in flags
       try:
         c1, _, logits = one(model[1], cache, tok)
         t1 = median_seconds(lambda: one(model[1], cache, tok))
@@ -293,7 +295,7 @@ def main(argv: list[str] | None = None) -> None:
         continue
       finally:
         (dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS, dk.EARLY_LOADS, dk.SPLIT_K_MLP,
-         dk.PREFETCH_MLP_ROWS) = module_flags
+         dk.PREFETCH_MLP_ROWS, dk.PREFETCH_O_PROJ) = module_flags
       per_step = (tn - t1) / (STEPS - 1)
       print(f"[{size}] {variant}: {STEPS} steps {tn * 1e3:.2f} ms, 1 step {t1 * 1e3:.2f} ms -> "
             f"{per_step * 1e3:.3f} ms per step (floor {floor * 1e3:.3f})", flush=True)

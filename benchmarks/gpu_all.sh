@@ -17,7 +17,7 @@
 #            9: session 36's open questions: early loads in the fused kernels (interleaved rounds), q/k/v and
 #               gate/up merged or apart by row count (prefill_forms.py --parts siblings, sibling_projections)
 #           10: the fused MLP: XLA's GEMV tiles in the step, the split-K Pallas MLP in the step and swept alone
-#           11: the post-attention norm prefetching the MLP's first weight rows into L2 (PREFETCH_MLP_ROWS)
+#           11: latency-bound kernels prefetching the next kernel's weights into L2 (PREFETCH_MLP_ROWS, _O_PROJ)
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -145,12 +145,14 @@ case $part in
     run decode_step_mlp 420 python benchmarks/decode_step.py --sizes 2b --gemm-configs --rounds 3 \
       --variants xla,pallas_attention,pallas,pallas+splitk,pallas@512+splitk --out /tmp/mlp_trace ;;
   11)
-    # Needs no .whl (~300 s). The post-attention norm is one latency-bound program (~3.8 us in the step) while HBM
-    # idles; +prefetchN gives it 128 more programs that read gate's and up's first N rows (N x 35 KB at 2B) into L2
-    # for XLA's gate/up GEMV next (PREFETCH_MLP_ROWS). Does the GEMV get faster by more than the norm gets slower?
-    run decode_step_prefetch 300 python benchmarks/decode_step.py --sizes 2b --no-sweep --no-kernels --rounds 5 \
-      --step-trace --variants pallas_attention,pallas_attention+prefetch128,pallas_attention+prefetch256,\
-pallas_attention+prefetch512 --out /tmp/prefetch_trace ;;
+    # Needs no .whl (~350 s). The post-attention norm is one latency-bound program (~3.8 us in the step) while HBM
+    # idles; +prefetchN gives it 128 more programs that read gate's and up's first ~N rows (N x 35 KB at 2B) into L2
+    # for XLA's gate/up GEMV next (PREFETCH_MLP_ROWS); +prefetcho gives attend (~7 us, latency-bound) 128 programs
+    # that read o_proj's weight (4.7 MB) for the o_proj kernel next (PREFETCH_O_PROJ). Does the next kernel gain
+    # more than the prefetching one loses?
+    run decode_step_prefetch 400 python benchmarks/decode_step.py --sizes 2b --no-sweep --no-kernels --rounds 5 \
+      --step-trace --variants pallas_attention,pallas_attention+prefetch256,pallas_attention+prefetch512,\
+pallas_attention+prefetcho,pallas_attention+prefetcho+prefetch256 --out /tmp/prefetch_trace ;;
   *) echo "part must be 1 to 11"; exit 2 ;;
 esac
 for name in "${names[@]}"; do

@@ -130,24 +130,28 @@ def test_residual_rmsnorm_two_rows_and_partials_in_the_compute_dtype():
 
 def test_norm_with_prefetch_programs_equals_the_norm_and_reads_the_rows():
   """The post-attention norm with programs that read the MLP's first rows into L2 (PREFETCH_MLP_ROWS): the same
-  norm outputs, and each extra program's sum is that of its own rows of gate and up (numpy), so the reads happen."""
+  norm outputs, and each extra program's sum is that of its own rows of each weight (numpy), so the reads happen.
+  The weights are read through `touch_view`'s (K N / W, W) views: 64 x 192 = 12288 = 6 x 2048 elements."""
   rng = np.random.default_rng(5)
   x, w, parts = _rand(rng, 512), _rand(rng, 512), _rand(rng, 2, 512)
-  gate, up = _rand(rng, 64, 192), _rand(rng, 64, 192)  # 192 = 3 x 64 columns: three column blocks a row
+  gate, up = _rand(rng, 64, 192), _rand(rng, 64, 192)
+  gate_v, gate_rows = dk.touch_view(gate, 64, 2)   # all 6 view rows: 3 a program
+  up_v, up_rows = dk.touch_view(up, 40, 2)         # 40 x 192 = 3.75 view rows -> 2 (a multiple of 2 programs)
+  assert gate_v.shape == (6, 2048) and (gate_rows, up_rows) == (6, 2)
+  np.testing.assert_array_equal(np.asarray(gate_v).ravel(), np.asarray(gate).ravel())
   for two_rows in (False, True):
     want = dk.residual_rmsnorm(x, parts, w, 1e-6, two_rows=two_rows)
-    x_new, h, touched = dk.residual_rmsnorm_touching(x, parts, w, 1e-6, (gate, up), 32, programs=16,
-                                                     two_rows=two_rows)
+    x_new, h, touched = dk.residual_rmsnorm_touching(x, parts, w, 1e-6, (gate_v, up_v), (gate_rows, up_rows),
+                                                     programs=2, two_rows=two_rows)
     np.testing.assert_array_equal(_f64(x_new), _f64(want[0]))
     np.testing.assert_array_equal(_f64(h), _f64(want[1]))
-  np.testing.assert_allclose(_f64(touched), (_f64(gate)[:32] + _f64(up)[:32]).reshape(16, 2, 192).sum((1, 2)),
-                             rtol=1e-5, atol=1e-4)
-  with pytest.raises(ValueError, match="not a multiple of 16 programs"):
-    dk.residual_rmsnorm_touching(x, parts, w, 1e-6, (gate, up), 24, programs=16)
-  with pytest.raises(ValueError, match="within the weights' 64 rows"):
-    dk.residual_rmsnorm_touching(x, parts, w, 1e-6, (gate, up), 128, programs=16)
-  with pytest.raises(ValueError, match="rows per program"):
-    dk.residual_rmsnorm_touching(x, parts, w, 1e-6, (gate, up), 48, programs=16)
+  want = _f64(gate).ravel().reshape(2, -1).sum(1) + _f64(up).ravel()[:2 * 2048].reshape(2, -1).sum(1)
+  np.testing.assert_allclose(_f64(touched), want, rtol=1e-5, atol=1e-3)
+  for rows in ((3, 2), (6, 8), (0, 2)):  # not a multiple of the programs, past the view, none
+    with pytest.raises(ValueError, match=f"prefetch: {rows[0] if rows[0] != 6 else rows[1]} rows"):
+      dk.residual_rmsnorm_touching(x, parts, w, 1e-6, (gate_v, up_v), rows, programs=2)
+  with pytest.raises(ValueError, match="1 row counts for 2 weights"):
+    dk.residual_rmsnorm_touching(x, parts, w, 1e-6, (gate_v, up_v), (6,), programs=2)
 
 
 @pytest.mark.parametrize("n_parts", [0, 1])
@@ -216,6 +220,21 @@ def test_attention_kernels_match_numpy_attention():
     p = np.exp(scores - scores.max())
     heads.append((p / p.sum()) @ v_ref[layer, allowed, g])
   np.testing.assert_allclose(out, np.concatenate(heads) @ _f64(wo), rtol=1e-4, atol=1e-4)
+  # With programs reading o_proj's weight into L2 (PREFETCH_O_PROJ): whole grid rows of 2 chunks, so a request of
+  # 3 programs runs 2 and one of 4 runs 4. Wo (128 x 48 = 3 x 2048) has 3 view rows, 0 for each of 4 programs: an
+  # error; as (12, 512), 3 rows a program. The same outputs, and each program's sum is its rows' (numpy).
+  assert dk.attend_touch_programs(slots, 3) == 2 and dk.attend_touch_programs(slots, 4) == 4
+  view = wo.reshape(12, 512)
+  touched_out = dk.attend_chunks(parts, bq, bk, bv, cos, sin, jnp.asarray(valid), jnp.int32(index), k_cache,
+                                 v_cache, layer=layer, n_heads=n, touch_kn=(view,), touch_rows=(12,),
+                                 touch_programs=4)
+  for a, b in zip(touched_out[:5], (k_out, v_out, o, top, total)):
+    np.testing.assert_array_equal(_f64(a), _f64(b))
+  np.testing.assert_allclose(_f64(touched_out[5]), _f64(wo).reshape(4, -1).sum(1), rtol=1e-5, atol=1e-4)
+  with pytest.raises(ValueError, match="expected a positive multiple of 4 programs"):
+    dk.attend_chunks(parts, bq, bk, bv, cos, sin, jnp.asarray(valid), jnp.int32(index), k_cache, v_cache,
+                     layer=layer, n_heads=n, touch_kn=dk.touch_view(wo, n * hd, 4)[:1], touch_rows=(0,),
+                     touch_programs=4)
   with pytest.raises(ValueError, match="not a power of two"):
     dk.residual_rmsnorm(x_d := _rand(rng, 64), _rand(rng, 3, 64), x_d, 1e-6)
   with pytest.raises(ValueError, match="not a multiple"):
@@ -230,7 +249,9 @@ def _tiny(**kw):
 
 @pytest.mark.parametrize("kernels,two_rows,early,split_k,prefetch", [
     ("pallas", True, True, False, 0), ("pallas_attention", True, True, False, 0),
-    ("pallas_attention", False, True, False, 16), ("pallas", False, False, False, 0), ("pallas", False, True, True, 0)])
+    ("pallas_attention", False, True, False, 128), ("pallas", False, False, False, 0),
+    ("pallas", False, True, True, 0)])
+# prefetch: PREFETCH_MLP_ROWS (8 programs), and PREFETCH_O_PROJ on with it
 def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, two_rows, early, split_k, prefetch):
   """From one prefilled cache, two decode steps through the fused kernels (all of them, or the attention block's
   with XLA's MLP, on two rows or on the model's one; independent loads first or in program order; the fused MLP
@@ -239,6 +260,7 @@ def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, two_rows, 
   take 12 splits (padded to 16 partials), 2 with `SPLIT_K_MLP` (the next input norm then folded into the q/k/v
   GEMV with two partials)."""
   monkeypatch.setattr(dk, "PREFETCH_MLP_ROWS", prefetch)
+  monkeypatch.setattr(dk, "PREFETCH_O_PROJ", bool(prefetch))
   monkeypatch.setattr(dk, "PREFETCH_PROGRAMS", 8)
   monkeypatch.setattr(dk, "XLA_MLP_TWO_ROWS", two_rows)
   monkeypatch.setattr(dk, "EARLY_LOADS", early)
@@ -300,17 +322,20 @@ def test_supports_one_row_without_active_lora_only():
     _tiny(decode_kernels="triton")
 
 
-@pytest.mark.parametrize("kernels", ["pallas", "pallas+splitk", "pallas_attention", "auto", "auto+prefetch256"])
+@pytest.mark.parametrize("kernels", ["pallas", "pallas+splitk", "pallas_attention", "auto", "auto+prefetch256",
+                                     "auto+prefetcho"])
 def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   """Lowered for a GPU from this CPU (no compile): every kernel passes Pallas' Triton lowering (power-of-two
   blocks, supported ops) at the real shapes. "auto", traced as if the default backend were a GPU, is
   "pallas_attention" for this bf16 model; "+splitk" is the MLP as two split-K GEMVs (SPLIT_K_MLP); "+prefetch256"
-  the post-attention norm with 128 programs reading gate's and up's first 256 rows (PREFETCH_MLP_ROWS)."""
+  the post-attention norm with 128 programs reading gate's and up's first 256 rows (PREFETCH_MLP_ROWS); "+prefetcho"
+  attend with 128 programs reading o_proj's weight (PREFETCH_O_PROJ)."""
   monkeypatch.setattr(dk, "INTERPRET", False)
   kernels, _, flag = kernels.partition("+")
   split_k = flag == "splitk"
   monkeypatch.setattr(dk, "SPLIT_K_MLP", split_k)
-  monkeypatch.setattr(dk, "PREFETCH_MLP_ROWS", int(flag[len("prefetch"):]) if flag.startswith("prefetch") else 0)
+  monkeypatch.setattr(dk, "PREFETCH_MLP_ROWS", int(flag[len("prefetch"):]) if flag[len("prefetch"):].isdigit() else 0)
+  monkeypatch.setattr(dk, "PREFETCH_O_PROJ", flag == "prefetcho")
   if kernels == "auto":
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
   cfg = model_config.qwen2vl_2b(dtype="bfloat16", param_dtype="bfloat16", decode_kernels=kernels)
@@ -334,4 +359,5 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
     expected = 4 * n_layers + 1
   text = lowered.as_text()
   assert text.count("__gpu$xla.gpu.triton") == expected
-  assert text.count('name = "decode_norm_prefetch"') == (n_layers if flag.startswith("prefetch") else 0)
+  assert text.count('name = "decode_norm_prefetch"') == (n_layers if flag[len("prefetch"):].isdigit() else 0)
+  assert text.count('name = "decode_attend_prefetch"') == (n_layers if flag == "prefetcho" else 0)

@@ -94,6 +94,9 @@ _MIN_TILE_ROWS = 32  # rows a split-K program streams per tile (fewer: too littl
 # (and discard them), so part of the MLP's weights is in the 50 MB L2 when its GEMV starts. Off until timed; read
 # at trace time (decode_step.py NAME+prefetchN sets it to N).
 PREFETCH_MLP_ROWS = 0
+# Likewise attend (~7 us a layer in the step, latency-bound) with extra programs that read all of o_proj's weight,
+# which the next kernel streams (decode_step.py NAME+prefetcho sets it).
+PREFETCH_O_PROJ = False
 PREFETCH_PROGRAMS = 128
 # None: Pallas' interpreter unless the default backend is a GPU. False forces the Triton lowering (to lower for a
 # GPU from a CPU-only machine, e.g. `jit(...).trace(...).lower(lowering_platforms=("cuda",))`).
@@ -274,44 +277,71 @@ def residual_rmsnorm(x_d: Array, parts_sd: Array | None, weight_d: Array, eps: f
   return _call(kernel, out, (1,), n_in=len(args), name="decode_norm")(*args)
 
 
-def _touch_rows(p, weight_refs, touched_ref, rows_per_program: int):
-  """Program p reads rows [p * r, (p + 1) * r) of each (K, N) weight, whole width (so they are in L2 for a later
-  kernel), and stores their sum (something the loads feed, so the compiler keeps them)."""
-  rows = pl.ds(pl.multiple_of(p * rows_per_program, rows_per_program), rows_per_program)
+@dataclasses.dataclass(frozen=True)
+class _TouchPlan:
+  """Extra programs of a latency-bound kernel that read the first rows[w] rows of each (R, W) weight view w into
+  L2 for a later kernel (`touch_view`): program p reads rows [p * r, (p + 1) * r), r = rows[w] / programs."""
+  rows: tuple[int, ...]
+  programs: int
+
+  @staticmethod
+  def of(views: tuple[Array, ...], rows: tuple[int, ...], programs: int) -> _TouchPlan:
+    if len(rows) != len(views):
+      raise ValueError(f"prefetch: {len(rows)} row counts for {len(views)} weights")
+    for w, r in zip(views, rows):
+      if r <= 0 or r % programs or r > w.shape[0]:
+        raise ValueError(f"prefetch: {r} rows of a {w.shape} weight view; expected a positive multiple of "
+                         f"{programs} programs within its {w.shape[0]} rows")
+    return _TouchPlan(tuple(rows), programs)
+
+
+def touch_view(w_kn: Array, rows: int, programs: int) -> tuple[Array, int]:
+  """A (K, N) weight as the row-major (K N / W, W) view the prefetch programs read (W: the largest power of two
+  <= 2048 dividing K N, so every tile is a power of two wide whatever N is; a reshape XLA makes without a copy),
+  and how many of its rows hold the weight's first `rows` rows, rounded down to a multiple of 4 x `programs` (tiles
+  of 4 rows, `_touch_rows`) where that leaves any, else of `programs`."""
+  width = _pow2_divisor(w_kn.size, 2048)
+  view_rows = rows * w_kn.shape[1] // width
+  return w_kn.reshape(-1, width), (view_rows // (4 * programs) * 4 or view_rows // programs) * programs
+
+
+def _touch_rows(p, view_refs, touched_ref, plan: _TouchPlan):
+  """Program p's rows of each weight view (`_TouchPlan`), summed into touched[p] (a store the loads feed, so the
+  compiler keeps them): per view a loop over tiles of up to 4 rows (16 KB at W = 2048), whose loads Triton
+  pipelines over its stages."""
   total = jnp.zeros((), F32)
-  for ref in weight_refs:
-    block = _pow2_divisor(ref.shape[1], 512)
+  for ref, rows in zip(view_refs, plan.rows):
+    per_program = rows // plan.programs
+    tile_rows = _pow2_divisor(per_program, 4)
 
-    def add(c, acc, ref=ref, block=block):
-      return acc + ref[rows, pl.ds(pl.multiple_of(c * block, block), block)].astype(F32)
+    def add(t, acc, ref=ref, per_program=per_program, tile_rows=tile_rows):
+      return acc + ref[pl.ds(p * per_program + t * tile_rows, tile_rows), :].astype(F32)
 
-    acc = jax.lax.fori_loop(0, ref.shape[1] // block, add, jnp.zeros((rows_per_program, block), F32))
+    acc = jax.lax.fori_loop(0, per_program // tile_rows, add, jnp.zeros((tile_rows, ref.shape[1]), F32))
     total = total + jnp.sum(acc)
   touched_ref[p] = total
 
 
-def _norm_touch_kernel(*refs, n_norm_in: int, n_touch: int, rows_per_program: int, **norm_kw):
+def _norm_touch_kernel(*refs, n_norm_in: int, touch: _TouchPlan, **norm_kw):
+  n_touch = len(touch.rows)
   norm_in, touch_in = refs[:n_norm_in], refs[n_norm_in:n_norm_in + n_touch]
   x_out_ref, h_out_ref, touched_ref = refs[n_norm_in + n_touch:]
   p = pl.program_id(0)
   pl.when(p == 0)(lambda: _norm_kernel(*norm_in, x_out_ref, h_out_ref, **norm_kw))
-  pl.when(p > 0)(lambda: _touch_rows(p - 1, touch_in, touched_ref, rows_per_program))
+  pl.when(p > 0)(lambda: _touch_rows(p - 1, touch_in, touched_ref, touch))
 
 
 def residual_rmsnorm_touching(x_d: Array, parts_sd: Array | None, weight_d: Array, eps: float,
-                              touch_kn: tuple[Array, ...], rows: int, *, programs: int = 128,
+                              touch_kn: tuple[Array, ...], rows: tuple[int, ...], *, programs: int = 128,
                               two_rows: bool = False) -> tuple[Array, Array, Array]:
-  """`residual_rmsnorm` in program 0, while `programs` more programs read the first `rows` rows of each weight in
+  """`residual_rmsnorm` in program 0, while `programs` more programs read the first rows[w] rows of each weight w in
   `touch_kn` (K, N) into L2 (see PREFETCH_MLP_ROWS). Returns (x, h, touched (programs,)): touched[p] is the sum of
   the rows program p read, over all the weights."""
-  if rows % programs or rows > min(w.shape[0] for w in touch_kn):
-    raise ValueError(f"prefetch: {rows} rows is not a multiple of {programs} programs within the weights' "
-                     f"{min(w.shape[0] for w in touch_kn)} rows")
-  _check_pow2("prefetch: rows per program", rows // programs)
+  touch = _TouchPlan.of(touch_kn, rows, programs)
   norm = _NormSpec.of(x_d, parts_sd, eps)
   args = norm.inputs(x_d, parts_sd, weight_d)
-  kernel = functools.partial(_norm_touch_kernel, n_norm_in=len(args), n_touch=len(touch_kn),
-                             rows_per_program=rows // programs, norm=norm, two_rows=two_rows, early=EARLY_LOADS)
+  kernel = functools.partial(_norm_touch_kernel, n_norm_in=len(args), touch=touch, norm=norm, two_rows=two_rows,
+                             early=EARLY_LOADS)
   out = (jax.ShapeDtypeStruct(x_d.shape, x_d.dtype),
          jax.ShapeDtypeStruct(((2,) if two_rows else ()) + x_d.shape, x_d.dtype),
          jax.ShapeDtypeStruct((programs,), F32))
@@ -459,12 +489,13 @@ def swiglu(x_k: Array, gate_kn: Array, up_kn: Array, *, bn: int = 64, warps: int
 
 def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_ref, index_ref, k_ref, v_ref,
                    k_out_ref, v_out_ref, o_ref, max_ref, sum_ref, *, layer: int, n_heads: int, group: int,
-                   scale: float, early: bool):
+                   scale: float, early: bool, program=None):
   # One program per (query head, chunk): every load of a program is independent of the others, so they are all in
   # flight at once (a program looping over its KV head's query group was latency-bound: 16 us per layer on an H100).
   # k_out_ref / v_out_ref alias k_ref / v_ref (one buffer on a GPU): the chunk is read through the inputs, the new
   # token's row written through the outputs by the group's first head; no program reads the slot another writes.
-  h, c = pl.program_id(0), pl.program_id(1)
+  # `program`: (head, chunk) read by a caller outside its `pl.when` (interpret mode cannot read them inside one).
+  h, c = program if program is not None else (pl.program_id(0), pl.program_id(1))
   g, i = h // group, h % group
   m = k_ref.shape[2]
   half = k_ref.shape[3] // 2
@@ -534,15 +565,32 @@ def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_re
     sum_ref[g, i, c] = jnp.sum(p)
 
 
+def _attend_touch_kernel(*refs, n_heads: int, chunks: int, touch: _TouchPlan, **attend_kw):
+  n_in, n_touch = 10, len(touch.rows)  # attend's ten inputs, then the weights to touch; its five outputs, touched
+  attend_refs = refs[:n_in] + refs[n_in + n_touch:-1]
+  h, c = pl.program_id(0), pl.program_id(1)
+  pl.when(h < n_heads)(lambda: _attend_kernel(*attend_refs, n_heads=n_heads, program=(h, c), **attend_kw))
+  pl.when(h >= n_heads)(lambda: _touch_rows((h - n_heads) * chunks + c, refs[n_in:n_in + n_touch], refs[-1], touch))
+
+
+def attend_touch_programs(cache_slots: int, programs: int) -> int:
+  """Prefetch programs `attend_chunks` runs for a request of `programs`: whole rows of its (heads, chunks) grid."""
+  chunks = pl.next_power_of_2(cache_slots // ATTEND_CHUNK)
+  return max(1, programs // chunks) * chunks
+
+
 def attend_chunks(parts_shk: Array, bias_q: Array, bias_k: Array, bias_v: Array, cos_k: Array, sin_k: Array,
-                  valid_s: Array, index: Array, k_cache: Array, v_cache: Array, *, layer: int, n_heads: int
-                  ) -> tuple[Array, Array, Array, Array, Array]:
+                  valid_s: Array, index: Array, k_cache: Array, v_cache: Array, *, layer: int, n_heads: int,
+                  touch_kn: tuple[Array, ...] = (), touch_rows: tuple[int, ...] = (), touch_programs: int = 128
+                  ) -> tuple[Array, ...]:
   """q/k/v from the summed partials (splits, n + 2 m heads, head_dim) plus biases ((heads, head_dim) each),
   rotary with cos/sin (head_dim,) of the new position, the new k/v written at slot `index` of `layer` in the
   caches (L, S, m, head_dim) (aliased: updated in place), and attention of each query head over each chunk of
   ATTEND_CHUNK slots (those valid and <= index). Returns (k_cache, v_cache, o (m, group, C, head_dim)
   unnormalised weighted values, max (m, group, C), sum (m, group, C)) per chunk for `o_proj_partials`, with C the
-  chunk count rounded up to a power of two (padding chunks weigh 0)."""
+  chunk count rounded up to a power of two (padding chunks weigh 0). With `touch_kn`, more programs (whole rows of
+  the grid: `touch_programs` rounded to a multiple of C) read the first touch_rows[w] rows of each weight w into
+  L2 meanwhile (PREFETCH_O_PROJ), and a sixth output holds their sums (`residual_rmsnorm_touching`)."""
   n_parts, _, hd = parts_shk.shape
   n_layers, s_max, m, _ = k_cache.shape
   if s_max % ATTEND_CHUNK:
@@ -556,7 +604,16 @@ def attend_chunks(parts_shk: Array, bias_q: Array, bias_k: Array, bias_v: Array,
          jax.ShapeDtypeStruct((m, group, chunks), F32))
   args = (parts_shk, bias_q, bias_k, bias_v, cos_k.astype(F32), sin_k.astype(F32), valid_s.astype(jnp.int32),
           jnp.reshape(index, (1,)).astype(jnp.int32), k_cache, v_cache)
-  return _call(kernel, out, (n_heads, chunks), n_in=len(args), aliases={8: 0, 9: 1}, name="decode_attend")(*args)
+  if not touch_kn:
+    return _call(kernel, out, (n_heads, chunks), n_in=len(args), aliases={8: 0, 9: 1}, name="decode_attend")(*args)
+  programs = attend_touch_programs(s_max, touch_programs)
+  extra = programs // chunks
+  touch = _TouchPlan.of(touch_kn, touch_rows, programs)
+  kernel = functools.partial(_attend_touch_kernel, chunks=chunks, touch=touch, layer=layer, n_heads=n_heads,
+                             group=group, scale=hd ** -0.5, early=EARLY_LOADS)
+  out = out + (jax.ShapeDtypeStruct((touch.programs,), F32),)
+  return _call(kernel, out, (n_heads + extra, chunks), n_in=len(args) + len(touch_kn), aliases={8: 0, 9: 1},
+               name="decode_attend_prefetch")(*args, *touch_kn)
 
 
 # --- o_proj: combine the chunks, then @ Wo as split-K partials ------------------------------------------------
@@ -622,16 +679,23 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
       x_d, h_d = residual_rmsnorm(x_d, parts, norm.weight[...], norm.eps)
       qkv = gemv_partials(h_d, qkv_w)
     biases = [lin.bias[...].astype(dtype).reshape(-1, hd) for lin in (attn.q_proj, attn.k_proj, attn.v_proj)]
+    o_w = w(attn.o_proj)
+    touch = {}
+    if PREFETCH_O_PROJ:
+      programs = attend_touch_programs(k_cache.shape[1], PREFETCH_PROGRAMS)
+      view, rows = touch_view(o_w, o_w.shape[0], programs)
+      touch = dict(touch_kn=(view,), touch_rows=(rows,), touch_programs=programs)
     k_cache, v_cache, o, top, total = attend_chunks(
         qkv.reshape(qkv.shape[0], n + 2 * m, hd), *biases, cos_k, sin_k, valid_s, index, k_cache, v_cache,
-        layer=i, n_heads=n)
-    parts = o_proj_partials(o, top, total, w(attn.o_proj), dtype=dtype)
+        layer=i, n_heads=n, **touch)[:5]
+    parts = o_proj_partials(o, top, total, o_w, dtype=dtype)
     norm = layer.post_attention_layernorm
     two_rows = xla_mlp and XLA_MLP_TWO_ROWS
     if PREFETCH_MLP_ROWS:
-      x_d, h_d, _ = residual_rmsnorm_touching(x_d, parts, norm.weight[...], norm.eps,
-                                              (w(mlp.gate_proj), w(mlp.up_proj)), PREFETCH_MLP_ROWS,
-                                              programs=PREFETCH_PROGRAMS, two_rows=two_rows)
+      (gate, gate_rows), (up, up_rows) = (touch_view(w(lin), PREFETCH_MLP_ROWS, PREFETCH_PROGRAMS)
+                                          for lin in (mlp.gate_proj, mlp.up_proj))
+      x_d, h_d, _ = residual_rmsnorm_touching(x_d, parts, norm.weight[...], norm.eps, (gate, up),
+                                              (gate_rows, up_rows), programs=PREFETCH_PROGRAMS, two_rows=two_rows)
     else:
       x_d, h_d = residual_rmsnorm(x_d, parts, norm.weight[...], norm.eps, two_rows=two_rows)
     if not xla_mlp and SPLIT_K_MLP:
