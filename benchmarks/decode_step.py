@@ -128,8 +128,7 @@ def kernel_cases(cfg, sweep: bool):
       cases.append((kernel, label, nbytes, thunk))
 
   mlp_out, ones_d = jax.random.normal(next(keys), (1, d), jnp.float32), jnp.ones((d,), dtype)
-  gemvs = (("qkv", x_d, (n * hd, m * hd, m * hd), qkv_w), ("down", act_i, (d,), down_w),
-           ("gate_up", x_d, (inter, inter), gate_up_w))  # gate_up: the split-K MLP's first GEMV (SPLIT_K_MLP)
+  gemvs = (("qkv", x_d, (n * hd, m * hd, m * hd), qkv_w), ("down", act_i, (d,), down_w))
   for (name, x, cols, weights), bn, target, (warps, stages) in itertools.product(gemvs, bn_list, target_list, launch):
     plan = dk.gemv_plan(x.shape[0], sum(cols), bn=min(bn, min(cols)), target=target)
     fn = jax.jit(lambda x, ws, plan=plan, w_=warps, s_=stages: dk.gemv_partials(x, ws, plan, warps=w_, stages=s_))
@@ -143,16 +142,6 @@ def kernel_cases(cfg, sweep: bool):
     fn = jax.jit(lambda x, wg, wu, b=bn, w_=warps, s_=stages: dk.swiglu(x, wg, wu, bn=b, warps=w_, stages=s_))
     add("swiglu", f"bn {bn} warps {warps} stages {stages}", 2 * d * inter * 2,
         lambda fn=fn: fn(x_d, *next(gate_up_w)))
-  # The split-K MLP's down GEMV: SwiGLU of [gate | up] partials (two here) as it reads its rows; few splits (the
-  # next input norm folds into q/k/v only for <= 2 partials), so narrow column blocks for enough programs.
-  gate_up_parts = jax.random.normal(next(keys), (2, 2 * inter), jnp.float32)
-  down_bns, down_splits = ((16, 32, 64), (1, 2, 4)) if sweep else ((dk.DOWN_BN,), (dk.DOWN_MAX_SPLITS,))
-  for bn, max_splits, (warps, stages) in itertools.product(down_bns, down_splits, launch):
-    plan = dk.gemv_plan(inter, d, bn=bn, max_splits=max_splits)
-    fn = jax.jit(lambda p, ws, plan=plan, w_=warps, s_=stages: dk.swiglu_gemv_partials(
-        p, ws, dtype, plan, warps=w_, stages=s_))
-    add("swiglu+gemv down", f"bn {plan.bn} splits {plan.splits} bk {plan.bk} warps {warps} stages {stages}",
-        inter * d * 2, lambda fn=fn: fn(gate_up_parts, next(down_w)))
   slots = dk.cache_length(PROMPT + STEPS)
   chunks = pl.next_power_of_2(slots // dk.ATTEND_CHUNK)
   o = jax.random.normal(next(keys), (m, n // m, chunks, hd), jnp.float32)
@@ -238,11 +227,11 @@ def main(argv: list[str] | None = None) -> None:
                        "norm as its own kernel (decode_kernels.FOLD_INPUT_NORM off), +rows2: pallas_attention's XLA "
                        "MLP on two rows, the second zeros (decode_kernels.XLA_MLP_TWO_ROWS on), +late: each kernel's "
                        "independent loads in program order, after its reductions (decode_kernels.EARLY_LOADS off), "
-                       "+splitk: pallas's MLP as two split-K GEMVs (decode_kernels.SPLIT_K_MLP on), +prefetchN: the "
+                       "+prefetchN: the "
                        "post-attention norm's extra programs read gate's and up's first N rows into L2 "
                        "(decode_kernels.PREFETCH_MLP_ROWS = N), +prefetcho: attend's extra programs read o_proj's "
                        "weight (decode_kernels.PREFETCH_O_PROJ), e.g. pallas_attention@96+norm+rows2, "
-                       "pallas@512+splitk, pallas_attention+prefetcho+prefetch256; xla is the reference")
+                       "pallas_attention+prefetcho+prefetch256; xla is the reference")
   ap.add_argument("--step-trace", action="store_true", help="per-kernel device time of each variant's decode step")
   ap.add_argument("--no-sweep", action="store_true", help="kernels at their default launch parameters only")
   ap.add_argument("--no-kernels", action="store_true", help="skip the per-kernel trace of the kernels alone")
@@ -257,7 +246,7 @@ def main(argv: list[str] | None = None) -> None:
   variants = ["xla"] + [v for v in args.variants.split(",") if v != "xla"]
   default_target = dk.TARGET_PROGRAMS
   module_flags = (dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS, dk.EARLY_LOADS,
-                  dk.SPLIT_K_MLP, dk.PREFETCH_MLP_ROWS, dk.PREFETCH_O_PROJ)  # restored after each variant
+                  dk.PREFETCH_MLP_ROWS, dk.PREFETCH_O_PROJ)  # restored after each variant
   dev = jax.devices()[0]
   name = getattr(dev, "device_kind", str(dev))
   bandwidth, _ = next((p for k, p in L.DEVICE_PEAKS.items() if k in name), L.DEVICE_PEAKS["H100"])
@@ -272,15 +261,14 @@ def main(argv: list[str] | None = None) -> None:
     for variant in variants:
       spec, *flags = variant.split("+")
       prefetch = [int(f[len("prefetch"):]) for f in flags if f.startswith("prefetch") and f[len("prefetch"):].isdigit()]
-      if set(flags) - {"norm", "rows2", "late", "splitk", "prefetcho"} - {f"prefetch{n}" for n in prefetch}:
-        raise SystemExit(f"--variants: {variant!r} has an unknown +flag (norm, rows2, late, splitk, prefetchN, "
-                         "prefetcho)")
+      if set(flags) - {"norm", "rows2", "late", "prefetcho"} - {f"prefetch{n}" for n in prefetch}:
+        raise SystemExit(f"--variants: {variant!r} has an unknown +flag (norm, rows2, late, prefetchN, prefetcho)")
       kernels, _, target = spec.partition("@")
       gd = graph_def(cfg.replace(decode_kernels=kernels))
       one, many = steps_fn(gd, 1), steps_fn(gd, STEPS)
       dk.TARGET_PROGRAMS = int(target or default_target)  # read while the two loops are traced (first calls)
       dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS = "norm" not in flags, "rows2" in flags
-      dk.EARLY_LOADS, dk.SPLIT_K_MLP = "late" not in flags, "splitk" in flags
+      dk.EARLY_LOADS = "late" not in flags
       dk.PREFETCH_MLP_ROWS, dk.PREFETCH_O_PROJ = (prefetch[0] if prefetch else 0), "prefetcho" in flags
       try:
         c1, _, logits = one(model[1], cache, tok)
@@ -294,8 +282,8 @@ def main(argv: list[str] | None = None) -> None:
         print(f"[{size}] {variant}: FAILED {type(e).__name__}: {str(e)[:2000]}", flush=True)
         continue
       finally:
-        (dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS, dk.EARLY_LOADS, dk.SPLIT_K_MLP,
-         dk.PREFETCH_MLP_ROWS, dk.PREFETCH_O_PROJ) = module_flags
+        (dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS, dk.EARLY_LOADS, dk.PREFETCH_MLP_ROWS,
+         dk.PREFETCH_O_PROJ) = module_flags
       per_step = (tn - t1) / (STEPS - 1)
       print(f"[{size}] {variant}: {STEPS} steps {tn * 1e3:.2f} ms, 1 step {t1 * 1e3:.2f} ms -> "
             f"{per_step * 1e3:.3f} ms per step (floor {floor * 1e3:.3f})", flush=True)

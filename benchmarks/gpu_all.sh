@@ -16,7 +16,7 @@
 #            8: batch 64's prefill hot spots in other forms: ViT attention head_dim padded, MLPs in row chunks
 #            9: session 36's open questions: early loads in the fused kernels (interleaved rounds), q/k/v and
 #               gate/up merged or apart by row count (prefill_forms.py --parts siblings, sibling_projections)
-#           10: the fused MLP: XLA's GEMV tiles in the step, the split-K Pallas MLP in the step and swept alone
+#           10: the fused MLP: XLA's GEMV tiles in the step, the Pallas MLP in the step and swept alone
 #           11: latency-bound kernels prefetching the next kernel's weights into L2 (PREFETCH_MLP_ROWS, _O_PROJ)
 # Results so far: benchmarks/RESULTS.md.
 set -u
@@ -138,12 +138,11 @@ case $part in
         --attention cudnn --exit-check-interval 0 --repeats 3 --tokenizer "$tok"
     fi ;;
   10)
-    # Needs no .whl (~350 s). XLA's Triton GEMV for gate + up runs at 78% of HBM bandwidth in the step (20.9 us), the
-    # Pallas swiglu at 57% (29.1 us alone, session 36): the tiles XLA chose say how to launch a Pallas MLP. +splitk:
-    # the fused MLP as two split-K GEMVs, gate/up balanced over the SMs and the next input norm folded (SPLIT_K_MLP);
-    # gate/up aims at 2 x TARGET_PROGRAMS (512: 2 splits, 560 programs; @512: 4). The sweep includes both GEMVs.
-    run decode_step_mlp 420 python benchmarks/decode_step.py --sizes 2b --gemm-configs --rounds 3 \
-      --variants xla,pallas_attention,pallas,pallas+splitk,pallas@512+splitk --out /tmp/mlp_trace ;;
+    # Needs no .whl (~300 s). XLA's Triton GEMV for gate + up runs at 78% of HBM bandwidth in the step (20.9 us), the
+    # Pallas swiglu at 57% (29.1 us alone, session 36): the tiles XLA chose say how to launch a Pallas MLP. (Session
+    # 37 timed a split-K Pallas MLP here too: 2.48 ms per step against pallas's 2.11; it was removed.)
+    run decode_step_mlp 360 python benchmarks/decode_step.py --sizes 2b --gemm-configs --rounds 3 \
+      --variants xla,pallas_attention,pallas --out /tmp/mlp_trace ;;
   11)
     # Needs no .whl (~350 s). The post-attention norm is one latency-bound program (~3.8 us in the step) while HBM
     # idles; +prefetchN gives it 128 more programs that read gate's and up's first ~N rows (N x 35 KB at 2B) into L2

@@ -67,6 +67,7 @@ def test_gemv_plan_reaches_the_target_with_the_fewest_splits_of_whole_tiles():
     assert plan.splits == (min(reach) if reach else max(s for s in range(1, 17) if fits(k, unit, s)))
   with pytest.raises(ValueError, match="no split-K plan"):
     dk.gemv_plan(96, 64, split_unit=128)
+  assert dk.gemv_plan(8960, 1536, bn=16, max_splits=2) == dk.GemvPlan(bn=16, splits=2, bk=128)  # capped splits
 
 
 def test_swiglu_matches_numpy():
@@ -74,29 +75,6 @@ def test_swiglu_matches_numpy():
   x, g, u = _rand(rng, 64), _rand(rng, 64, 96), _rand(rng, 64, 96)
   gx, ux = _f64(x) @ _f64(g), _f64(x) @ _f64(u)
   np.testing.assert_allclose(_f64(dk.swiglu(x, g, u)), gx / (1 + np.exp(-gx)) * ux, rtol=1e-5, atol=1e-4)
-
-
-def test_split_k_mlp_matches_numpy_and_swiglu_then_gemv():
-  """gemv_partials of [gate | up] (split K) then swiglu_gemv_partials (which sums them and applies SwiGLU as it
-  reads its rows) = silu(x @ g) * (x @ u) @ d (numpy, float32 inputs), and in bf16 the `swiglu` + GEMV path to the
-  summation order of the gate/up products."""
-  rng = np.random.default_rng(2)
-  x, g, u, d = _rand(rng, 64), _rand(rng, 64, 96), _rand(rng, 64, 96), _rand(rng, 96, 32)
-  gx, ux = _f64(x) @ _f64(g), _f64(x) @ _f64(u)
-  ref = (gx / (1 + np.exp(-gx)) * ux) @ _f64(d)
-  for gate_up_plan, down_plan in ((None, None), (dk.GemvPlan(bn=32, splits=2, bk=32), dk.GemvPlan(16, 2, 16)),
-                                  (dk.GemvPlan(bn=32, splits=4, bk=16), dk.GemvPlan(32, 3, 32))):
-    parts = dk.gemv_partials(x, (g, u), gate_up_plan)
-    out = dk.swiglu_gemv_partials(parts, (d,), jnp.float32, down_plan)
-    assert out.dtype == jnp.float32 and out.shape[1] == 32
-    np.testing.assert_allclose(_f64(out).sum(0), ref, rtol=1e-5, atol=1e-4)
-  xb, gb, ub, db = (a.astype(jnp.bfloat16) for a in (x, g, u, d))
-  split = dk.swiglu_gemv_partials(dk.gemv_partials(xb, (gb, ub)), (db,), jnp.bfloat16).sum(0)
-  fused = dk.gemv_partials(dk.swiglu(xb, gb, ub), (db,)).sum(0)
-  np.testing.assert_allclose(_f64(split), _f64(fused), rtol=0, atol=2e-2 * np.abs(_f64(fused)).max())
-  with pytest.raises(ValueError, match="do not fit"):
-    dk.swiglu_gemv_partials(parts[:, :100], (d,), jnp.float32)
-  assert dk.gemv_plan(8960, 1536, bn=16, max_splits=2) == dk.GemvPlan(bn=16, splits=2, bk=128)  # 2B down
 
 
 @pytest.mark.parametrize("n_parts", [0, 4])
@@ -247,24 +225,21 @@ def _tiny(**kw):
                            vision_end_token_id=503, eos_token_ids=(504, 505), pad_token_id=505, **kw)
 
 
-@pytest.mark.parametrize("kernels,two_rows,early,split_k,prefetch", [
-    ("pallas", True, True, False, 0), ("pallas_attention", True, True, False, 0),
-    ("pallas_attention", False, True, False, 128), ("pallas", False, False, False, 0),
-    ("pallas", False, True, True, 0)])
+@pytest.mark.parametrize("kernels,two_rows,early,prefetch", [
+    ("pallas", True, True, 0), ("pallas_attention", True, True, 0), ("pallas_attention", False, True, 128),
+    ("pallas", False, False, 0)])
 # prefetch: PREFETCH_MLP_ROWS (8 programs), and PREFETCH_O_PROJ on with it
-def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, two_rows, early, split_k, prefetch):
+def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, two_rows, early, prefetch):
   """From one prefilled cache, two decode steps through the fused kernels (all of them, or the attention block's
-  with XLA's MLP, on two rows or on the model's one; independent loads first or in program order; the fused MLP
-  as `swiglu` + GEMV or as two split-K GEMVs; the post-attention norm with programs prefetching the MLP's first
-  rows) give the XLA path's hidden states and caches (float32). An MLP width of 192 = 3 x 64 makes the down GEMV
-  take 12 splits (padded to 16 partials), 2 with `SPLIT_K_MLP` (the next input norm then folded into the q/k/v
-  GEMV with two partials)."""
+  with XLA's MLP, on two rows or on the model's one; independent loads first or in program order; the
+  post-attention norm and attend with programs prefetching the MLP's first rows and o_proj's weight) give the XLA
+  path's hidden states and caches (float32). An MLP width of 192 = 3 x 64 makes the down GEMV take 12 splits
+  (padded to 16 partials)."""
   monkeypatch.setattr(dk, "PREFETCH_MLP_ROWS", prefetch)
   monkeypatch.setattr(dk, "PREFETCH_O_PROJ", bool(prefetch))
   monkeypatch.setattr(dk, "PREFETCH_PROGRAMS", 8)
   monkeypatch.setattr(dk, "XLA_MLP_TWO_ROWS", two_rows)
   monkeypatch.setattr(dk, "EARLY_LOADS", early)
-  monkeypatch.setattr(dk, "SPLIT_K_MLP", split_k)
   cfg = _tiny()
   cfg = cfg.replace(text=dataclasses.replace(cfg.text, intermediate_size=192))
   assert dk.gemv_plan(192, cfg.text.hidden_size).splits == 12
@@ -322,18 +297,15 @@ def test_supports_one_row_without_active_lora_only():
     _tiny(decode_kernels="triton")
 
 
-@pytest.mark.parametrize("kernels", ["pallas", "pallas+splitk", "pallas_attention", "auto", "auto+prefetch256",
-                                     "auto+prefetcho"])
+@pytest.mark.parametrize("kernels", ["pallas", "pallas_attention", "auto", "auto+prefetch256", "auto+prefetcho"])
 def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   """Lowered for a GPU from this CPU (no compile): every kernel passes Pallas' Triton lowering (power-of-two
   blocks, supported ops) at the real shapes. "auto", traced as if the default backend were a GPU, is
-  "pallas_attention" for this bf16 model; "+splitk" is the MLP as two split-K GEMVs (SPLIT_K_MLP); "+prefetch256"
-  the post-attention norm with 128 programs reading gate's and up's first 256 rows (PREFETCH_MLP_ROWS); "+prefetcho"
-  attend with 128 programs reading o_proj's weight (PREFETCH_O_PROJ)."""
+  "pallas_attention" for this bf16 model; "+prefetch256" the post-attention norm with 128 programs reading about
+  gate's and up's first 256 rows (PREFETCH_MLP_ROWS); "+prefetcho" attend with 128 programs reading o_proj's weight
+  (PREFETCH_O_PROJ)."""
   monkeypatch.setattr(dk, "INTERPRET", False)
   kernels, _, flag = kernels.partition("+")
-  split_k = flag == "splitk"
-  monkeypatch.setattr(dk, "SPLIT_K_MLP", split_k)
   monkeypatch.setattr(dk, "PREFETCH_MLP_ROWS", int(flag[len("prefetch"):]) if flag[len("prefetch"):].isdigit() else 0)
   monkeypatch.setattr(dk, "PREFETCH_O_PROJ", flag == "prefetcho")
   if kernels == "auto":
@@ -350,11 +322,11 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
 
   lowered = jax.jit(step).trace(abstract, cache, jax.ShapeDtypeStruct((1, 1), jnp.int32),
                                 jax.ShapeDtypeStruct((), jnp.int32)).lower(lowering_platforms=("cuda",))
-  # The input norm is folded into the q/k/v GEMV where it sums <= 2 partials: always with XLA's MLP or the split-K
-  # one (2 down-projection partials), in the first layer only with `swiglu` (16 down-projection partials after it).
+  # The input norm is folded into the q/k/v GEMV where it sums <= 2 partials: always with XLA's MLP, in the first
+  # layer only with `swiglu` (16 down-projection partials after it).
   n_layers = cfg.text.num_layers
   if kernels == "pallas":
-    expected = 6 * n_layers + 1 if split_k else 7 * n_layers
+    expected = 7 * n_layers
   else:
     expected = 4 * n_layers + 1
   text = lowered.as_text()

@@ -39,10 +39,9 @@ two-row MLP). Handing XLA's MLP two rows (`XLA_MLP_TWO_ROWS`, session 17) measur
 ~0.05 ms drift between runs seen in session 36), so it is off. Session 36 (H100): 23.8 frames/s at 1 x 20 with
 "auto"; in the sampler the small kernels take 2-3x their time alone (norm 4.7 vs 1.97 us, attend 5.7 vs 0.90), so
 each issues its independent loads before its reductions (`EARLY_LOADS`; session 37: no effect, the wait moves to
-the next kernel); `swiglu` streams at 57% of HBM bandwidth against XLA's gate+up GEMV at 78%, so "pallas" can run
-its MLP as two split-K GEMVs instead (`SPLIT_K_MLP`: gate/up as `gemv_partials`, then `swiglu_gemv_partials`,
-whose two partials let the next input norm fold into its q/k/v GEMV: 6 kernels per layer; session 37: slower,
-2.48 vs 2.11 ms per step, so off). benchmarks/RESULTS.md has the figures.
+the next kernel); `swiglu` streams at 57% of HBM bandwidth against XLA's gate+up GEMV at 78%. A split-K form of
+"pallas"'s MLP (gate/up balanced over the SMs, SwiGLU applied as the down GEMV read its rows, 6 kernels per layer)
+was slower still (session 37: 2.48 vs 2.11 ms per step) and was removed. benchmarks/RESULTS.md has the figures.
 """
 
 from __future__ import annotations
@@ -78,15 +77,6 @@ XLA_MLP_TWO_ROWS = False
 # in program order the cold HBM load would wait for it (in the decode step the small kernels run 2-3x longer than
 # alone, session 36's profile). Same values either way. Read at trace time (decode_step.py NAME+late sets it False).
 EARLY_LOADS = True
-# decode_kernels="pallas" runs the MLP as two split-K GEMVs instead of `swiglu` + the down GEMV: gate and up as
-# one GEMV's partials, aiming at twice TARGET_PROGRAMS (`swiglu` has one program per 64 columns, 280 at 2B, ~2.1
-# per SM of an H100, so a third of the SMs run a third wave; 2 splits give 560), then the down GEMV, which sums
-# those partials and applies SwiGLU as it reads its rows, in at most DOWN_MAX_SPLITS splits of DOWN_BN columns so
-# that the next layer's input norm folds into its q/k/v GEMV (one kernel less per layer). Read at trace time
-# (decode_step.py NAME+splitk sets it). Off: on an H100 its two GEMVs take 22.7 + 29.7 us against XLA's 20.9 + 11.5.
-SPLIT_K_MLP = False
-DOWN_BN = 16
-DOWN_MAX_SPLITS = 2
 _MIN_TILE_ROWS = 32  # rows a split-K program streams per tile (fewer: too little in flight per load)
 # The post-attention norm is one program waiting on loads (~3.8 us in the 2B step on an H100, session 36) while the
 # other SMs idle and HBM is quiet; the MLP after it streams its weights at full bandwidth. With PREFETCH_MLP_ROWS > 0
@@ -351,18 +341,12 @@ def residual_rmsnorm_touching(x_d: Array, parts_sd: Array | None, weight_d: Arra
 
 # --- gemv: split-K partials of one row times one or more matrices ----------------------------------------------
 
-def _gemv_kernel(*refs, n_weights: int, col_offsets: tuple[int, ...], plan: GemvPlan, norm: _NormSpec | None,
-                 swiglu_dtype=None):
+def _gemv_kernel(*refs, n_weights: int, col_offsets: tuple[int, ...], plan: GemvPlan, norm: _NormSpec | None):
   n_rows_in = 1 if norm is None else 2 + (norm.n_parts > 0)  # (x,) or (x, [partials,] norm weight)
   row_refs, w_refs, out_refs = refs[:n_rows_in], refs[n_rows_in:n_rows_in + n_weights], refs[n_rows_in + n_weights:]
   x_ref, out_ref = row_refs[0], out_refs[-1]
   k = w_refs[0].shape[0]
-  if swiglu_dtype is not None:  # x: the (splits, 2 K) partials of [gate | up]; rows of silu(gate) * up
-    def row_input(rows):
-      half = lambda offset: jnp.sum(  # noqa: E731 - k is a whole number of tiles
-          x_ref[:, pl.ds(pl.multiple_of(offset + rows.start, rows.size), rows.size)], axis=0)
-      return _silu_times(half(0), half(k), swiglu_dtype).astype(F32)
-  elif norm is None:
+  if norm is None:
     row_input = lambda rows: x_ref[rows].astype(F32)  # noqa: E731
   else:  # x is the residual stream: every program recomputes 1/RMS of x + partials and normalises its rows
     parts_ref, nw_ref, x_out_ref = (row_refs[1] if norm.n_parts else None), row_refs[-1], out_refs[0]
@@ -415,22 +399,12 @@ def rmsnorm_gemv_partials(x_d: Array, parts_sd: Array | None, norm_weight_d: Arr
   return _gemv(norm.inputs(x_d, parts_sd, norm_weight_d), weights_kn, plan, norm=norm, warps=warps, stages=stages)
 
 
-def swiglu_gemv_partials(gate_up_parts: Array, weights_kn: tuple[Array, ...], dtype, plan: GemvPlan | None = None,
-                         *, warps: int = 4, stages: int = 3) -> Array:
-  """Split-K partials of silu(g) * u @ [W_1 | ...], with g | u = the sum over axis 0 of `gate_up_parts` (splits,
-  2 K) (`gemv_partials` of a row with [gate | up]), each rounded to `dtype` as the projections' outputs are."""
-  return _gemv((gate_up_parts,), weights_kn, plan, warps=warps, stages=stages, swiglu_dtype=dtype)
-
-
 def _gemv(row_inputs: tuple[Array, ...], weights_kn, plan, *, norm: _NormSpec | None = None, warps: int,
-          stages: int, swiglu_dtype=None):
-  """The GEMV call; `row_inputs`: (x,), with `norm` the residual, its partials and the norm weight, with
-  `swiglu_dtype` the partials of [gate | up]."""
+          stages: int):
+  """The GEMV call; `row_inputs`: (x,), with `norm` the residual, its partials and the norm weight."""
   x_k = row_inputs[0]
   k = weights_kn[0].shape[0]
-  if swiglu_dtype is not None and (x_k.ndim != 2 or x_k.shape[1] != 2 * k):
-    raise ValueError(f"swiglu gemv: gate/up partials {x_k.shape} do not fit weights of {k} rows")
-  if swiglu_dtype is None and x_k.shape[0] != k:
+  if x_k.shape[0] != k:
     raise ValueError(f"gemv: x {x_k.shape} does not fit weights of {k} rows")
   n_total = sum(w.shape[1] for w in weights_kn)
   plan = plan or gemv_plan(k, n_total, bn=_pow2_divisor(math.gcd(*(w.shape[1] for w in weights_kn)), 64))
@@ -440,14 +414,14 @@ def _gemv(row_inputs: tuple[Array, ...], weights_kn, plan, *, norm: _NormSpec | 
   for w in weights_kn:
     offsets.append(offsets[-1] + w.shape[1] // plan.bn)
   kernel = functools.partial(_gemv_kernel, n_weights=len(weights_kn), col_offsets=tuple(offsets), plan=plan,
-                             norm=norm, swiglu_dtype=swiglu_dtype)
+                             norm=norm)
   if k % plan.splits or plan.chunk(k) % plan.bk:
     raise ValueError(f"gemv: {plan} does not cut K = {k} into whole tiles")
   out = jax.ShapeDtypeStruct((plan.padded, n_total), F32)
   if norm is not None:  # the residual stream is an output too
     out = (jax.ShapeDtypeStruct((k,), x_k.dtype), out)
   args = (*row_inputs, *weights_kn)
-  name = "decode_norm_gemv" if norm is not None else "decode_swiglu_gemv" if swiglu_dtype is not None else "decode_gemv"
+  name = "decode_norm_gemv" if norm is not None else "decode_gemv"
   return _call(kernel, out, (offsets[-1], plan.padded), n_in=len(args), name=name, warps=warps, stages=stages)(*args)
 
 
@@ -698,12 +672,7 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
                                               (gate_rows, up_rows), programs=PREFETCH_PROGRAMS, two_rows=two_rows)
     else:
       x_d, h_d = residual_rmsnorm(x_d, parts, norm.weight[...], norm.eps, two_rows=two_rows)
-    if not xla_mlp and SPLIT_K_MLP:
-      gate, up, down = w(mlp.gate_proj), w(mlp.up_proj), w(mlp.down_proj)
-      gate_up = gemv_partials(h_d, (gate, up), gemv_plan(gate.shape[0], 2 * gate.shape[1], target=2 * TARGET_PROGRAMS))
-      plan = gemv_plan(down.shape[0], down.shape[1], bn=DOWN_BN, max_splits=DOWN_MAX_SPLITS)
-      parts = swiglu_gemv_partials(gate_up, (down,), dtype, plan)
-    elif not xla_mlp:
+    if not xla_mlp:
       parts = gemv_partials(swiglu(h_d, w(mlp.gate_proj), w(mlp.up_proj)), (w(mlp.down_proj),))
     elif XLA_MLP_TWO_ROWS:
       # The model's MLP on the norm's (2, D) output (row 1 zeros): two rows are no single row, so each Linear is a
