@@ -227,8 +227,7 @@ def main(argv: list[str] | None = None) -> None:
                        "norm as its own kernel (decode_kernels.FOLD_INPUT_NORM off), +rows2: pallas_attention's XLA "
                        "MLP on two rows, the second zeros (decode_kernels.XLA_MLP_TWO_ROWS on), +late: each kernel's "
                        "independent loads in program order, after its reductions (decode_kernels.EARLY_LOADS off), "
-                       "+prefetchN: the "
-                       "post-attention norm's extra programs read gate's and up's first N rows into L2 "
+                       "+prefetchN: the post-attention norm's extra programs read gate's and up's first N rows into L2 "
                        "(decode_kernels.PREFETCH_MLP_ROWS = N), +prefetcho: attend's extra programs read o_proj's "
                        "weight (decode_kernels.PREFETCH_O_PROJ), e.g. pallas_attention@96+norm+rows2, "
                        "pallas_attention+prefetcho+prefetch256; xla is the reference")
@@ -260,8 +259,8 @@ def main(argv: list[str] | None = None) -> None:
     results, timers = {}, {}
     for variant in variants:
       spec, *flags = variant.split("+")
-      prefetch = [int(f[len("prefetch"):]) for f in flags if f.startswith("prefetch") and f[len("prefetch"):].isdigit()]
-      if set(flags) - {"norm", "rows2", "late", "prefetcho"} - {f"prefetch{n}" for n in prefetch}:
+      prefetch_rows = [int(f[8:]) for f in flags if f[:8] == "prefetch" and f[8:].isdigit()]  # +prefetchN
+      if set(flags) - {"norm", "rows2", "late", "prefetcho"} - {f"prefetch{n}" for n in prefetch_rows}:
         raise SystemExit(f"--variants: {variant!r} has an unknown +flag (norm, rows2, late, prefetchN, prefetcho)")
       kernels, _, target = spec.partition("@")
       gd = graph_def(cfg.replace(decode_kernels=kernels))
@@ -269,7 +268,7 @@ def main(argv: list[str] | None = None) -> None:
       dk.TARGET_PROGRAMS = int(target or default_target)  # read while the two loops are traced (first calls)
       dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS = "norm" not in flags, "rows2" in flags
       dk.EARLY_LOADS = "late" not in flags
-      dk.PREFETCH_MLP_ROWS, dk.PREFETCH_O_PROJ = (prefetch[0] if prefetch else 0), "prefetcho" in flags
+      dk.PREFETCH_MLP_ROWS, dk.PREFETCH_O_PROJ = (prefetch_rows or [0])[0], "prefetcho" in flags
       try:
         c1, _, logits = one(model[1], cache, tok)
         t1 = median_seconds(lambda: one(model[1], cache, tok))

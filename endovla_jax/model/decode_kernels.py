@@ -259,12 +259,17 @@ def residual_rmsnorm(x_d: Array, parts_sd: Array | None, weight_d: Array, eps: f
   """(x + sum_s parts[s] in x's dtype, RMSNorm of it scaled by weight), both (D,) in x's dtype; with `two_rows`
   the normalised row comes as row 0 of a (2, D) array whose row 1 is zeros (a GEMM operand for XLA, see
   `decode_step`). The partials may be float32 or x's dtype."""
-  norm = _NormSpec.of(x_d, parts_sd, eps)
+  norm, args, out = _norm_call(x_d, parts_sd, weight_d, eps, two_rows)
   kernel = functools.partial(_norm_kernel, norm=norm, two_rows=two_rows, early=EARLY_LOADS)
-  args = norm.inputs(x_d, parts_sd, weight_d)
+  return _call(kernel, out, (1,), n_in=len(args), name="decode_norm")(*args)
+
+
+def _norm_call(x_d, parts_sd, weight_d, eps: float, two_rows: bool):
+  """The norm kernel's spec, inputs and (x, h) output shapes (`residual_rmsnorm`, `residual_rmsnorm_touching`)."""
+  norm = _NormSpec.of(x_d, parts_sd, eps)
   out = (jax.ShapeDtypeStruct(x_d.shape, x_d.dtype),
          jax.ShapeDtypeStruct(((2,) if two_rows else ()) + x_d.shape, x_d.dtype))
-  return _call(kernel, out, (1,), n_in=len(args), name="decode_norm")(*args)
+  return norm, norm.inputs(x_d, parts_sd, weight_d), out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -328,13 +333,10 @@ def residual_rmsnorm_touching(x_d: Array, parts_sd: Array | None, weight_d: Arra
   `touch_kn` (K, N) into L2 (see PREFETCH_MLP_ROWS). Returns (x, h, touched (programs,)): touched[p] is the sum of
   the rows program p read, over all the weights."""
   touch = _TouchPlan.of(touch_kn, rows, programs)
-  norm = _NormSpec.of(x_d, parts_sd, eps)
-  args = norm.inputs(x_d, parts_sd, weight_d)
+  norm, args, out = _norm_call(x_d, parts_sd, weight_d, eps, two_rows)
   kernel = functools.partial(_norm_touch_kernel, n_norm_in=len(args), touch=touch, norm=norm, two_rows=two_rows,
                              early=EARLY_LOADS)
-  out = (jax.ShapeDtypeStruct(x_d.shape, x_d.dtype),
-         jax.ShapeDtypeStruct(((2,) if two_rows else ()) + x_d.shape, x_d.dtype),
-         jax.ShapeDtypeStruct((programs,), F32))
+  out = out + (jax.ShapeDtypeStruct((programs,), F32),)
   return _call(kernel, out, (1 + programs,), n_in=len(args) + len(touch_kn), name="decode_norm_prefetch")(
       *args, *touch_kn)
 
@@ -539,8 +541,8 @@ def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_re
     sum_ref[g, i, c] = jnp.sum(p)
 
 
-def _attend_touch_kernel(*refs, n_heads: int, chunks: int, touch: _TouchPlan, **attend_kw):
-  n_in, n_touch = 10, len(touch.rows)  # attend's ten inputs, then the weights to touch; its five outputs, touched
+def _attend_touch_kernel(*refs, n_in: int, n_heads: int, chunks: int, touch: _TouchPlan, **attend_kw):
+  n_touch = len(touch.rows)  # attend's n_in inputs, then the weights to touch; its five outputs, then touched
   attend_refs = refs[:n_in] + refs[n_in + n_touch:-1]
   h, c = pl.program_id(0), pl.program_id(1)
   pl.when(h < n_heads)(lambda: _attend_kernel(*attend_refs, n_heads=n_heads, program=(h, c), **attend_kw))
@@ -583,8 +585,8 @@ def attend_chunks(parts_shk: Array, bias_q: Array, bias_k: Array, bias_v: Array,
   programs = attend_touch_programs(s_max, touch_programs)
   extra = programs // chunks
   touch = _TouchPlan.of(touch_kn, touch_rows, programs)
-  kernel = functools.partial(_attend_touch_kernel, chunks=chunks, touch=touch, layer=layer, n_heads=n_heads,
-                             group=group, scale=hd ** -0.5, early=EARLY_LOADS)
+  kernel = functools.partial(_attend_touch_kernel, n_in=len(args), chunks=chunks, touch=touch, layer=layer,
+                             n_heads=n_heads, group=group, scale=hd ** -0.5, early=EARLY_LOADS)
   out = out + (jax.ShapeDtypeStruct((touch.programs,), F32),)
   return _call(kernel, out, (n_heads + extra, chunks), n_in=len(args) + len(touch_kn), aliases={8: 0, 9: 1},
                name="decode_attend_prefetch")(*args, *touch_kn)
