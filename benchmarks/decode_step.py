@@ -10,7 +10,8 @@ At the real Qwen2-VL-2B / -7B shapes (random bf16 weights), from one prefilled c
   4. kernels: device time of each fused kernel alone at the model's shapes (from a profiler trace), its GB/s and
      share of the HBM peak, with a sweep of launch parameters (columns per program, K splits, warps, pipeline
      stages) for the weight-streaming kernels; the best of each is printed last. Each call reads another copy of
-     the weights (together > 2x the L2), so they come from HBM as in a real step; the cache is donated.
+     the weights (together > 2x the L2), so they come from HBM as in a real step; the cache is donated. With
+     `--cold` the L2 is flushed before each call, so the activations and the KV cache come from HBM too.
 
   python benchmarks/decode_step.py --sizes 2b --step-trace   # GPU
   python benchmarks/decode_step.py --tiny --no-sweep     # CPU smoke test (interpreted kernels; times meaningless)
@@ -190,8 +191,22 @@ def step_kernel_table(run, calls: int, out_dir: str) -> list[tuple[str, float, i
   return sorted(((name, us / steps, round(count / steps)) for name, (us, count) in per.items()), key=lambda r: -r[1])
 
 
-def trace_kernels(cases, bandwidth: float, out_dir: str, calls: int = 20):
-  """Device time of each case's kernels (profiler trace; `calls` calls each) -> rows (kernel, label, us, GB/s)."""
+def l2_flusher():
+  """A thunk that reads and writes 2x the L2 (a donated buffer, +1 each call) and waits for it: run before a kernel
+  so that all of its inputs, not only its weights, come cold from HBM as in the step (where the MLP streams ~80
+  MB between the attention block's kernels)."""
+  buf = [jnp.zeros((2 * L2_BYTES // 4,), jnp.float32)]
+  bump = jax.jit(lambda b: b + 1.0, donate_argnums=0)
+
+  def flush():
+    buf[0] = jax.block_until_ready(bump(buf[0]))
+  return flush
+
+
+def trace_kernels(cases, bandwidth: float, out_dir: str, calls: int = 20, cold: bool = False):
+  """Device time of each case's kernels (profiler trace; `calls` calls each) -> rows (kernel, label, us, GB/s).
+  `cold`: the L2 is flushed before every call (outside the timed span)."""
+  flush = l2_flusher() if cold else (lambda: None)
   ok = []
   for case in cases:  # compile + warm up outside the trace; a configuration Triton rejects is reported and skipped
     try:
@@ -202,8 +217,9 @@ def trace_kernels(cases, bandwidth: float, out_dir: str, calls: int = 20):
   cases = ok
   with jax.profiler.trace(out_dir):
     for i, (*_, fn) in enumerate(cases):
-      with jax.profiler.TraceAnnotation(f"case_{i}"):
-        for _ in range(calls):
+      for _ in range(calls):
+        flush()
+        with jax.profiler.TraceAnnotation(f"case_{i}"):
           jax.block_until_ready(fn())
   events = P.load_trace(out_dir)
   kernels = P.device_kernel_events(events)
@@ -224,16 +240,18 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--variants", default=",".join(k for k in DECODE_KERNELS if k != "auto"),
                   help=f"comma list of Qwen2VLConfig.decode_kernels ({', '.join(DECODE_KERNELS)}), each optionally "
                        "@N: its split-K GEMVs aim for N programs (decode_kernels.TARGET_PROGRAMS), +norm: the input "
-                       "norm as its own kernel (decode_kernels.FOLD_INPUT_NORM off), +rows2: pallas_attention's XLA "
-                       "MLP on two rows, the second zeros (decode_kernels.XLA_MLP_TWO_ROWS on), +late: each kernel's "
-                       "independent loads in program order, after its reductions (decode_kernels.EARLY_LOADS off), "
-                       "+prefetchN: the post-attention norm's extra programs read gate's and up's first N rows into L2 "
-                       "(decode_kernels.PREFETCH_MLP_ROWS = N), +prefetcho: attend's extra programs read o_proj's "
-                       "weight (decode_kernels.PREFETCH_O_PROJ), e.g. pallas_attention@96+norm+rows2, "
-                       "pallas_attention+prefetcho+prefetch256; xla is the reference")
+                       "norm as its own kernel (decode_kernels.FOLD_INPUT_NORM off), +rows2 / +rows2in: "
+                       "pallas_attention's XLA MLP on two rows, the second zeros, throughout / into gate and up only "
+                       "(decode_kernels.XLA_MLP_ROWS \"two\" / \"two_in\"), +late: each kernel's independent loads "
+                       "in program order, after its reductions (decode_kernels.EARLY_LOADS off), +prefetcho: attend's "
+                       "extra programs read o_proj's weight (decode_kernels.PREFETCH_O_PROJ), e.g. "
+                       "pallas_attention@96+norm+rows2, pallas_attention+prefetcho; xla is the reference")
   ap.add_argument("--step-trace", action="store_true", help="per-kernel device time of each variant's decode step")
   ap.add_argument("--no-sweep", action="store_true", help="kernels at their default launch parameters only")
   ap.add_argument("--no-kernels", action="store_true", help="skip the per-kernel trace of the kernels alone")
+  ap.add_argument("--cold", action="store_true",
+                  help="kernels alone: flush the L2 before each call, so their activations and caches come from HBM "
+                       "too (as in the step), not only their weights")
   ap.add_argument("--gemm-configs", action="store_true",
                   help="print the tiles XLA's autotuner chose for each variant's Triton GEMM fusions (from the "
                        "optimised HLO of the step loop; one more compile each)")
@@ -244,8 +262,8 @@ def main(argv: list[str] | None = None) -> None:
   args = ap.parse_args(argv)
   variants = ["xla"] + [v for v in args.variants.split(",") if v != "xla"]
   default_target = dk.TARGET_PROGRAMS
-  module_flags = (dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS, dk.EARLY_LOADS,
-                  dk.PREFETCH_MLP_ROWS, dk.PREFETCH_O_PROJ)  # restored after each variant
+  module_flags = (dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_ROWS, dk.EARLY_LOADS,
+                  dk.PREFETCH_O_PROJ)  # restored after each variant
   dev = jax.devices()[0]
   name = getattr(dev, "device_kind", str(dev))
   bandwidth, _ = next((p for k, p in L.DEVICE_PEAKS.items() if k in name), L.DEVICE_PEAKS["H100"])
@@ -259,16 +277,15 @@ def main(argv: list[str] | None = None) -> None:
     results, timers = {}, {}
     for variant in variants:
       spec, *flags = variant.split("+")
-      prefetch_rows = [int(f[8:]) for f in flags if f[:8] == "prefetch" and f[8:].isdigit()]  # +prefetchN
-      if set(flags) - {"norm", "rows2", "late", "prefetcho"} - {f"prefetch{n}" for n in prefetch_rows}:
-        raise SystemExit(f"--variants: {variant!r} has an unknown +flag (norm, rows2, late, prefetchN, prefetcho)")
+      if set(flags) - {"norm", "rows2", "rows2in", "late", "prefetcho"}:
+        raise SystemExit(f"--variants: {variant!r} has an unknown +flag (norm, rows2, rows2in, late, prefetcho)")
       kernels, _, target = spec.partition("@")
       gd = graph_def(cfg.replace(decode_kernels=kernels))
       one, many = steps_fn(gd, 1), steps_fn(gd, STEPS)
       dk.TARGET_PROGRAMS = int(target or default_target)  # read while the two loops are traced (first calls)
-      dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS = "norm" not in flags, "rows2" in flags
-      dk.EARLY_LOADS = "late" not in flags
-      dk.PREFETCH_MLP_ROWS, dk.PREFETCH_O_PROJ = (prefetch_rows or [0])[0], "prefetcho" in flags
+      dk.FOLD_INPUT_NORM = "norm" not in flags
+      dk.XLA_MLP_ROWS = "two" if "rows2" in flags else "two_in" if "rows2in" in flags else "one"
+      dk.EARLY_LOADS, dk.PREFETCH_O_PROJ = "late" not in flags, "prefetcho" in flags
       try:
         c1, _, logits = one(model[1], cache, tok)
         t1 = median_seconds(lambda: one(model[1], cache, tok))
@@ -281,8 +298,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"[{size}] {variant}: FAILED {type(e).__name__}: {str(e)[:2000]}", flush=True)
         continue
       finally:
-        (dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_TWO_ROWS, dk.EARLY_LOADS, dk.PREFETCH_MLP_ROWS,
-         dk.PREFETCH_O_PROJ) = module_flags
+        dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_ROWS, dk.EARLY_LOADS, dk.PREFETCH_O_PROJ = module_flags
       per_step = (tn - t1) / (STEPS - 1)
       print(f"[{size}] {variant}: {STEPS} steps {tn * 1e3:.2f} ms, 1 step {t1 * 1e3:.2f} ms -> "
             f"{per_step * 1e3:.3f} ms per step (floor {floor * 1e3:.3f})", flush=True)
@@ -310,8 +326,9 @@ def main(argv: list[str] | None = None) -> None:
           row[2].append(step_seconds(*timers[row[1]], model[1], cache, tok))
     if not args.no_kernels:
       rows = trace_kernels(kernel_cases(cfg, not args.no_sweep and not args.tiny), bandwidth,
-                           os.path.join(args.out, size))
-      print(f"\n### [{size}] fused kernels alone on {name} (median device time of 20 calls, weights from HBM)\n")
+                           os.path.join(args.out, size), cold=args.cold)
+      inputs = "L2 flushed before each call" if args.cold else "weights from HBM"
+      print(f"\n### [{size}] fused kernels alone on {name} (median device time of 20 calls, {inputs})\n")
       print("| kernel | launch | us | GB/s | of HBM peak |")
       print("|---|---|---:|---:|---:|")
       for r in rows:

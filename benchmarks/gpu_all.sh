@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|11  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|12  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -17,7 +17,8 @@
 #            9: session 36's open questions: early loads in the fused kernels (interleaved rounds), q/k/v and
 #               gate/up merged or apart by row count (prefill_forms.py --parts siblings, sibling_projections)
 #           10: the fused MLP: XLA's GEMV tiles in the step, the Pallas MLP in the step and swept alone
-#           11: latency-bound kernels prefetching the next kernel's weights into L2 (PREFETCH_MLP_ROWS, _O_PROJ)
+#           11: the one-row MLP's pads (XLA_MLP_ROWS), attend prefetching o_proj (PREFETCH_O_PROJ), pack_weights
+#           12: the fused kernels alone, inputs in L2 vs the L2 flushed before each call (decode_step.py --cold)
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -92,12 +93,12 @@ case $part in
     # Session 11 (H100): session 10's kernels 1.37x slower than XLA; the in-situ trace (--step-trace) showed where.
     # Session 12: split-K GEMVs may take non-power-of-two split counts, the input norm is folded into the q/k/v
     # GEMV; pallas_attention@96+norm+rows1 is session 11's form (o_proj in 4 splits, the norm its own kernel, the
-    # MLP padded and sliced); session 17: the MLP GEMMs take and give two rows (pallas_attention+rows1 without).
+    # MLP padded and sliced); session 17: the MLP GEMMs take and give two rows (+rows2; one row again since 35).
     run latency_2b_decode_kernels 200 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6 \
       --attention cudnn --exit-check-interval 0 --decode-kernels xla,pallas_attention,pallas --repeats 3 \
       --tokenizer "$tok"
     run decode_step_2b 260 python benchmarks/decode_step.py --sizes 2b --step-trace --no-sweep \
-      --variants xla,pallas_attention,pallas_attention+rows1,pallas_attention+norm,pallas_attention@96+norm+rows1,pallas
+      --variants xla,pallas_attention,pallas_attention+rows2,pallas_attention+norm,pallas_attention@96+norm,pallas
     if [ -n "${PART6_SWEEP:-}" ]; then
       run decode_step_2b_sweep 220 python benchmarks/decode_step.py --sizes 2b --variants xla --out /tmp/sweep_trace
     fi
@@ -144,15 +145,25 @@ case $part in
     run decode_step_mlp 360 python benchmarks/decode_step.py --sizes 2b --gemm-configs --rounds 3 \
       --variants xla,pallas_attention,pallas --out /tmp/mlp_trace ;;
   11)
-    # Needs no .whl (~350 s). The post-attention norm is one latency-bound program (~3.8 us in the step) while HBM
-    # idles; +prefetchN gives it 128 more programs that read gate's and up's first ~N rows (N x 35 KB at 2B) into L2
-    # for XLA's gate/up GEMV next (PREFETCH_MLP_ROWS); +prefetcho gives attend (~7 us, latency-bound) 128 programs
-    # that read o_proj's weight (4.7 MB) for the o_proj kernel next (PREFETCH_O_PROJ). Does the next kernel gain
-    # more than the prefetching one loses?
-    run decode_step_prefetch 400 python benchmarks/decode_step.py --sizes 2b --no-sweep --no-kernels --rounds 5 \
-      --step-trace --variants pallas_attention,pallas_attention+prefetch256,pallas_attention+prefetch512,\
-pallas_attention+prefetcho,pallas_attention+prefetcho+prefetch256 --out /tmp/prefetch_trace ;;
-  *) echo "part must be 1 to 11"; exit 2 ;;
+    # Needs no .whl (~400 s). Session 38 (H200): +prefetcho (attend's extra programs read o_proj's weight into L2)
+    # took o_proj 4.27 -> 3.60 us but the step 1.493 -> 1.511 ms; the one-row MLP's three small XLA kernels (two
+    # pads, a slice + convert) cost 3.9 us a layer, +rows2 replaces them by three others. +rows2in hands gate/up the
+    # norm's two rows (the first pad gone) and keeps the rest as one row. Then the sampler end to end with the
+    # default pack_weights="auto" ("vectors" on one device: +5-8% at batch 1 on an H200) against "none".
+    run decode_step_rows 300 python benchmarks/decode_step.py --sizes 2b --no-sweep --no-kernels --rounds 5 \
+      --step-trace --variants pallas_attention,pallas_attention+rows2in,pallas_attention+rows2,\
+pallas_attention+prefetcho,pallas_attention+rows2in+prefetcho --out /tmp/rows_trace
+    run latency_pack 200 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6 --attention cudnn \
+      --exit-check-interval 0 --repeats 7 --pack-weights auto,none --tokenizer "$tok" ;;
+  12)
+    # Needs no .whl (~250 s). In the step attend takes 7.1 us a layer, alone 0.9; the norms and o_proj 2-3x their
+    # time alone. The kernels alone with their inputs in L2 (weights cycled from HBM), then with the L2 flushed
+    # before every call (--cold: activations and the KV cache from HBM too): is the gap HBM latency on cold inputs
+    # (then fewer dependent loads per kernel is the lever), or something of the step itself (launch, PDL waits)?
+    run kernels_hot 150 python benchmarks/decode_step.py --sizes 2b --no-sweep --variants xla --out /tmp/hot_trace
+    run kernels_cold 150 python benchmarks/decode_step.py --sizes 2b --no-sweep --variants xla --cold \
+      --out /tmp/cold_trace ;;
+  *) echo "part must be 1 to 12"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> None:
   on_device["image_grid_thw"] = batch_np["image_grid_thw"]  # host metadata, as the processor gives it
   model = random_model(cfg, seed=0)
   samplers = {how: sampling.Sampler(model, latency.exact_tokens_config(args.new_tokens, 0), pack_weights=how)
-              for how in sampling.PACK_WEIGHTS}
+              for how in sampling.PACK_WEIGHTS if how != "auto"}
   sampler = samplers["none"]
   key = jax.random.key(0)
   n_images = sampling.uniform_image_count(batch_np)

@@ -65,12 +65,12 @@ class Variant:
   interval: int
   single_row: str = "rows2"
   decode_kernels: str = "auto"
-  pack_weights: str = "none"  # Sampler(pack_weights=...): weights as a few stacked arrays (host dispatch)
+  pack_weights: str = "auto"  # Sampler(pack_weights=...): weights as a few stacked arrays (host dispatch)
   siblings: str = "auto"      # Qwen2VLConfig.sibling_projections: q/k/v and gate/up as one GEMM each or apart
   pad: int = 1                # prompts left-padded to a multiple of this many tokens (Policy: 64)
 
   def __str__(self) -> str:
-    packed = "" if self.pack_weights == "none" else f"/packed-{self.pack_weights}"
+    packed = "" if self.pack_weights == "auto" else f"/packed-{self.pack_weights}"
     siblings = "" if self.siblings == "auto" else f"/siblings-{self.siblings}"
     pad = "" if self.pad == 1 else f"/pad{self.pad}"
     return f"{self.attention}/exit{self.interval}/{self.single_row}/{self.decode_kernels}{packed}{siblings}{pad}"
@@ -170,7 +170,7 @@ def device_batch(batch_np: dict) -> dict:
 
 
 def time_jax(model, cfg, batch_np: dict, case: Case, repeats: int,
-             interval: int, pack_weights: str = "none") -> tuple[float, float, float, np.ndarray]:
+             interval: int, pack_weights: str = "auto") -> tuple[float, float, float, np.ndarray]:
   """(median seconds per generate call, first-call seconds incl. compile, host seconds until the call returns,
   the log-probs of the first generated tokens (B,), to compare variants)."""
   sc = exact_tokens_config(case.new_tokens, interval)
@@ -309,7 +309,7 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--decode-kernels", default=model_config.Qwen2VLConfig.decode_kernels,
                   help="comma list of Qwen2VLConfig.decode_kernels: how a batch-1 decode step runs "
                        f"({', '.join(model_config.DECODE_KERNELS)})")
-  ap.add_argument("--pack-weights", default="none",
+  ap.add_argument("--pack-weights", default="auto",
                   help=f"comma list of Sampler(pack_weights=...): {', '.join(sampling.PACK_WEIGHTS)}")
   ap.add_argument("--sibling-projections", default=model_config.Qwen2VLConfig.sibling_projections,
                   help="comma list of Qwen2VLConfig.sibling_projections: whether XLA may merge q/k/v and gate/up "

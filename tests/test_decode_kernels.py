@@ -106,32 +106,6 @@ def test_residual_rmsnorm_two_rows_and_partials_in_the_compute_dtype():
   np.testing.assert_array_equal(_f64(x_one), _f64(ref))
 
 
-def test_norm_with_prefetch_programs_equals_the_norm_and_reads_the_rows():
-  """The post-attention norm with programs that read the MLP's first rows into L2 (PREFETCH_MLP_ROWS): the same
-  norm outputs, and each extra program's sum is that of its own rows of each weight (numpy), so the reads happen.
-  The weights are read through `touch_view`'s (K N / W, W) views: 64 x 192 = 12288 = 6 x 2048 elements."""
-  rng = np.random.default_rng(5)
-  x, w, parts = _rand(rng, 512), _rand(rng, 512), _rand(rng, 2, 512)
-  gate, up = _rand(rng, 64, 192), _rand(rng, 64, 192)
-  gate_v, gate_rows = dk.touch_view(gate, 64, 2)   # all 6 view rows: 3 a program
-  up_v, up_rows = dk.touch_view(up, 40, 2)         # 40 x 192 = 3.75 view rows -> 2 (a multiple of 2 programs)
-  assert gate_v.shape == (6, 2048) and (gate_rows, up_rows) == (6, 2)
-  np.testing.assert_array_equal(np.asarray(gate_v).ravel(), np.asarray(gate).ravel())
-  for two_rows in (False, True):
-    want = dk.residual_rmsnorm(x, parts, w, 1e-6, two_rows=two_rows)
-    x_new, h, touched = dk.residual_rmsnorm_touching(x, parts, w, 1e-6, (gate_v, up_v), (gate_rows, up_rows),
-                                                     programs=2, two_rows=two_rows)
-    np.testing.assert_array_equal(_f64(x_new), _f64(want[0]))
-    np.testing.assert_array_equal(_f64(h), _f64(want[1]))
-  want = _f64(gate).ravel().reshape(2, -1).sum(1) + _f64(up).ravel()[:2 * 2048].reshape(2, -1).sum(1)
-  np.testing.assert_allclose(_f64(touched), want, rtol=1e-5, atol=1e-3)
-  for rows in ((3, 2), (6, 8), (0, 2)):  # not a multiple of the programs, past the view, none
-    with pytest.raises(ValueError, match=f"prefetch: {rows[0] if rows[0] != 6 else rows[1]} rows"):
-      dk.residual_rmsnorm_touching(x, parts, w, 1e-6, (gate_v, up_v), rows, programs=2)
-  with pytest.raises(ValueError, match="1 row counts for 2 weights"):
-    dk.residual_rmsnorm_touching(x, parts, w, 1e-6, (gate_v, up_v), (6,), programs=2)
-
-
 @pytest.mark.parametrize("n_parts", [0, 1])
 def test_norm_folded_into_the_gemv_equals_the_two_kernels(n_parts):
   """rmsnorm_gemv_partials == residual_rmsnorm then gemv_partials: bit for bit in float32 (same op order), and in
@@ -225,20 +199,19 @@ def _tiny(**kw):
                            vision_end_token_id=503, eos_token_ids=(504, 505), pad_token_id=505, **kw)
 
 
-@pytest.mark.parametrize("kernels,two_rows,early,prefetch", [
-    ("pallas", True, True, 0), ("pallas_attention", True, True, 0), ("pallas_attention", False, True, 128),
-    ("pallas", False, False, 0)])
-# prefetch: PREFETCH_MLP_ROWS (8 programs), and PREFETCH_O_PROJ on with it
-def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, two_rows, early, prefetch):
+@pytest.mark.parametrize("kernels,mlp_rows,early,prefetch", [
+    ("pallas", "two", True, False), ("pallas_attention", "two", True, False),
+    ("pallas_attention", "one", True, True), ("pallas_attention", "two_in", True, False),
+    ("pallas", "one", False, False)])
+# prefetch: PREFETCH_O_PROJ (8 programs)
+def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, mlp_rows, early, prefetch):
   """From one prefilled cache, two decode steps through the fused kernels (all of them, or the attention block's
-  with XLA's MLP, on two rows or on the model's one; independent loads first or in program order; the
-  post-attention norm and attend with programs prefetching the MLP's first rows and o_proj's weight) give the XLA
-  path's hidden states and caches (float32). An MLP width of 192 = 3 x 64 makes the down GEMV take 12 splits
-  (padded to 16 partials)."""
-  monkeypatch.setattr(dk, "PREFETCH_MLP_ROWS", prefetch)
-  monkeypatch.setattr(dk, "PREFETCH_O_PROJ", bool(prefetch))
+  with XLA's MLP on the model's one row, two rows throughout or two into gate/up; independent loads first or in
+  program order; attend with programs prefetching o_proj's weight) give the XLA path's hidden states and caches
+  (float32). An MLP width of 192 = 3 x 64 makes the down GEMV take 12 splits (padded to 16 partials)."""
+  monkeypatch.setattr(dk, "PREFETCH_O_PROJ", prefetch)
   monkeypatch.setattr(dk, "PREFETCH_PROGRAMS", 8)
-  monkeypatch.setattr(dk, "XLA_MLP_TWO_ROWS", two_rows)
+  monkeypatch.setattr(dk, "XLA_MLP_ROWS", mlp_rows)
   monkeypatch.setattr(dk, "EARLY_LOADS", early)
   cfg = _tiny()
   cfg = cfg.replace(text=dataclasses.replace(cfg.text, intermediate_size=192))
@@ -268,6 +241,10 @@ def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, two_rows, 
   for a, b in ((cp.k_lbsnh, cx.k_lbsnh), (cp.v_lbsnh, cx.v_lbsnh)):
     np.testing.assert_allclose(_f64(a), _f64(b), rtol=1e-5, atol=2e-6)
   np.testing.assert_array_equal(np.asarray(cp.valid_bs), np.asarray(cx.valid_bs))
+  if mlp_rows == "two_in":
+    monkeypatch.setattr(dk, "XLA_MLP_ROWS", "three")
+    with pytest.raises(ValueError, match="XLA_MLP_ROWS='three'"):
+      steps(kernels)
 
 
 def test_auto_resolves_to_pallas_attention_on_a_gpu_for_16_bit_models_only(monkeypatch):
@@ -297,16 +274,15 @@ def test_supports_one_row_without_active_lora_only():
     _tiny(decode_kernels="triton")
 
 
-@pytest.mark.parametrize("kernels", ["pallas", "pallas_attention", "auto", "auto+prefetch256", "auto+prefetcho"])
+@pytest.mark.parametrize("kernels", ["pallas", "pallas_attention", "auto", "auto+rows2in", "auto+prefetcho"])
 def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   """Lowered for a GPU from this CPU (no compile): every kernel passes Pallas' Triton lowering (power-of-two
   blocks, supported ops) at the real shapes. "auto", traced as if the default backend were a GPU, is
-  "pallas_attention" for this bf16 model; "+prefetch256" the post-attention norm with 128 programs reading about
-  gate's and up's first 256 rows (PREFETCH_MLP_ROWS); "+prefetcho" attend with 128 programs reading o_proj's weight
-  (PREFETCH_O_PROJ)."""
+  "pallas_attention" for this bf16 model; "+rows2in" the post-attention norm writing two rows for gate/up
+  (XLA_MLP_ROWS = "two_in"); "+prefetcho" attend with 128 programs reading o_proj's weight (PREFETCH_O_PROJ)."""
   monkeypatch.setattr(dk, "INTERPRET", False)
   kernels, _, flag = kernels.partition("+")
-  monkeypatch.setattr(dk, "PREFETCH_MLP_ROWS", int(flag[len("prefetch"):]) if flag[len("prefetch"):].isdigit() else 0)
+  monkeypatch.setattr(dk, "XLA_MLP_ROWS", "two_in" if flag == "rows2in" else "one")
   monkeypatch.setattr(dk, "PREFETCH_O_PROJ", flag == "prefetcho")
   if kernels == "auto":
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
@@ -331,5 +307,4 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
     expected = 4 * n_layers + 1
   text = lowered.as_text()
   assert text.count("__gpu$xla.gpu.triton") == expected
-  assert text.count('name = "decode_norm_prefetch"') == (n_layers if flag[len("prefetch"):].isdigit() else 0)
   assert text.count('name = "decode_attend_prefetch"') == (n_layers if flag == "prefetcho" else 0)

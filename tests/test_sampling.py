@@ -157,16 +157,22 @@ def test_pack_leaves_round_trip():
 
 
 def test_packed_weights_sample_the_same(model, processor):
-  """`Sampler(pack_weights="all")` passes the weights as a few stacks: same tokens and log-probs, new `state=`
-  still taken (unpacked)."""
+  """`Sampler(pack_weights="all")` and the default ("auto": "vectors" on one device) pass the weights as fewer
+  stacks: same tokens and log-probs as unpacked, new `state=` still taken (unpacked)."""
   config = sampling.SamplingConfig(max_new_tokens=6, temperature=1.0, exit_check_interval=0)
   batch = model_batch(_image_prompts(processor), model.cfg)
-  plain, packed = sampling.Sampler(model, config), sampling.Sampler(model, config, pack_weights="all")
+  plain, packed, default = (sampling.Sampler(model, config, **kw)
+                            for kw in (dict(pack_weights="none"), dict(pack_weights="all"), {}))
   n_leaves = len(jax.tree.leaves(nnx.state(model)))
+  assert len(plain._bound[1]) == n_leaves and plain.pack_weights == "none"
   assert len(packed._bound[1]) < n_leaves // 2  # the tiny model has 2 layers a tower: 58 arrays -> 16
-  want, got = jax.device_get(plain(batch, jax.random.key(3))), jax.device_get(packed(batch, jax.random.key(3)))
-  for a, b in zip(want, got):
-    np.testing.assert_array_equal(a, b)
+  n_vectors = sum(x.ndim <= 1 for x in jax.tree.leaves(nnx.state(model)))
+  assert default.pack_weights == "vectors" and len(default._bound[1]) < n_leaves - n_vectors // 2
+  want = jax.device_get(plain(batch, jax.random.key(3)))
+  for other in (packed, default):
+    got = jax.device_get(other(batch, jax.random.key(3)))
+    for a, b in zip(want, got):
+      np.testing.assert_array_equal(a, b)
   state = jax.tree.map(lambda x: x * 0.5 if jnp.issubdtype(x.dtype, jnp.floating) else x, nnx.state(model))
   want, got = plain(batch, jax.random.key(3), state=state), packed(batch, jax.random.key(3), state=state)
   np.testing.assert_array_equal(np.asarray(want.logprobs_bn), np.asarray(got.logprobs_bn))
@@ -292,13 +298,13 @@ def test_constrained_outputs_always_parse(model, processor):
     assert n_valid == 1000
     # Sampling at temperature 1 explores the format (ia has only 18 strings: 9 actions x 2 separators).
     assert len(texts) > {"ia": 9, "ib": 500, "id": 30}[prompt_type]
-  assert sampler._fn._cache_size() == 1  # one compile for all formats and repetitions
+  assert sampler.jitted._cache_size() == 1  # one compile for all formats and repetitions
 
 
 def test_one_trace_per_shape_bucket(model, processor):
   cfg = model.cfg
   config = sampling.SamplingConfig(max_new_tokens=4, temperature=1.0)
-  fn = sampling.Sampler(model, config)._fn
+  fn = sampling.Sampler(model, config).jitted
   before = fn._cache_size()
   buckets = (80, 160)
   for i, texts in enumerate((["Left.", "A longer prompt here."], ["Other words.", "x"], ["Right now, go.", "y z"])):

@@ -171,9 +171,10 @@ def worker(out_dir: str) -> None:
   prompt["attention_mask_bt"] = np.ones_like(prompt["attention_mask_bt"])  # left-padded: every last token real
   sampling = SamplingConfig(max_new_tokens=4, temperature=0.0)
   merged = nnx.merge(graphdef, *copy(state0))
-  out1 = Sampler(merged, sampling)(prompt, jax.random.key(0))
-  out8 = Sampler(merged, sampling, plan=plan222)(prompt, jax.random.key(0))
-  res["sampler"] = {"tokens_equal": bool(np.array_equal(np.asarray(out1.tokens_bn), np.asarray(out8.tokens_bn))),
+  one, eight = Sampler(merged, sampling), Sampler(merged, sampling, plan=plan222)
+  out1, out8 = one(prompt, jax.random.key(0)), eight(prompt, jax.random.key(0))
+  res["sampler"] = {"pack_weights": [one.pack_weights, eight.pack_weights],
+                    "tokens_equal": bool(np.array_equal(np.asarray(out1.tokens_bn), np.asarray(out8.tokens_bn))),
                     "logprob_max_diff": float(np.max(np.abs(np.asarray(out1.logprobs_bn) -
                                                             np.asarray(out8.logprobs_bn)))),
                     "tokens_spec": _spec(out8.tokens_bn)}
@@ -340,6 +341,7 @@ def test_parameter_and_optimizer_shardings_follow_the_rules(mesh_results):
 
 def test_sampler_sharded_over_rows_gives_the_same_completions(mesh_results):
   r = mesh_results["sampler"]
+  assert r["pack_weights"] == ["vectors", "none"]  # "auto": the 1-D weights stacked on one device only
   assert r["tokens_equal"] and r["logprob_max_diff"] < TOL
   assert r["tokens_spec"][0] == ["data", "fsdp"]
 

@@ -35,7 +35,7 @@ GEMV at 1.35, and `attend` took 16 us per layer with one program per KV head. Si
 per query head, and `decode_kernels="pallas_attention"` keeps XLA's MLP GEMMs (the attention block and the norms
 fused: 4 kernels per layer with the folded norm). Session 35 (H100, 2B bf16): "pallas_attention" 1.700 ms per step
 against XLA's 1.985 (same greedy token); end to end 22.6 vs 20.7 frames/s at batch 1 x 20 new tokens (timed with the
-two-row MLP). Handing XLA's MLP two rows (`XLA_MLP_TWO_ROWS`, session 17) measured slower (1.742 ms; within the
+two-row MLP). Handing XLA's MLP two rows (`XLA_MLP_ROWS`, session 17) measured slower (1.742 ms; within the
 ~0.05 ms drift between runs seen in session 36), so it is off. Session 36 (H100): 23.8 frames/s at 1 x 20 with
 "auto"; in the sampler the small kernels take 2-3x their time alone (norm 4.7 vs 1.97 us, attend 5.7 vs 0.90), so
 each issues its independent loads before its reductions (`EARLY_LOADS`; session 37: no effect, the wait moves to
@@ -67,25 +67,28 @@ _MAX_SPLITS = 16
 # Fold the input RMSNorm into the q/k/v GEMV when it sums at most two partials (XLA's MLP output, or none before
 # the first layer): one launch less per layer. Read at trace time (decode_step.py NAME+norm sets it False).
 FOLD_INPUT_NORM = True
-# With decode_kernels="pallas_attention", hand XLA's MLP GEMMs the post-attention norm's output as two rows (the
-# second zeros) and take their two-row output as the next norm's partials: no pad / slice / convert kernels around
-# the MLP (see `decode_step`). Off: on an H100 (session 35) the one-row MLP step was 1.700 ms, two rows 1.742. Read
-# at trace time (decode_step.py NAME+rows2 sets it True).
-XLA_MLP_TWO_ROWS = False
+# How decode_kernels="pallas_attention" hands the post-attention norm's output to XLA's MLP (see `decode_step`):
+#   "one"     one row: the model's MLP pads it to two rows and slices row 0 out around each GEMM (pad, pad with
+#             SwiGLU fused in, slice + f32 convert: 3 small kernels a layer, 3.9 us on an H200, session 38);
+#   "two"     two rows (the second zeros) through both GEMMs, the (2, D) output the next norm's partials (no pads,
+#             but SwiGLU and the down GEMM's split-K sum become kernels of their own and the next q/k/v GEMV reads
+#             two bf16 partials: 1.538 vs 1.492 ms a step on an H200, session 38; 1.742 vs 1.700 on an H100);
+#   "two_in"  two rows into gate/up (no first pad), row 0 on from there as under "one" (untimed).
+# Read at trace time (decode_step.py NAME+rows2 / NAME+rows2in).
+XLA_MLP_ROWS = "one"
+_XLA_MLP_ROWS = ("one", "two", "two_in")
 # Issue each kernel's loads that depend on nothing computed (norm scales, o_proj's weight tiles, attend's cache
 # chunk) before its reductions: a reduction across warps is a barrier that a later load cannot be hoisted over, so
 # in program order the cold HBM load would wait for it (in the decode step the small kernels run 2-3x longer than
 # alone, session 36's profile). Same values either way. Read at trace time (decode_step.py NAME+late sets it False).
 EARLY_LOADS = True
 _MIN_TILE_ROWS = 32  # rows a split-K program streams per tile (fewer: too little in flight per load)
-# The post-attention norm is one program waiting on loads (~3.8 us in the 2B step on an H100, session 36) while the
-# other SMs idle and HBM is quiet; the MLP after it streams its weights at full bandwidth. With PREFETCH_MLP_ROWS > 0
-# the norm kernel gets PREFETCH_PROGRAMS more programs that read the first PREFETCH_MLP_ROWS rows of gate and up
-# (and discard them), so part of the MLP's weights is in the 50 MB L2 when its GEMV starts. Off until timed; read
-# at trace time (decode_step.py NAME+prefetchN sets it to N).
-PREFETCH_MLP_ROWS = 0
-# Likewise attend (~7 us a layer in the step, latency-bound) with extra programs that read all of o_proj's weight,
-# which the next kernel streams (decode_step.py NAME+prefetcho sets it).
+# attend is latency-bound in the step (~7 us a layer, HBM mostly idle). With PREFETCH_O_PROJ it gets
+# PREFETCH_PROGRAMS more programs that read o_proj's weight into L2 for the o_proj kernel next. Off: on an H200
+# (session 38) o_proj went 4.27 -> 3.60 us and attend 7.09 -> 7.15, but the step 1.493 -> 1.511 ms (within the
+# drift). The same for the post-attention norm reading gate's and up's first 256 / 512 rows lost outright (1.611 /
+# 1.588 ms: the norm 3.78 -> 8.0 us for 1.0 us less in the gate/up GEMV) and was removed. Read at trace time
+# (decode_step.py NAME+prefetcho sets it).
 PREFETCH_O_PROJ = False
 PREFETCH_PROGRAMS = 128
 # None: Pallas' interpreter unless the default backend is a GPU. False forces the Triton lowering (to lower for a
@@ -259,17 +262,12 @@ def residual_rmsnorm(x_d: Array, parts_sd: Array | None, weight_d: Array, eps: f
   """(x + sum_s parts[s] in x's dtype, RMSNorm of it scaled by weight), both (D,) in x's dtype; with `two_rows`
   the normalised row comes as row 0 of a (2, D) array whose row 1 is zeros (a GEMM operand for XLA, see
   `decode_step`). The partials may be float32 or x's dtype."""
-  norm, args, out = _norm_call(x_d, parts_sd, weight_d, eps, two_rows)
-  kernel = functools.partial(_norm_kernel, norm=norm, two_rows=two_rows, early=EARLY_LOADS)
-  return _call(kernel, out, (1,), n_in=len(args), name="decode_norm")(*args)
-
-
-def _norm_call(x_d, parts_sd, weight_d, eps: float, two_rows: bool):
-  """The norm kernel's spec, inputs and (x, h) output shapes (`residual_rmsnorm`, `residual_rmsnorm_touching`)."""
   norm = _NormSpec.of(x_d, parts_sd, eps)
+  args = norm.inputs(x_d, parts_sd, weight_d)
   out = (jax.ShapeDtypeStruct(x_d.shape, x_d.dtype),
          jax.ShapeDtypeStruct(((2,) if two_rows else ()) + x_d.shape, x_d.dtype))
-  return norm, norm.inputs(x_d, parts_sd, weight_d), out
+  kernel = functools.partial(_norm_kernel, norm=norm, two_rows=two_rows, early=EARLY_LOADS)
+  return _call(kernel, out, (1,), n_in=len(args), name="decode_norm")(*args)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -315,30 +313,6 @@ def _touch_rows(p, view_refs, touched_ref, plan: _TouchPlan):
     acc = jax.lax.fori_loop(0, per_program // tile_rows, add, jnp.zeros((tile_rows, ref.shape[1]), F32))
     total = total + jnp.sum(acc)
   touched_ref[p] = total
-
-
-def _norm_touch_kernel(*refs, n_norm_in: int, touch: _TouchPlan, **norm_kw):
-  n_touch = len(touch.rows)
-  norm_in, touch_in = refs[:n_norm_in], refs[n_norm_in:n_norm_in + n_touch]
-  x_out_ref, h_out_ref, touched_ref = refs[n_norm_in + n_touch:]
-  p = pl.program_id(0)
-  pl.when(p == 0)(lambda: _norm_kernel(*norm_in, x_out_ref, h_out_ref, **norm_kw))
-  pl.when(p > 0)(lambda: _touch_rows(p - 1, touch_in, touched_ref, touch))
-
-
-def residual_rmsnorm_touching(x_d: Array, parts_sd: Array | None, weight_d: Array, eps: float,
-                              touch_kn: tuple[Array, ...], rows: tuple[int, ...], *, programs: int = 128,
-                              two_rows: bool = False) -> tuple[Array, Array, Array]:
-  """`residual_rmsnorm` in program 0, while `programs` more programs read the first rows[w] rows of each weight w in
-  `touch_kn` (K, N) into L2 (see PREFETCH_MLP_ROWS). Returns (x, h, touched (programs,)): touched[p] is the sum of
-  the rows program p read, over all the weights."""
-  touch = _TouchPlan.of(touch_kn, rows, programs)
-  norm, args, out = _norm_call(x_d, parts_sd, weight_d, eps, two_rows)
-  kernel = functools.partial(_norm_touch_kernel, n_norm_in=len(args), touch=touch, norm=norm, two_rows=two_rows,
-                             early=EARLY_LOADS)
-  out = out + (jax.ShapeDtypeStruct((programs,), F32),)
-  return _call(kernel, out, (1 + programs,), n_in=len(args) + len(touch_kn), name="decode_norm_prefetch")(
-      *args, *touch_kn)
 
 
 # --- gemv: split-K partials of one row times one or more matrices ----------------------------------------------
@@ -566,7 +540,7 @@ def attend_chunks(parts_shk: Array, bias_q: Array, bias_k: Array, bias_v: Array,
   unnormalised weighted values, max (m, group, C), sum (m, group, C)) per chunk for `o_proj_partials`, with C the
   chunk count rounded up to a power of two (padding chunks weigh 0). With `touch_kn`, more programs (whole rows of
   the grid: `touch_programs` rounded to a multiple of C) read the first touch_rows[w] rows of each weight w into
-  L2 meanwhile (PREFETCH_O_PROJ), and a sixth output holds their sums (`residual_rmsnorm_touching`)."""
+  L2 meanwhile (PREFETCH_O_PROJ), and a sixth output holds their sums (`_touch_rows`)."""
   n_parts, _, hd = parts_shk.shape
   n_layers, s_max, m, _ = k_cache.shape
   if s_max % ATTEND_CHUNK:
@@ -644,6 +618,9 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
   dtype = text_model.dtype
   hd, n, m = cfg.head_dim, cfg.num_heads, cfg.num_kv_heads
   xla_mlp = text_model.decode_kernels_in_use() == "pallas_attention"
+  mlp_rows = XLA_MLP_ROWS
+  if mlp_rows not in _XLA_MLP_ROWS:
+    raise ValueError(f"decode_kernels.XLA_MLP_ROWS={mlp_rows!r}; expected one of {_XLA_MLP_ROWS}")
   w = lambda lin: lin.kernel[...]  # noqa: E731 - stored dtype; the kernels compute in float32
   parts = None
   for i, layer in enumerate(text_model.layers):
@@ -666,21 +643,18 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
         layer=i, n_heads=n, **touch)[:5]
     parts = o_proj_partials(o, top, total, o_w, dtype=dtype)
     norm = layer.post_attention_layernorm
-    two_rows = xla_mlp and XLA_MLP_TWO_ROWS
-    if PREFETCH_MLP_ROWS:
-      (gate, gate_rows), (up, up_rows) = (touch_view(w(lin), PREFETCH_MLP_ROWS, PREFETCH_PROGRAMS)
-                                          for lin in (mlp.gate_proj, mlp.up_proj))
-      x_d, h_d, _ = residual_rmsnorm_touching(x_d, parts, norm.weight[...], norm.eps, (gate, up),
-                                              (gate_rows, up_rows), programs=PREFETCH_PROGRAMS, two_rows=two_rows)
-    else:
-      x_d, h_d = residual_rmsnorm(x_d, parts, norm.weight[...], norm.eps, two_rows=two_rows)
+    x_d, h_d = residual_rmsnorm(x_d, parts, norm.weight[...], norm.eps, two_rows=xla_mlp and mlp_rows != "one")
     if not xla_mlp:
       parts = gemv_partials(swiglu(h_d, w(mlp.gate_proj), w(mlp.up_proj)), (w(mlp.down_proj),))
-    elif XLA_MLP_TWO_ROWS:
+    elif mlp_rows == "two":
       # The model's MLP on the norm's (2, D) output (row 1 zeros): two rows are no single row, so each Linear is a
       # plain GEMM (no pad / slice, no strength reduction), and silu(0) * 0 = 0 keeps row 1 zero through both.
       # The (2, D) output in the compute dtype is the next norm's two partials (row 1 adds exactly 0).
       parts = mlp(h_d)
+    elif mlp_rows == "two_in":
+      # gate and up as two-row GEMMs on the norm's (2, D) output, row 0 kept (the one-row MLP's first pad, done by
+      # the norm); SwiGLU and the down projection on that one row as under "one".
+      parts = mlp.down_proj(jax.nn.silu(mlp.gate_proj(h_d)[:1]) * mlp.up_proj(h_d)[:1]).astype(F32)
     else:  # the model's MLP on one row (single_row_matmul pads and slices around each GEMM); one f32 "partial"
       parts = mlp(h_d[None]).astype(F32)
   _, h_d = residual_rmsnorm(x_d, parts, text_model.norm.weight[...], text_model.norm.eps)

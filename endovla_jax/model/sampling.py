@@ -267,11 +267,14 @@ class Sampler:
   sliced back apart inside the jit: `"vectors"` packs the 1-D ones (biases, norm scales: ~400 of the 2B's, read
   by fused elementwise kernels), `"all"` every one, e.g. the 28 layers' q_proj kernels (~30 arrays a call),
   which is free only where XLA hands each slice to its GEMM in place. The stacks are a second copy of what they
-  hold. Calls with `state=` run unpacked.
+  hold. Calls with `state=` run unpacked. The default `"auto"` is `"vectors"` on one device and `"none"` with a
+  plan: on an H200, 2B batch 1 went from 25.9 to 27.3 frames/s at 20 tokens and from 54.4 to 58.6 at 6 (host
+  dispatch 4.9 -> 2.4-3.5 ms), batch 64 unchanged (219 / 217); `"all"` runs the prefill ~2 ms slower
+  (benchmarks/RESULTS.md, session 38).
   """
 
   def __init__(self, model: nnx.Module | tuple[nnx.GraphDef, nnx.State], config: SamplingConfig,
-               plan: sharding.ShardingPlan | None = None, *, pack_weights: str = "none"):
+               plan: sharding.ShardingPlan | None = None, *, pack_weights: str = "auto"):
     graphdef, state = model if isinstance(model, tuple) else nnx.split(model)
     self.graphdef, self.config, self.plan = graphdef, config, plan
     if plan is not None:
@@ -281,12 +284,21 @@ class Sampler:
     self._bound = (self._fn, leaves)  # what a call without `state=` runs: the function and its weights
     if pack_weights not in PACK_WEIGHTS:
       raise ValueError(f"Sampler: pack_weights={pack_weights!r}, expected one of {PACK_WEIGHTS}")
+    if pack_weights == "auto":
+      pack_weights = "vectors" if plan is None else "none"
+    self.pack_weights = pack_weights  # the form in use ("auto" resolved)
     if pack_weights != "none":
       if plan is not None:
         raise ValueError("Sampler: pack_weights is for one device (the stacks would need their own shardings)")
       stacks, packing = pack_leaves(leaves, max_ndim=1 if pack_weights == "vectors" else None)
       # The sampler holds the stacks only (the caller's model keeps its own copy of the weights).
       self._bound = (_generate_fn(graphdef, self._treedef, config, None, packing), stacks)
+
+  @property
+  def jitted(self):
+    """The jitted function a call without `state=` runs (shared by samplers of one model graph, config and
+    packing; its `_cache_size()` counts the compiled shape buckets)."""
+    return self._bound[0]
 
   def __call__(self, batch: dict[str, Any], key: Array, *, constraint: Constraint | None = None,
                state: nnx.State | None = None) -> SampleOutput:
@@ -353,7 +365,7 @@ def encode_images(model: nnx.Module, arrays: dict[str, Array], n_images: int) ->
   return model.encode_images(per(px_nf), per(pos_n2), per(seg_n))
 
 
-PACK_WEIGHTS = ("none", "vectors", "all")  # Sampler(pack_weights=...)
+PACK_WEIGHTS = ("auto", "none", "vectors", "all")  # Sampler(pack_weights=...)
 
 
 @dataclasses.dataclass(frozen=True)
