@@ -301,10 +301,7 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   # The input norm is folded into the q/k/v GEMV where it sums <= 2 partials: always with XLA's MLP, in the first
   # layer only with `swiglu` (16 down-projection partials after it).
   n_layers = cfg.text.num_layers
-  if kernels == "pallas":
-    expected = 7 * n_layers
-  else:
-    expected = 4 * n_layers + 1
+  expected = 7 * n_layers if kernels == "pallas" else 4 * n_layers + 1
   text = lowered.as_text()
   assert text.count("__gpu$xla.gpu.triton") == expected
   assert text.count('name = "decode_attend_prefetch"') == (n_layers if flag == "prefetcho" else 0)

@@ -403,13 +403,6 @@ def _gemv(row_inputs: tuple[Array, ...], weights_kn, plan, *, norm: _NormSpec | 
 
 # --- swiglu: silu(h @ Wg) * (h @ Wu) ---------------------------------------------------------------------------
 
-def _silu_times(g, u, dtype):
-  """silu(g) * u in `dtype` from float32 sums, each first rounded to `dtype` (the projections' outputs, as in XLA),
-  the product computed in float32."""
-  g, u = g.astype(dtype).astype(F32), u.astype(dtype).astype(F32)
-  return (g * jax.nn.sigmoid(g) * u).astype(dtype)
-
-
 def _swiglu_kernel(x_ref, g_ref, u_ref, out_ref, *, bn: int, bk: int):
   j = pl.program_id(0)
   cols = pl.ds(pl.multiple_of(j * bn, bn), bn)
@@ -422,7 +415,10 @@ def _swiglu_kernel(x_ref, g_ref, u_ref, out_ref, *, bn: int, bk: int):
 
   zeros = jnp.zeros((bk, bn), F32)
   g, u = jax.lax.fori_loop(0, x_ref.shape[0] // bk, tile, (zeros, zeros))
-  out_ref[cols] = _silu_times(jnp.sum(g, axis=0), jnp.sum(u, axis=0), out_ref.dtype)
+  dtype = out_ref.dtype
+  # the projections' outputs rounded to the compute dtype (as in XLA), the product computed in float32
+  g, u = jnp.sum(g, axis=0).astype(dtype).astype(F32), jnp.sum(u, axis=0).astype(dtype).astype(F32)
+  out_ref[cols] = (g * jax.nn.sigmoid(g) * u).astype(dtype)
 
 
 def swiglu(x_k: Array, gate_kn: Array, up_kn: Array, *, bn: int = 64, warps: int = 8, stages: int = 3) -> Array:
