@@ -244,7 +244,8 @@ def main(argv: list[str] | None = None) -> None:
                        "pallas_attention's XLA MLP on two rows, the second zeros, throughout / into gate and up only "
                        "(decode_kernels.XLA_MLP_ROWS \"two\" / \"two_in\"), +late: each kernel's independent loads "
                        "in program order, after its reductions (decode_kernels.EARLY_LOADS off), +prefetcho: attend's "
-                       "extra programs read o_proj's weight (decode_kernels.PREFETCH_O_PROJ), e.g. "
+                       "extra programs read o_proj's weight (decode_kernels.PREFETCH_O_PROJ), +fusenorm: the "
+                       "post-attention norm in o_proj's kernel (decode_kernels.FUSE_POST_NORM), e.g. "
                        "pallas_attention@96+norm+rows2, pallas_attention+prefetcho; xla is the reference")
   ap.add_argument("--step-trace", action="store_true", help="per-kernel device time of each variant's decode step")
   ap.add_argument("--no-sweep", action="store_true", help="kernels at their default launch parameters only")
@@ -263,7 +264,7 @@ def main(argv: list[str] | None = None) -> None:
   variants = ["xla"] + [v for v in args.variants.split(",") if v != "xla"]
   default_target = dk.TARGET_PROGRAMS
   module_flags = (dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_ROWS, dk.EARLY_LOADS,
-                  dk.PREFETCH_O_PROJ)  # restored after each variant
+                  dk.PREFETCH_O_PROJ, dk.FUSE_POST_NORM)  # restored after each variant
   dev = jax.devices()[0]
   name = getattr(dev, "device_kind", str(dev))
   bandwidth, _ = next((p for k, p in L.DEVICE_PEAKS.items() if k in name), L.DEVICE_PEAKS["H100"])
@@ -277,8 +278,9 @@ def main(argv: list[str] | None = None) -> None:
     results, timers = {}, {}
     for variant in variants:
       spec, *flags = variant.split("+")
-      if set(flags) - {"norm", "rows2", "rows2in", "late", "prefetcho"}:
-        raise SystemExit(f"--variants: {variant!r} has an unknown +flag (norm, rows2, rows2in, late, prefetcho)")
+      if set(flags) - {"norm", "rows2", "rows2in", "late", "prefetcho", "fusenorm"}:
+        raise SystemExit(f"--variants: {variant!r} has an unknown +flag (norm, rows2, rows2in, late, prefetcho, "
+                         f"fusenorm)")
       kernels, _, target = spec.partition("@")
       gd = graph_def(cfg.replace(decode_kernels=kernels))
       one, many = steps_fn(gd, 1), steps_fn(gd, STEPS)
@@ -286,6 +288,7 @@ def main(argv: list[str] | None = None) -> None:
       dk.FOLD_INPUT_NORM = "norm" not in flags
       dk.XLA_MLP_ROWS = "two" if "rows2" in flags else "two_in" if "rows2in" in flags else "one"
       dk.EARLY_LOADS, dk.PREFETCH_O_PROJ = "late" not in flags, "prefetcho" in flags
+      dk.FUSE_POST_NORM = "fusenorm" in flags
       try:
         c1, _, logits = one(model[1], cache, tok)
         t1 = median_seconds(lambda: one(model[1], cache, tok))
@@ -298,7 +301,8 @@ def main(argv: list[str] | None = None) -> None:
         print(f"[{size}] {variant}: FAILED {type(e).__name__}: {str(e)[:2000]}", flush=True)
         continue
       finally:
-        dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_ROWS, dk.EARLY_LOADS, dk.PREFETCH_O_PROJ = module_flags
+        (dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_ROWS, dk.EARLY_LOADS, dk.PREFETCH_O_PROJ,
+         dk.FUSE_POST_NORM) = module_flags
       per_step = (tn - t1) / (STEPS - 1)
       print(f"[{size}] {variant}: {STEPS} steps {tn * 1e3:.2f} ms, 1 step {t1 * 1e3:.2f} ms -> "
             f"{per_step * 1e3:.3f} ms per step (floor {floor * 1e3:.3f})", flush=True)

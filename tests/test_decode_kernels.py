@@ -172,6 +172,26 @@ def test_attention_kernels_match_numpy_attention():
     p = np.exp(scores - scores.max())
     heads.append((p / p.sum()) @ v_ref[layer, allowed, g])
   np.testing.assert_allclose(out, np.concatenate(heads) @ _f64(wo), rtol=1e-4, atol=1e-4)
+  # The post-attention norm run by o_proj's last program (FUSE_POST_NORM): bit for bit the two kernels' outputs,
+  # which are x + out and its RMSNorm (numpy); the layer's counter ends at the number of programs.
+  x, nw = _rand(rng, d), _rand(rng, d)
+  parts_o = dk.o_proj_partials(o, top, total, wo, dtype=jnp.float32)
+  x_two, h_two = dk.residual_rmsnorm(x, parts_o, nw, 1e-6)
+  for two_rows in (False, True):
+    x_f, h_f, counts = dk.o_proj_norm(o, top, total, wo, x, nw, 1e-6, jnp.zeros((layers,), jnp.int32), layer=layer,
+                                      dtype=jnp.float32, two_rows=two_rows)
+    np.testing.assert_array_equal(_f64(x_f), _f64(x_two))
+    np.testing.assert_array_equal(_f64(h_f[0] if two_rows else h_f), _f64(h_two))
+    if two_rows:
+      np.testing.assert_array_equal(_f64(h_f[1]), 0)
+    plan = dk.gemv_plan(n * hd, d, split_unit=hd)
+    np.testing.assert_array_equal(np.asarray(counts), [0, d // plan.bn * plan.padded, 0])
+  resid = _f64(x) + out
+  np.testing.assert_allclose(_f64(x_f), resid, rtol=1e-5, atol=1e-4)
+  np.testing.assert_allclose(_f64(h_f[0]), _f64(nw) * resid / np.sqrt(np.mean(resid ** 2) + 1e-6), rtol=1e-4,
+                             atol=1e-4)
+  with pytest.raises(ValueError, match="o_proj_norm: counts float32"):
+    dk.o_proj_norm(o, top, total, wo, x, nw, 1e-6, jnp.zeros((layers,)), layer=layer, dtype=jnp.float32)
   # With programs reading o_proj's weight into L2 (PREFETCH_O_PROJ): whole grid rows of 2 chunks, so a request of
   # 3 programs runs 2 and one of 4 runs 4. Wo (128 x 48 = 3 x 2048) has 3 view rows, 0 for each of 4 programs: an
   # error; as (12, 512), 3 rows a program. The same outputs, and each program's sum is its rows' (numpy).
@@ -199,17 +219,19 @@ def _tiny(**kw):
                            vision_end_token_id=503, eos_token_ids=(504, 505), pad_token_id=505, **kw)
 
 
-@pytest.mark.parametrize("kernels,mlp_rows,early,prefetch", [
-    ("pallas", "two", True, False), ("pallas_attention", "two", True, False),
-    ("pallas_attention", "one", True, True), ("pallas_attention", "two_in", True, False),
-    ("pallas", "one", False, False)])
-# prefetch: PREFETCH_O_PROJ (8 programs)
-def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, mlp_rows, early, prefetch):
+@pytest.mark.parametrize("kernels,mlp_rows,early,prefetch,fuse", [
+    ("pallas", "two", True, False, False), ("pallas_attention", "two", True, False, True),
+    ("pallas_attention", "one", True, True, False), ("pallas_attention", "two_in", True, False, False),
+    ("pallas", "one", False, False, True)])
+# prefetch: PREFETCH_O_PROJ (8 programs); fuse: FUSE_POST_NORM
+def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, mlp_rows, early, prefetch, fuse):
   """From one prefilled cache, two decode steps through the fused kernels (all of them, or the attention block's
   with XLA's MLP on the model's one row, two rows throughout or two into gate/up; independent loads first or in
-  program order; attend with programs prefetching o_proj's weight) give the XLA path's hidden states and caches
-  (float32). An MLP width of 192 = 3 x 64 makes the down GEMV take 12 splits (padded to 16 partials)."""
+  program order; attend with programs prefetching o_proj's weight; the post-attention norm in o_proj's kernel)
+  give the XLA path's hidden states and caches (float32). An MLP width of 192 = 3 x 64 makes the down GEMV take
+  12 splits (padded to 16 partials)."""
   monkeypatch.setattr(dk, "PREFETCH_O_PROJ", prefetch)
+  monkeypatch.setattr(dk, "FUSE_POST_NORM", fuse)
   monkeypatch.setattr(dk, "PREFETCH_PROGRAMS", 8)
   monkeypatch.setattr(dk, "XLA_MLP_ROWS", mlp_rows)
   monkeypatch.setattr(dk, "EARLY_LOADS", early)
@@ -274,16 +296,19 @@ def test_supports_one_row_without_active_lora_only():
     _tiny(decode_kernels="triton")
 
 
-@pytest.mark.parametrize("kernels", ["pallas", "pallas_attention", "auto", "auto+rows2in", "auto+prefetcho"])
+@pytest.mark.parametrize("kernels", ["pallas", "pallas_attention", "auto", "auto+rows2in", "auto+prefetcho",
+                                     "pallas+fusenorm"])
 def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   """Lowered for a GPU from this CPU (no compile): every kernel passes Pallas' Triton lowering (power-of-two
   blocks, supported ops) at the real shapes. "auto", traced as if the default backend were a GPU, is
   "pallas_attention" for this bf16 model; "+rows2in" the post-attention norm writing two rows for gate/up
-  (XLA_MLP_ROWS = "two_in"); "+prefetcho" attend with 128 programs reading o_proj's weight (PREFETCH_O_PROJ)."""
+  (XLA_MLP_ROWS = "two_in"); "+prefetcho" attend with 128 programs reading o_proj's weight (PREFETCH_O_PROJ);
+  "+fusenorm" the post-attention norm in o_proj's kernel (FUSE_POST_NORM: its barriers and atomic count)."""
   monkeypatch.setattr(dk, "INTERPRET", False)
   kernels, _, flag = kernels.partition("+")
   monkeypatch.setattr(dk, "XLA_MLP_ROWS", "two_in" if flag == "rows2in" else "one")
   monkeypatch.setattr(dk, "PREFETCH_O_PROJ", flag == "prefetcho")
+  monkeypatch.setattr(dk, "FUSE_POST_NORM", flag == "fusenorm")
   if kernels == "auto":
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
   cfg = model_config.qwen2vl_2b(dtype="bfloat16", param_dtype="bfloat16", decode_kernels=kernels)
@@ -301,7 +326,8 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   # The input norm is folded into the q/k/v GEMV where it sums <= 2 partials: always with XLA's MLP, in the first
   # layer only with `swiglu` (16 down-projection partials after it).
   n_layers = cfg.text.num_layers
-  expected = 7 * n_layers if kernels == "pallas" else 4 * n_layers + 1
+  expected = (7 * n_layers if kernels == "pallas" else 4 * n_layers + 1) - (n_layers if flag == "fusenorm" else 0)
   text = lowered.as_text()
   assert text.count("__gpu$xla.gpu.triton") == expected
   assert text.count('name = "decode_attend_prefetch"') == (n_layers if flag == "prefetcho" else 0)
+  assert text.count('name = "decode_o_proj_norm"') == (n_layers if flag == "fusenorm" else 0)

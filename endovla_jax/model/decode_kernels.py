@@ -91,6 +91,10 @@ _MIN_TILE_ROWS = 32  # rows a split-K program streams per tile (fewer: too littl
 # (decode_step.py NAME+prefetcho sets it).
 PREFETCH_O_PROJ = False
 PREFETCH_PROGRAMS = 128
+# Run the post-attention norm in o_proj's kernel: its last program to finish (an atomic count) sums the split-K
+# partials (`o_proj_norm`). One launch less a layer; in the step the norm kernel alone took 3.75 us a layer on an
+# H200 (session 38), mostly waiting on its cold loads. Untimed; read at trace time (decode_step.py NAME+fusenorm).
+FUSE_POST_NORM = False
 # None: Pallas' interpreter unless the default backend is a GPU. False forces the Triton lowering (to lower for a
 # GPU from a CPU-only machine, e.g. `jit(...).trace(...).lower(lowering_platforms=("cuda",))`).
 INTERPRET: bool | None = None
@@ -168,6 +172,16 @@ def gemv_plan(k: int, n: int, *, bn: int = 64, split_unit: int = 1, target: int 
   return best
 
 
+def _interpreting() -> bool:
+  return jax.default_backend() != "gpu" if INTERPRET is None else INTERPRET
+
+
+def _barrier() -> None:
+  """All threads of the program reach this point (the interpreter runs a program as one thread: a no-op)."""
+  if not _interpreting():
+    pl_triton.debug_barrier()
+
+
 def _call(kernel, out_shape, grid, *, n_in: int, aliases=None, name: str, warps: int = 4, stages: int = 3):
   """A pallas_call whose refs are whole arrays (the kernels index them themselves), interpreted off GPU."""
   whole = pl.BlockSpec(memory_space=pl.ANY)
@@ -175,7 +189,7 @@ def _call(kernel, out_shape, grid, *, n_in: int, aliases=None, name: str, warps:
       kernel, out_shape=out_shape, grid=grid, in_specs=[whole] * n_in,
       out_specs=(whole,) * len(out_shape) if isinstance(out_shape, tuple) else whole,
       input_output_aliases=aliases or {}, name=name,
-      interpret=jax.default_backend() != "gpu" if INTERPRET is None else INTERPRET,
+      interpret=_interpreting(),
       compiler_params=pl_triton.CompilerParams(num_warps=warps, num_stages=stages))
 
 
@@ -209,11 +223,15 @@ class _NormSpec:
     return (x_d,) + ((parts_sd,) if self.n_parts else ()) + (weight_d,)
 
 
-def _residual(x_ref, parts_ref, rows, dtype):
-  """x + the partials' sum over `rows`, rounded to the compute dtype."""
+def _residual(x_ref, parts_ref, rows, dtype, uncached: bool = False):
+  """x + the partials' sum over `rows`, rounded to the compute dtype. `uncached`: the partials are read from L2
+  (bypassing L1), as a kernel must that reads what other programs of it wrote."""
   v = x_ref[rows].astype(F32)
   if parts_ref is not None:
-    v = v + jnp.sum(parts_ref[:, rows].astype(F32), axis=0)
+    # volatile: a load that no cache level but L2 serves (jax 0.10's lowering cannot name ".cg": its table's
+    # keys lack the dot)
+    parts = pl_triton.load(parts_ref.at[:, rows], volatile=True) if uncached else parts_ref[:, rows]
+    v = v + jnp.sum(parts.astype(F32), axis=0)
   return v.astype(dtype)
 
 
@@ -221,13 +239,13 @@ def _column_blocks(dim: int, block: int) -> list:
   return [pl.ds(c * block, block) for c in range(dim // block)]
 
 
-def _residual_blocks(x_ref, parts_ref, block: int, dtype, eps: float):
+def _residual_blocks(x_ref, parts_ref, block: int, dtype, eps: float, uncached: bool = False):
   """The residual in column blocks and 1 / its RMS. Straight-line code over the few blocks (Python loops,
   unrolled), each partial sum one 2-D load: every load can be issued before the first is used (a loop of dependent
   L2 round trips costs ~1 us per iteration)."""
   dim = x_ref.shape[0]
   blocks = _column_blocks(dim, block)
-  values = [_residual(x_ref, parts_ref, cols, dtype) for cols in blocks]
+  values = [_residual(x_ref, parts_ref, cols, dtype, uncached) for cols in blocks]
   ss = jnp.zeros((), F32)
   for v in values:
     ss = ss + jnp.sum(jnp.square(v.astype(F32)))
@@ -244,9 +262,15 @@ def _norm_kernel(*refs, norm: _NormSpec, two_rows: bool, early: bool):
     x_ref, parts_ref, w_ref, x_out_ref, h_out_ref = refs
   else:
     (x_ref, w_ref, x_out_ref, h_out_ref), parts_ref = refs, None
+  _write_norm(x_ref, parts_ref, w_ref, x_out_ref, h_out_ref, norm=norm, two_rows=two_rows, early=early)
+
+
+def _write_norm(x_ref, parts_ref, w_ref, x_out_ref, h_out_ref, *, norm: _NormSpec, two_rows: bool, early: bool,
+                uncached: bool = False):
+  """x_out = x + the partials' sum, h_out = RMSNorm(x_out) * w (row 0 of two with `two_rows`): one program."""
   dtype = x_out_ref.dtype
   scales = [w_ref[cols] for cols in _column_blocks(x_ref.shape[0], norm.block)] if early else None
-  blocks, values, inv = _residual_blocks(x_ref, parts_ref, norm.block, dtype, norm.eps)
+  blocks, values, inv = _residual_blocks(x_ref, parts_ref, norm.block, dtype, norm.eps, uncached)
   for k, (cols, v) in enumerate(zip(blocks, values)):
     x_out_ref[cols] = v
     h = _normed(scales[k] if early else w_ref[cols], v, inv, dtype)
@@ -564,7 +588,21 @@ def attend_chunks(parts_shk: Array, bias_q: Array, bias_k: Array, bias_v: Array,
 
 # --- o_proj: combine the chunks, then @ Wo as split-K partials ------------------------------------------------
 
-def _o_proj_kernel(o_ref, max_ref, sum_ref, w_ref, out_ref, *, plan: GemvPlan, group: int, dtype, early: bool):
+@dataclasses.dataclass(frozen=True)
+class _FusedNorm:
+  """The post-attention norm run by o_proj's last program (`o_proj_norm`): its spec, the layer's counter, and
+  whether it writes two rows."""
+  norm: _NormSpec
+  layer: int
+  two_rows: bool
+
+
+def _o_proj_kernel(o_ref, max_ref, sum_ref, w_ref, *refs, plan: GemvPlan, group: int, dtype, early: bool,
+                   fused: _FusedNorm | None = None):
+  if fused is None:
+    (out_ref,) = refs
+  else:
+    x_ref, nw_ref, _, out_ref, x_out_ref, h_out_ref, count_ref = refs
   j, s = pl.program_id(0), pl.program_id(1)
   hd = o_ref.shape[3]
   heads_per_split = plan.chunk(w_ref.shape[0]) // hd
@@ -585,20 +623,56 @@ def _o_proj_kernel(o_ref, max_ref, sum_ref, w_ref, out_ref, *, plan: GemvPlan, g
     out_ref[s, cols] = jnp.sum(acc, axis=0)
 
   _split_or_padding_row(out_ref, s, cols, plan, split)
+  if fused is None:
+    return
+  # Split-K's last program to finish sums every program's partial into the norm. The barrier orders all of this
+  # program's stores before the (acquire-release, GPU-scope) count; the last one reads the partials from L2.
+  _barrier()
+  arrived = pl_triton.atomic_add(count_ref, jnp.int32(fused.layer), jnp.int32(1))
+
+  @pl.when(arrived == pl.num_programs(0) * pl.num_programs(1) - 1)
+  def _last():
+    _barrier()
+    _write_norm(x_ref, out_ref, nw_ref, x_out_ref, h_out_ref, norm=fused.norm, two_rows=fused.two_rows,
+                early=early, uncached=True)
+
+
+def _o_proj_args(o_mgck: Array, w_od: Array, plan: GemvPlan | None):
+  plan = plan or gemv_plan(w_od.shape[0], w_od.shape[1], split_unit=o_mgck.shape[3])
+  return plan, (w_od.shape[1] // plan.bn, plan.padded), jax.ShapeDtypeStruct((plan.padded, w_od.shape[1]), F32)
 
 
 def o_proj_partials(o_mgck: Array, max_mgc: Array, sum_mgc: Array, w_od: Array, *, dtype, plan: GemvPlan | None = None,
                     warps: int = 4, stages: int = 3) -> Array:
   """Split-K partials (plan.padded, D) of (the chunks' attention combined, heads concatenated) @ Wo (n * hd, D); the
   chunks' (m, group, C, hd) weighted values and (m, group, C) maxima and sums come from `attend_chunks`."""
-  hd = o_mgck.shape[3]
-  plan = plan or gemv_plan(w_od.shape[0], w_od.shape[1], split_unit=hd)
-  kernel = functools.partial(_o_proj_kernel, plan=plan, group=o_mgck.shape[1], dtype=dtype,
-                             early=EARLY_LOADS)
-  out = jax.ShapeDtypeStruct((plan.padded, w_od.shape[1]), F32)
-  return _call(kernel, out, (w_od.shape[1] // plan.bn, plan.padded), n_in=4, name="decode_o_proj", warps=warps,
-               stages=stages)(
+  plan, grid, out = _o_proj_args(o_mgck, w_od, plan)
+  kernel = functools.partial(_o_proj_kernel, plan=plan, group=o_mgck.shape[1], dtype=dtype, early=EARLY_LOADS)
+  return _call(kernel, out, grid, n_in=4, name="decode_o_proj", warps=warps, stages=stages)(
       o_mgck, max_mgc, sum_mgc, w_od)
+
+
+def o_proj_norm(o_mgck: Array, max_mgc: Array, sum_mgc: Array, w_od: Array, x_d: Array, norm_weight_d: Array,
+                eps: float, counts_l: Array, *, layer: int, dtype, two_rows: bool = False, plan: GemvPlan | None = None,
+                warps: int = 4, stages: int = 3) -> tuple[Array, Array, Array]:
+  """`o_proj_partials` then `residual_rmsnorm` of x and those partials in one kernel (one launch, and no wait for
+  it, less per layer): (x + attention @ Wo, its RMSNorm, counts). The program that finishes last runs the norm;
+  it knows itself by counts_l[layer] (an (L,) int32 array, zero there on entry, counting programs: returned
+  updated, to hand to the next layer)."""
+  if counts_l.dtype != jnp.int32 or counts_l.ndim != 1 or not 0 <= layer < counts_l.shape[0]:
+    raise ValueError(f"o_proj_norm: counts {counts_l.dtype}{list(counts_l.shape)} for layer {layer}; expected "
+                     f"an int32 vector with an entry per layer")
+  plan, grid, out = _o_proj_args(o_mgck, w_od, plan)
+  fused = _FusedNorm(_NormSpec(plan.padded, _pow2_divisor(x_d.shape[0], 512), eps), layer, two_rows)
+  out = (out, jax.ShapeDtypeStruct(x_d.shape, x_d.dtype),
+         jax.ShapeDtypeStruct(((2,) if two_rows else ()) + x_d.shape, x_d.dtype),
+         jax.ShapeDtypeStruct(counts_l.shape, counts_l.dtype))
+  kernel = functools.partial(_o_proj_kernel, plan=plan, group=o_mgck.shape[1], dtype=dtype, early=EARLY_LOADS,
+                             fused=fused)
+  _, x_out, h_out, counts_l = _call(kernel, out, grid, n_in=7, aliases={6: 3}, name="decode_o_proj_norm",
+                                    warps=warps, stages=stages)(
+      o_mgck, max_mgc, sum_mgc, w_od, x_d, norm_weight_d, counts_l)
+  return x_out, h_out, counts_l
 
 
 # --- one decode step of the whole decoder ----------------------------------------------------------------------
@@ -619,6 +693,7 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
     raise ValueError(f"decode_kernels.XLA_MLP_ROWS={mlp_rows!r}; expected one of {_XLA_MLP_ROWS}")
   w = lambda lin: lin.kernel[...]  # noqa: E731 - stored dtype; the kernels compute in float32
   parts = None
+  counts = jnp.zeros((len(text_model.layers),), jnp.int32) if FUSE_POST_NORM else None  # o_proj_norm's counters
   for i, layer in enumerate(text_model.layers):
     attn, mlp = layer.self_attn, layer.mlp
     norm, qkv_w = layer.input_layernorm, (w(attn.q_proj), w(attn.k_proj), w(attn.v_proj))
@@ -637,9 +712,13 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
     k_cache, v_cache, o, top, total = attend_chunks(
         qkv.reshape(qkv.shape[0], n + 2 * m, hd), *biases, cos_k, sin_k, valid_s, index, k_cache, v_cache,
         layer=i, n_heads=n, **touch)[:5]
-    parts = o_proj_partials(o, top, total, o_w, dtype=dtype)
-    norm = layer.post_attention_layernorm
-    x_d, h_d = residual_rmsnorm(x_d, parts, norm.weight[...], norm.eps, two_rows=xla_mlp and mlp_rows != "one")
+    norm, two_rows = layer.post_attention_layernorm, xla_mlp and mlp_rows != "one"
+    if FUSE_POST_NORM:
+      x_d, h_d, counts = o_proj_norm(o, top, total, o_w, x_d, norm.weight[...], norm.eps, counts, layer=i,
+                                     dtype=dtype, two_rows=two_rows)
+    else:
+      parts = o_proj_partials(o, top, total, o_w, dtype=dtype)
+      x_d, h_d = residual_rmsnorm(x_d, parts, norm.weight[...], norm.eps, two_rows=two_rows)
     if not xla_mlp:
       parts = gemv_partials(swiglu(h_d, w(mlp.gate_proj), w(mlp.up_proj)), (w(mlp.down_proj),))
     elif mlp_rows == "two":
