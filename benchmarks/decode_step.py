@@ -262,9 +262,6 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--out", default=os.path.join(os.environ.get("OUT", "/tmp"), "decode_step_trace"))
   args = ap.parse_args(argv)
   variants = ["xla"] + [v for v in args.variants.split(",") if v != "xla"]
-  default_target = dk.TARGET_PROGRAMS
-  module_flags = (dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_ROWS, dk.EARLY_LOADS,
-                  dk.PREFETCH_O_PROJ, dk.FUSE_POST_NORM)  # restored after each variant
   dev = jax.devices()[0]
   name = getattr(dev, "device_kind", str(dev))
   bandwidth, _ = next((p for k, p in L.DEVICE_PEAKS.items() if k in name), L.DEVICE_PEAKS["H100"])
@@ -278,31 +275,23 @@ def main(argv: list[str] | None = None) -> None:
     results, timers = {}, {}
     for variant in variants:
       spec, *flags = variant.split("+")
-      if set(flags) - {"norm", "rows2", "rows2in", "late", "prefetcho", "fusenorm"}:
-        raise SystemExit(f"--variants: {variant!r} has an unknown +flag (norm, rows2, rows2in, late, prefetcho, "
-                         f"fusenorm)")
+      if set(flags) - set(dk.SWITCHES):
+        raise SystemExit(f"--variants: {variant!r} has an unknown +flag ({', '.join(dk.SWITCHES)})")
       kernels, _, target = spec.partition("@")
       gd = graph_def(cfg.replace(decode_kernels=kernels))
       one, many = steps_fn(gd, 1), steps_fn(gd, STEPS)
-      dk.TARGET_PROGRAMS = int(target or default_target)  # read while the two loops are traced (first calls)
-      dk.FOLD_INPUT_NORM = "norm" not in flags
-      dk.XLA_MLP_ROWS = "two" if "rows2" in flags else "two_in" if "rows2in" in flags else "one"
-      dk.EARLY_LOADS, dk.PREFETCH_O_PROJ = "late" not in flags, "prefetcho" in flags
-      dk.FUSE_POST_NORM = "fusenorm" in flags
       try:
-        c1, _, logits = one(model[1], cache, tok)
-        t1 = median_seconds(lambda: one(model[1], cache, tok))
-        tn = median_seconds(lambda: many(model[1], cache, tok))
+        with dk.switched(*flags, target=int(target) if target else None):  # read as the two loops are traced
+          c1, _, logits = one(model[1], cache, tok)
+          t1 = median_seconds(lambda: one(model[1], cache, tok))
+          tn = median_seconds(lambda: many(model[1], cache, tok))
+          if args.gemm_configs:  # traced again here, under this variant's switches
+            P.print_triton_fusions(P.triton_fusions(many.lower(model[1], cache, tok).compile().as_text()),
+                                   f"[{size}] {variant} step loop")
         timers[variant] = (one, many)
-        if args.gemm_configs:  # traced again here, under this variant's module flags
-          P.print_triton_fusions(P.triton_fusions(many.lower(model[1], cache, tok).compile().as_text()),
-                                 f"[{size}] {variant} step loop")
       except Exception as e:  # noqa: BLE001 - e.g. a kernel Triton cannot compile: report it, still trace the rest
         print(f"[{size}] {variant}: FAILED {type(e).__name__}: {str(e)[:2000]}", flush=True)
         continue
-      finally:
-        (dk.TARGET_PROGRAMS, dk.FOLD_INPUT_NORM, dk.XLA_MLP_ROWS, dk.EARLY_LOADS, dk.PREFETCH_O_PROJ,
-         dk.FUSE_POST_NORM) = module_flags
       per_step = (tn - t1) / (STEPS - 1)
       print(f"[{size}] {variant}: {STEPS} steps {tn * 1e3:.2f} ms, 1 step {t1 * 1e3:.2f} ms -> "
             f"{per_step * 1e3:.3f} ms per step (floor {floor * 1e3:.3f})", flush=True)

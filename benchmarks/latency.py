@@ -42,6 +42,7 @@ from flax import nnx  # noqa: E402
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 from endovla_jax.data.prompts import prompt_text  # noqa: E402
 from endovla_jax.model import config as model_config  # noqa: E402
+from endovla_jax.model import decode_kernels  # noqa: E402
 from endovla_jax.model import processor as proc  # noqa: E402
 from endovla_jax.model import sampling  # noqa: E402
 from endovla_jax.model.qwen2vl import graph_def, image_inputs, random_model  # noqa: E402
@@ -308,7 +309,8 @@ def main(argv: list[str] | None = None) -> None:
                        f"({', '.join(model_config.SINGLE_ROW_MATMULS)})")
   ap.add_argument("--decode-kernels", default=model_config.Qwen2VLConfig.decode_kernels,
                   help="comma list of Qwen2VLConfig.decode_kernels: how a batch-1 decode step runs "
-                       f"({', '.join(model_config.DECODE_KERNELS)})")
+                       f"({', '.join(model_config.DECODE_KERNELS)}), each optionally with +switches of the fused "
+                       f"kernels ({', '.join(decode_kernels.SWITCHES)}), e.g. auto+fusenorm")
   ap.add_argument("--pack-weights", default="auto",
                   help=f"comma list of Sampler(pack_weights=...): {', '.join(sampling.PACK_WEIGHTS)}")
   ap.add_argument("--sibling-projections", default=model_config.Qwen2VLConfig.sibling_projections,
@@ -357,13 +359,14 @@ def main(argv: list[str] | None = None) -> None:
                for case in cases for m in pads}
     for variant in variants:
       # Same weights under another graph definition: only the attention kernel / decode-step forms differ.
+      kernels, *switches = variant.decode_kernels.split("+")  # e.g. auto+fusenorm (decode_kernels.SWITCHES)
       vmodel = (graph_def(cfg.replace(attention=variant.attention, single_row_matmul=variant.single_row,
-                                      decode_kernels=variant.decode_kernels,
-                                      sibling_projections=variant.siblings)), model[1])
+                                      decode_kernels=kernels, sibling_projections=variant.siblings)), model[1])
       for case in cases:
         try:
-          sec, first, dispatch, logits = time_jax(vmodel, cfg, batches[case, variant.pad], case, args.repeats,
-                                                  variant.interval, variant.pack_weights)
+          with decode_kernels.switched(*switches):  # read as the sampler is traced (its first call)
+            sec, first, dispatch, logits = time_jax(vmodel, cfg, batches[case, variant.pad], case, args.repeats,
+                                                    variant.interval, variant.pack_weights)
         except Exception as e:  # noqa: BLE001 - e.g. cuDNN without a kernel for this shape: report, go on
           print(f"[{size}] JAX   {variant} B={case.batch} N={case.new_tokens}: FAILED {type(e).__name__}: "
                 f"{str(e)[:300]}", flush=True)

@@ -331,3 +331,15 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   assert text.count("__gpu$xla.gpu.triton") == expected
   assert text.count('name = "decode_attend_prefetch"') == (n_layers if flag == "prefetcho" else 0)
   assert text.count('name = "decode_o_proj_norm"') == (n_layers if flag == "fusenorm" else 0)
+
+
+def test_switched_sets_the_named_switches_for_its_block_only():
+  before = dk.switch_state()
+  with dk.switched("fusenorm", "rows2in", "late", target=64):
+    assert (dk.FUSE_POST_NORM, dk.XLA_MLP_ROWS, dk.EARLY_LOADS, dk.TARGET_PROGRAMS) == (True, "two_in", False, 64)
+    assert dk.switch_state() != before  # a sampler made here gets its own jitted function
+  assert dk.switch_state() == before
+  with pytest.raises(ValueError, match=r"switches \['fast'\]"):
+    with dk.switched("fusenorm", "fast"):
+      pass
+  assert dk.switch_state() == before

@@ -46,6 +46,7 @@ was slower still (session 37: 2.48 vs 2.11 ms per step) and was removed. benchma
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import math
@@ -95,6 +96,36 @@ PREFETCH_PROGRAMS = 128
 # partials (`o_proj_norm`). One launch less a layer; in the step the norm kernel alone took 3.75 us a layer on an
 # H200 (session 38), mostly waiting on its cold loads. Untimed; read at trace time (decode_step.py NAME+fusenorm).
 FUSE_POST_NORM = False
+# The switches above by the short names benchmarks take (decode_step.py / latency.py "NAME+flag+flag"):
+SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows2": ("XLA_MLP_ROWS", "two"),
+            "rows2in": ("XLA_MLP_ROWS", "two_in"), "late": ("EARLY_LOADS", False),
+            "prefetcho": ("PREFETCH_O_PROJ", True), "fusenorm": ("FUSE_POST_NORM", True)}
+
+
+@contextlib.contextmanager
+def switched(*names: str, target: int | None = None):
+  """The trace-time switches named (`SWITCHES`) on, and TARGET_PROGRAMS = target if given, until the block ends
+  (then every switch is back as it was). Only steps traced inside the block see them."""
+  unknown = set(names) - set(SWITCHES)
+  if unknown:
+    raise ValueError(f"decode kernel switches {sorted(unknown)}: expected some of {sorted(SWITCHES)}")
+  saved = {attr: globals()[attr] for attr, _ in SWITCHES.values()} | {"TARGET_PROGRAMS": TARGET_PROGRAMS}
+  try:
+    for name in names:
+      attr, value = SWITCHES[name]
+      globals()[attr] = value
+    if target is not None:
+      globals()["TARGET_PROGRAMS"] = target
+    yield
+  finally:
+    globals().update(saved)
+
+
+def switch_state() -> tuple:
+  """The switches' current values (and TARGET_PROGRAMS): a cache key for functions that trace a decode step."""
+  return tuple(globals()[attr] for attr in sorted({a for a, _ in SWITCHES.values()})) + (TARGET_PROGRAMS,)
+
+
 # None: Pallas' interpreter unless the default backend is a GPU. False forces the Triton lowering (to lower for a
 # GPU from a CPU-only machine, e.g. `jit(...).trace(...).lower(lowering_platforms=("cuda",))`).
 INTERPRET: bool | None = None

@@ -280,7 +280,8 @@ class Sampler:
     if plan is not None:
       state = plan.put_state(state)
     leaves, self._treedef = jax.tree.flatten(state)
-    self._fn = _generate_fn(graphdef, self._treedef, config, plan)
+    switches = decode_kernels.switch_state()  # the fused kernels' trace-time switches: one jit per setting
+    self._fn = _generate_fn(graphdef, self._treedef, config, plan, None, switches)
     self._bound = (self._fn, leaves)  # what a call without `state=` runs: the function and its weights
     if pack_weights not in PACK_WEIGHTS:
       raise ValueError(f"Sampler: pack_weights={pack_weights!r}, expected one of {PACK_WEIGHTS}")
@@ -292,7 +293,7 @@ class Sampler:
         raise ValueError("Sampler: pack_weights is for one device (the stacks would need their own shardings)")
       stacks, packing = pack_leaves(leaves, max_ndim=1 if pack_weights == "vectors" else None)
       # The sampler holds the stacks only (the caller's model keeps its own copy of the weights).
-      self._bound = (_generate_fn(graphdef, self._treedef, config, None, packing), stacks)
+      self._bound = (_generate_fn(graphdef, self._treedef, config, None, packing, switches), stacks)
 
   @property
   def jitted(self):
@@ -399,9 +400,10 @@ def unpack_leaves(stacks: Sequence[Array], packing: Packing) -> list[Array]:
 
 @functools.cache
 def _generate_fn(graphdef: nnx.GraphDef, treedef: Any, config: SamplingConfig,
-                 plan: sharding.ShardingPlan | None = None, packing: Packing | None = None):
+                 plan: sharding.ShardingPlan | None = None, packing: Packing | None = None, switches: tuple = ()):
   """The jitted prefill + decode for one model graph and sampling config (jit specialises on shapes). With a
-  `Packing` the weights come as `pack_leaves`' stacks."""
+  `Packing` the weights come as `pack_leaves`' stacks. `switches` (`decode_kernels.switch_state()` when the
+  Sampler was made) only keys the cache: a step traced under other switches is another function."""
 
   def run(leaves, arrays, key, constraint, n_images):
     if packing is not None:
