@@ -150,11 +150,13 @@ case $part in
     # pads, a slice + convert) cost 3.9 us a layer, +rows2 replaces them by three others. +rows2in hands gate/up the
     # norm's two rows (the first pad gone) and keeps the rest as one row. Then the sampler end to end with the
     # default pack_weights="auto" ("vectors" on one device: +5-8% at batch 1 on an H200) against "none".
+    # Session 39: +fusenorm (the post-attention norm run by o_proj's last program, decode_kernels.FUSE_POST_NORM).
     run decode_step_rows 300 python benchmarks/decode_step.py --sizes 2b --no-sweep --no-kernels --rounds 5 \
-      --step-trace --variants pallas_attention,pallas_attention+rows2in,pallas_attention+rows2,\
-pallas_attention+prefetcho,pallas_attention+rows2in+prefetcho --out /tmp/rows_trace
-    run latency_pack 200 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6 --attention cudnn \
-      --exit-check-interval 0 --repeats 7 --pack-weights auto,none --tokenizer "$tok" ;;
+      --step-trace --variants pallas_attention,pallas_attention+fusenorm,pallas_attention+rows2in,\
+pallas_attention+rows2in+fusenorm,pallas_attention+prefetcho --out /tmp/rows_trace
+    run latency_switches 200 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6 --attention cudnn \
+      --exit-check-interval 0 --repeats 7 --decode-kernels auto,auto+fusenorm,auto+fusenorm+rows2in \
+      --tokenizer "$tok" ;;
   12)
     # Needs no .whl (~250 s). In the step attend takes 7.1 us a layer, alone 0.9; the norms and o_proj 2-3x their
     # time alone. The kernels alone with their inputs in L2 (weights cycled from HBM), then with the L2 flushed
