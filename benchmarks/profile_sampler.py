@@ -79,9 +79,15 @@ def timeline(intervals: list[tuple[float, float]], lo: float) -> tuple[float, fl
 def triton_fusions(hlo_text: str) -> collections.Counter:
   """(output shape, fusion kind, tiling) of every Triton fusion in an optimised HLO module's text, counted: the
   tiles XLA's autotuner chose (`triton_gemm_config`: block_m / n / k, split_k, stages, warps; or the generic
-  emitter's `block_level_fusion_config`), e.g. to give a Pallas kernel of the same product the same launch."""
+  emitter's `block_level_fusion_config`), e.g. to give a Pallas kernel of the same product the same launch. Library
+  GEMMs (cuBLAS / cuDNN custom calls) come as (shape, call target, "{}")."""
   decoder, found = json.JSONDecoder(), collections.Counter()
   for line in hlo_text.splitlines():
+    library = re.search(r'custom_call_target="(__cublas[^"]*|__cudnn[^"]*)"', line)
+    if library and " = " in line:  # a GEMM XLA gave to cuBLAS (or cuDNN): listed too, so no table comes out empty
+      shape = line.split(" = ", 1)[1].split(" custom-call(", 1)[0].strip()
+      found[shape, library.group(1), "{}"] += 1
+      continue
     if " fusion(" not in line or "backend_config=" not in line or " = " not in line:
       continue
     try:
@@ -99,11 +105,13 @@ def triton_fusions(hlo_text: str) -> collections.Counter:
 
 
 def print_triton_fusions(found: collections.Counter, title: str) -> None:
-  print(f"\n### {title}: XLA's Triton fusions (output shape, kind, tiling)\n")
+  print(f"\n### {title}: XLA's Triton fusions and library GEMMs (output shape, kind, tiling)\n")
   print("| count | output | kind | tiling |")
   print("|---:|---|---|---|")
   for (shape, kind, tiling), count in sorted(found.items(), key=lambda kv: -kv[1]):
     print(f"| {count} | `{shape}` | {kind} | `{tiling}` |")
+  if not found:
+    print("| 0 | - | no Triton fusion and no cuBLAS / cuDNN call in the module's text | - |")
 
 
 def summarise(kernels: list[dict], calls: list[tuple[float, float]], top: int, title: str = "call") -> None:
