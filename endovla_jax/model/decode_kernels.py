@@ -12,6 +12,7 @@ Here one layer is 7 kernels, each either a weight-streaming GEMV or a small late
                                                                                               heads x chunks
   o_proj   the chunks' partial softmaxes combined, @ Wo as split-K partials                   cols x splits
   norm     residual add + post-attention RMSNorm                                               1 program
+           (with FUSE_POST_NORM run by o_proj's last program instead: `o_proj_norm`, one launch less)
   swiglu   silu(h @ Wg) * (h @ Wu)                                                             cols
   gemv     act @ Wd as split-K partials, summed by the next layer's (or the final) norm       cols x splits
 
