@@ -101,6 +101,7 @@ FUSE_POST_NORM = False
 SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows2": ("XLA_MLP_ROWS", "two"),
             "rows2in": ("XLA_MLP_ROWS", "two_in"), "late": ("EARLY_LOADS", False),
             "prefetcho": ("PREFETCH_O_PROJ", True), "fusenorm": ("FUSE_POST_NORM", True)}
+_SWITCHED = tuple(sorted({attr for attr, _ in SWITCHES.values()})) + ("TARGET_PROGRAMS",)  # what `switched` sets
 
 
 @contextlib.contextmanager
@@ -110,7 +111,7 @@ def switched(*names: str, target: int | None = None):
   unknown = set(names) - set(SWITCHES)
   if unknown:
     raise ValueError(f"decode kernel switches {sorted(unknown)}: expected some of {sorted(SWITCHES)}")
-  saved = {attr: globals()[attr] for attr, _ in SWITCHES.values()} | {"TARGET_PROGRAMS": TARGET_PROGRAMS}
+  saved = {attr: globals()[attr] for attr in _SWITCHED}
   try:
     for name in names:
       attr, value = SWITCHES[name]
@@ -124,7 +125,7 @@ def switched(*names: str, target: int | None = None):
 
 def switch_state() -> tuple:
   """The switches' current values (and TARGET_PROGRAMS): a cache key for functions that trace a decode step."""
-  return tuple(globals()[attr] for attr in sorted({a for a, _ in SWITCHES.values()})) + (TARGET_PROGRAMS,)
+  return tuple(globals()[attr] for attr in _SWITCHED)
 
 
 # None: Pallas' interpreter unless the default backend is a GPU. False forces the Triton lowering (to lower for a
@@ -634,7 +635,7 @@ def _o_proj_kernel(o_ref, max_ref, sum_ref, w_ref, *refs, plan: GemvPlan, group:
   if fused is None:
     (out_ref,) = refs
   else:
-    x_ref, nw_ref, _, out_ref, x_out_ref, h_out_ref, count_ref = refs
+    x_ref, nw_ref, _, out_ref, x_out_ref, h_out_ref, count_ref = refs  # _: the counts' input (= count_ref)
   j, s = pl.program_id(0), pl.program_id(1)
   hd = o_ref.shape[3]
   heads_per_split = plan.chunk(w_ref.shape[0]) // hd
@@ -694,9 +695,9 @@ def o_proj_norm(o_mgck: Array, max_mgc: Array, sum_mgc: Array, w_od: Array, x_d:
   if counts_l.dtype != jnp.int32 or counts_l.ndim != 1 or not 0 <= layer < counts_l.shape[0]:
     raise ValueError(f"o_proj_norm: counts {counts_l.dtype}{list(counts_l.shape)} for layer {layer}; expected "
                      f"an int32 vector with an entry per layer")
-  plan, grid, out = _o_proj_args(o_mgck, w_od, plan)
-  fused = _FusedNorm(_NormSpec(plan.padded, _pow2_divisor(x_d.shape[0], 512), eps), layer, two_rows)
-  out = (out, jax.ShapeDtypeStruct(x_d.shape, x_d.dtype),
+  plan, grid, parts = _o_proj_args(o_mgck, w_od, plan)
+  fused = _FusedNorm(_NormSpec.of(x_d, parts, eps), layer, two_rows)  # the norm sums the partials o_proj writes
+  out = (parts, jax.ShapeDtypeStruct(x_d.shape, x_d.dtype),
          jax.ShapeDtypeStruct(((2,) if two_rows else ()) + x_d.shape, x_d.dtype),
          jax.ShapeDtypeStruct(counts_l.shape, counts_l.dtype))
   kernel = functools.partial(_o_proj_kernel, plan=plan, group=o_mgck.shape[1], dtype=dtype, early=EARLY_LOADS,
