@@ -108,9 +108,11 @@ def test_residual_rmsnorm_two_rows_and_partials_in_the_compute_dtype():
 
 @pytest.mark.parametrize("n_parts", [0, 1])
 def test_norm_folded_into_the_gemv_equals_the_two_kernels(n_parts):
-  """rmsnorm_gemv_partials == residual_rmsnorm then gemv_partials: bit for bit in float32 (same op order), and in
-  bf16 to the rounding of the normalised row (XLA on CPU may keep the excess precision of an unstored bf16 value;
-  the two-kernel path stores it), with the residual output equal to the norm's."""
+  """rmsnorm_gemv_partials == residual_rmsnorm then gemv_partials: in float32 to float32 rounding (same op order;
+  with every tile's load first the interpreter's XLA fuses the row's norm into the multiply-adds, which it may
+  contract differently from the stored row's), in bf16 to the rounding of the normalised row (XLA on CPU may keep
+  the excess precision of an unstored bf16 value; the two-kernel path stores it), with the residual output equal
+  to the norm's."""
   rng = np.random.default_rng(3)
   for dtype in (jnp.float32, jnp.bfloat16):
     x, nw = _rand(rng, 256).astype(dtype), _rand(rng, 256).astype(dtype)
@@ -125,7 +127,7 @@ def test_norm_folded_into_the_gemv_equals_the_two_kernels(n_parts):
     assert x_new.dtype == dtype and folded.shape == (4, 192)
     np.testing.assert_array_equal(np.asarray(x_new, np.float32), np.asarray(x_ref, np.float32))
     if dtype == jnp.float32:
-      np.testing.assert_array_equal(np.asarray(folded), ref)
+      np.testing.assert_allclose(np.asarray(folded), ref, rtol=0, atol=1e-6 * np.abs(ref).max())
     else:
       np.testing.assert_allclose(np.asarray(folded), ref, rtol=0, atol=1e-2 * np.abs(ref).max())
 
@@ -214,12 +216,16 @@ def test_attention_kernels_match_numpy_attention():
                      v_cache[:, :40], layer=0, n_heads=n)
 
 
-@pytest.mark.parametrize("programs,two_rows", [(3, False), (16, True)])
-def test_attention_block_equals_its_kernels_one_after_another(programs, two_rows):
-  """FUSE_ATTENTION_BLOCK's kernel (in the interpreter its phases run as grid rows, in order) gives bit for bit
-  what the four kernels it replaces give with the same split-K plans, and every program arrives at each of the
-  layer's three counters. Its plans fill one round of its programs where they can (2B widths, 256 programs: q/k/v
-  in 8 splits, o_proj in 6 padded to 8)."""
+@pytest.mark.parametrize("programs,two_rows,hoist", [(3, False, False), (16, True, True), (3, False, True)])
+def test_attention_block_equals_its_kernels_one_after_another(monkeypatch, programs, two_rows, hoist):
+  """FUSE_ATTENTION_BLOCK's kernel (in the interpreter its phases run as grid rows, in order) gives what the four
+  kernels it replaces give with the same split-K plans (the same op order; to float32 rounding, as the
+  interpreter's XLA may contract the multiply-adds of the inlined code differently), and every program arrives at
+  each of the layer's three counters; so with BLOCK_HOIST (attend's and o_proj's loads at the start: 16 programs for 8 attend
+  and 4 o_proj items; 3 programs hoist o_proj's 2 items, attend's 8 load for themselves). Its plans fill
+  one round of its programs where they can (2B widths, 256 programs: q/k/v in 8 splits, o_proj in 6 padded to
+  8)."""
+  monkeypatch.setattr(dk, "BLOCK_HOIST", hoist)
   q2b, o2b = dk.block_gemv_plans(1536, (1536, 256, 256), 1536, 128, 256)
   assert (q2b.splits, q2b.padded, o2b.splits, o2b.padded) == (8, 8, 6, 8)
   rng = np.random.default_rng(5)
@@ -242,7 +248,7 @@ def test_attention_block_equals_its_kernels_one_after_another(programs, two_rows
   x_c, h_c = dk.residual_rmsnorm(x_mid, dk.o_proj_partials(o, top, total, wo, dtype=jnp.float32, plan=o_plan), pw,
                                  1e-5, two_rows=two_rows)
   for got, want in ((x_b, x_c), (h_b, h_c), (k_b, k_c), (v_b, v_c)):
-    np.testing.assert_array_equal(_f64(got), _f64(want))
+    np.testing.assert_allclose(_f64(got), _f64(want), rtol=1e-5, atol=1e-6 * np.abs(_f64(want)).max())
   np.testing.assert_array_equal(np.asarray(counts), [0, 0, 0] + [programs] * 3)
   with pytest.raises(ValueError, match=r"attention_block: counts int32\[3\]; expected int32 \[6\]"):
     dk.attention_block(x, parts, nw, 1e-6, (wq, wk, wv), biases, cos, sin, valid, jnp.int32(index), k_cache,
@@ -258,7 +264,8 @@ def _tiny(**kw):
     ("pallas", "two", True, False, ""), ("pallas_attention", "two", True, False, "norm"),
     ("pallas_attention", "one", True, True, ""), ("pallas_attention", "two_in", True, False, ""),
     ("pallas", "one", False, False, "norm"), ("pallas_attention", "two_in", True, False, "block@3"),
-    ("pallas_attention", "one", False, False, "block@8"), ("pallas", "one", True, False, "block@5")])
+    ("pallas_attention", "one", False, False, "block@8"), ("pallas", "one", True, False, "block@5"),
+    ("pallas_attention", "one", True, False, "block+hoist@64")])
 # prefetch: PREFETCH_O_PROJ (8 programs); fuse: FUSE_POST_NORM ("norm") or FUSE_ATTENTION_BLOCK with N programs
 def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, mlp_rows, early, prefetch, fuse):
   """From one prefilled cache, two decode steps through the fused kernels (all of them, or the attention block's
@@ -271,6 +278,7 @@ def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, mlp_rows, 
   monkeypatch.setattr(dk, "FUSE_POST_NORM", fuse == "norm")
   monkeypatch.setattr(dk, "FUSE_ATTENTION_BLOCK", fuse.startswith("block"))
   monkeypatch.setattr(dk, "BLOCK_PROGRAMS", int(fuse.partition("@")[2] or 0))
+  monkeypatch.setattr(dk, "BLOCK_HOIST", "+hoist" in fuse)
   monkeypatch.setattr(dk, "PREFETCH_PROGRAMS", 8)
   monkeypatch.setattr(dk, "XLA_MLP_ROWS", mlp_rows)
   monkeypatch.setattr(dk, "EARLY_LOADS", early)
@@ -336,7 +344,7 @@ def test_supports_one_row_without_active_lora_only():
 
 
 @pytest.mark.parametrize("kernels", ["pallas", "pallas_attention", "auto", "auto+rows2in", "auto+prefetcho",
-                                     "pallas+fusenorm", "auto+block", "pallas+block"])
+                                     "pallas+fusenorm", "auto+block", "pallas+block", "auto+block+hoist"])
 def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   """Lowered for a GPU from this CPU (no compile): every kernel passes Pallas' Triton lowering (power-of-two
   blocks, supported ops) at the real shapes. "auto", traced as if the default backend were a GPU, is
@@ -344,9 +352,11 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   (XLA_MLP_ROWS = "two_in"); "+prefetcho" attend with 128 programs reading o_proj's weight (PREFETCH_O_PROJ);
   "+fusenorm" the post-attention norm in o_proj's kernel (FUSE_POST_NORM: its barriers and atomic count);
   "+block" the attention block as one kernel (FUSE_ATTENTION_BLOCK: its phases in one program, the waits' polling
-  loops, two programs per SM of an H100 / H200)."""
+  loops, two programs per SM of an H100 / H200; "+hoist" with attend's and o_proj's loads at its start)."""
   monkeypatch.setattr(dk, "INTERPRET", False)
   kernels, _, flag = kernels.partition("+")
+  flag, _, hoist = flag.partition("+")
+  monkeypatch.setattr(dk, "BLOCK_HOIST", hoist == "hoist")
   monkeypatch.setattr(dk, "XLA_MLP_ROWS", "two_in" if flag == "rows2in" else "one")
   monkeypatch.setattr(dk, "PREFETCH_O_PROJ", flag == "prefetcho")
   monkeypatch.setattr(dk, "FUSE_POST_NORM", flag == "fusenorm")

@@ -106,11 +106,18 @@ FUSE_POST_NORM = False
 # Untimed; read at trace time (decode_step.py NAME+block). BLOCK_PROGRAMS: its program count (0: `block_programs`).
 FUSE_ATTENTION_BLOCK = False
 BLOCK_PROGRAMS = 0
+# With BLOCK_HOIST every program of `attention_block` issues its attend item's cache loads and its o_proj item's
+# weight tiles at the kernel's start (where each phase has at most one item a program), so that both are in
+# registers by the time the phase's wait ends: the block then waits on one HBM round trip, not three (session 41:
+# 19.15 us a layer on an H100 for work whose weights stream in ~3 us). BLOCK_WARPS: its warps per program (the
+# hoisted tiles hold ~40 KB a program at 2B). Untimed; read at trace time (decode_step.py NAME+block+hoist, +w8).
+BLOCK_HOIST = False
+BLOCK_WARPS = 4
 # The switches above by the short names benchmarks take (decode_step.py / latency.py "NAME+flag+flag"):
 SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows2": ("XLA_MLP_ROWS", "two"),
             "rows2in": ("XLA_MLP_ROWS", "two_in"), "late": ("EARLY_LOADS", False),
             "prefetcho": ("PREFETCH_O_PROJ", True), "fusenorm": ("FUSE_POST_NORM", True),
-            "block": ("FUSE_ATTENTION_BLOCK", True)}
+            "block": ("FUSE_ATTENTION_BLOCK", True), "hoist": ("BLOCK_HOIST", True), "w8": ("BLOCK_WARPS", 8)}
 # what `switched` sets and `switch_state` reports
 _SWITCHED = tuple(sorted({attr for attr, _ in SWITCHES.values()})) + ("TARGET_PROGRAMS", "BLOCK_PROGRAMS")
 
@@ -395,36 +402,55 @@ def _touch_rows(p, view_refs, touched_ref, plan: _TouchPlan):
 # --- gemv: split-K partials of one row times one or more matrices ----------------------------------------------
 
 def _gemv_rows(row_refs, norm: _NormSpec | None, x_out_ref, first):
-  """`row_input(rows)`: the GEMV's input row as float32. With `norm`, row_refs are (x, [partials,] norm weight):
-  the residual stream x + partials, which the program where `first` holds writes to x_out, RMS-normalised (every
-  program recomputes 1 / RMS: the whole residual is a few KB)."""
+  """`rows_fn`: rows_fn() builds `row_input(rows)`, the GEMV's input row as float32 (`_gemv_item` calls it after
+  issuing its weight loads: the norm's reductions are barriers that a later load is not hoisted over). With `norm`,
+  row_refs are (x, [partials,] norm weight): the residual stream x + partials, which the program where `first`
+  holds writes to x_out, RMS-normalised (every program recomputes 1 / RMS: the whole residual is a few KB)."""
   x_ref = row_refs[0]
   if norm is None:
-    return lambda rows: x_ref[rows].astype(F32)
+    return lambda: (lambda rows: x_ref[rows].astype(F32))
   parts_ref, nw_ref = (row_refs[1] if norm.n_parts else None), row_refs[-1]
   dtype = x_out_ref.dtype
-  blocks, values, inv = _residual_blocks(x_ref, parts_ref, norm.block, dtype, norm.eps)
 
-  @pl.when(first)
-  def _write_residual():
-    for cols, v in zip(blocks, values):
-      x_out_ref[cols] = v
+  def rows_fn():
+    blocks, values, inv = _residual_blocks(x_ref, parts_ref, norm.block, dtype, norm.eps)
 
-  return lambda rows: _normed(nw_ref[rows], _residual(x_ref, parts_ref, rows, dtype), inv, dtype).astype(F32)
+    @pl.when(first)
+    def _write_residual():
+      for cols, v in zip(blocks, values):
+        x_out_ref[cols] = v
+
+    return lambda rows: _normed(nw_ref[rows], _residual(x_ref, parts_ref, rows, dtype), inv, dtype).astype(F32)
+
+  return rows_fn
 
 
-def _gemv_item(row_input, w_refs, out_ref, j, s, *, col_offsets: tuple[int, ...], plan: GemvPlan):
-  """Output column block j, K split s of row_input @ [W_1 | W_2 ...] into out[s] (zeros for a padding split)."""
+_UNROLL_TILE_BYTES = 32 * 1024  # a GEMV item's weight tiles up to this size are loaded at once (else tile by tile)
+
+
+def _gemv_item(rows_fn, w_refs, out_ref, j, s, *, col_offsets: tuple[int, ...], plan: GemvPlan):
+  """Output column block j, K split s of row_input @ [W_1 | W_2 ...] into out[s] (zeros for a padding split);
+  `rows_fn` as `_gemv_rows` returns it. With EARLY_LOADS and a chunk of at most _UNROLL_TILE_BYTES every tile's
+  load is issued first (one HBM round trip, not one per tile: at 2B q/k/v is 3 tiles of 64 x 64 a program)."""
   chunk = plan.chunk(w_refs[0].shape[0])
+  n_tiles = chunk // plan.bk
   cols = pl.ds(pl.multiple_of(j * plan.bn, plan.bn), plan.bn)
+  at_once = EARLY_LOADS and chunk * plan.bn * w_refs[0].dtype.itemsize <= _UNROLL_TILE_BYTES
 
   def product(w_ref, jj):
-    def tile(t, acc):
-      rows = pl.ds(pl.multiple_of(s * chunk + t * plan.bk, plan.bk), plan.bk)
-      w = w_ref[rows, pl.ds(pl.multiple_of(jj * plan.bn, plan.bn), plan.bn)].astype(F32)
-      return acc + row_input(rows)[:, None] * w
+    w_cols = pl.ds(pl.multiple_of(jj * plan.bn, plan.bn), plan.bn)
+    tile_rows = lambda t: pl.ds(pl.multiple_of(s * chunk + t * plan.bk, plan.bk), plan.bk)  # noqa: E731
     # A (bk, bn) accumulator, reduced over rows once at the end: no cross-thread reduction per tile.
-    acc = jax.lax.fori_loop(0, chunk // plan.bk, tile, jnp.zeros((plan.bk, plan.bn), F32))
+    acc = jnp.zeros((plan.bk, plan.bn), F32)
+    if at_once:
+      tiles = [w_ref[tile_rows(t), w_cols] for t in range(n_tiles)]
+      row_input = rows_fn()
+      for t, w in enumerate(tiles):
+        acc = acc + row_input(tile_rows(t))[:, None] * w.astype(F32)
+    else:
+      row_input = rows_fn()
+      tile = lambda t, acc: acc + row_input(tile_rows(t))[:, None] * w_ref[tile_rows(t), w_cols].astype(F32)  # noqa
+      acc = jax.lax.fori_loop(0, n_tiles, tile, acc)
     out_ref[s, cols] = jnp.sum(acc, axis=0)
 
   def split():
@@ -441,8 +467,8 @@ def _gemv_kernel(*refs, n_weights: int, col_offsets: tuple[int, ...], plan: Gemv
   n_rows_in = 1 if norm is None else 2 + (norm.n_parts > 0)  # (x,) or (x, [partials,] norm weight)
   row_refs, w_refs, out_refs = refs[:n_rows_in], refs[n_rows_in:n_rows_in + n_weights], refs[n_rows_in + n_weights:]
   j, s = pl.program_id(0), pl.program_id(1)
-  row_input = _gemv_rows(row_refs, norm, out_refs[0], (j == 0) & (s == 0))
-  _gemv_item(row_input, w_refs, out_refs[-1], j, s, col_offsets=col_offsets, plan=plan)
+  rows_fn = _gemv_rows(row_refs, norm, out_refs[0], (j == 0) & (s == 0))
+  _gemv_item(rows_fn, w_refs, out_refs[-1], j, s, col_offsets=col_offsets, plan=plan)
 
 
 def gemv_partials(x_k: Array, weights_kn: tuple[Array, ...], plan: GemvPlan | None = None, *, warps: int = 4,
@@ -520,16 +546,26 @@ def swiglu(x_k: Array, gate_kn: Array, up_kn: Array, *, bn: int = 64, warps: int
 
 # --- attend: bias, rotary, cache write and one chunk of attention per (KV head, chunk) --------------------------
 
+def _attend_loads(k_ref, v_ref, valid_ref, layer: int, g, c):
+  """Chunk c of KV head g's cache (keys and values as two halves each) and its valid flags: loads that depend on
+  nothing computed in the step."""
+  half = k_ref.shape[3] // 2
+  slots = pl.ds(pl.multiple_of(c * ATTEND_CHUNK, ATTEND_CHUNK), ATTEND_CHUNK)
+  cached = lambda ref: [ref[layer, slots, g, pl.ds(off, half)] for off in (0, half)]  # noqa: E731
+  return cached(k_ref), cached(v_ref), valid_ref[slots]
+
+
 def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_ref, index_ref, k_ref, v_ref,
                    k_out_ref, v_out_ref, o_ref, max_ref, sum_ref, *, layer: int, n_heads: int, group: int,
-                   scale: float, early: bool, program=None, uncached: bool = False, wait=None):
+                   scale: float, early: bool, program=None, uncached: bool = False, wait=None, loaded=None):
   # One program per (query head, chunk): every load of a program is independent of the others, so they are all in
   # flight at once (a program looping over its KV head's query group was latency-bound: 16 us per layer on an H100).
   # k_out_ref / v_out_ref alias k_ref / v_ref (one buffer on a GPU): the chunk is read through the inputs, the new
   # token's row written through the outputs by the group's first head; no program reads the slot another writes.
   # `program`: (head, chunk) read by a caller outside its `pl.when` (interpret mode cannot read them inside one).
   # The q/k/v partials come as (splits, heads, head_dim) or, flat, (splits, heads * head_dim); `uncached`: read from
-  # L2 (written by the same kernel, `attention_block`), after `wait()` (which the chunk's own loads precede).
+  # L2 (written by the same kernel, `attention_block`), after `wait()` (which the chunk's own loads precede);
+  # `loaded`: the chunk's `_attend_loads`, issued by the caller (earlier still).
   h, c = program if program is not None else (pl.program_id(0), pl.program_id(1))
   g, i = h // group, h % group
   m = k_ref.shape[2]
@@ -571,17 +607,15 @@ def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_re
 
   @pl.when(c < chunks)
   def _chunk():
-    slots = pl.ds(pl.multiple_of(c * ATTEND_CHUNK, ATTEND_CHUNK), ATTEND_CHUNK)
-    cached = lambda ref: [ref[layer, slots, g, hh] for hh in (first, second)]  # noqa: E731 - the chunk's halves
-    if early:  # the chunk streams in while q/k/v are summed from their partials
-      k_cached, v_cached, valid_s = cached(k_ref), cached(v_ref), valid_ref[slots]
+    chunk = loaded
+    if chunk is None and early:  # the chunk streams in while q/k/v are summed from their partials
+      chunk = _attend_loads(k_ref, v_ref, valid_ref, layer, g, c)
     if wait is not None:
       wait()
     k1, k2 = rotary(*projected(n_heads + g, bk_ref, g))
     v1, v2 = projected(n_heads + m + g, bv_ref, g)
     q1, q2 = rotary(*projected(h, bq_ref, h))
-    if not early:
-      k_cached, v_cached, valid_s = cached(k_ref), cached(v_ref), valid_ref[slots]
+    k_cached, v_cached, valid_s = chunk or _attend_loads(k_ref, v_ref, valid_ref, layer, g, c)
     slot_s = c * ATTEND_CHUNK + jnp.arange(ATTEND_CHUNK)
     is_new_s = (slot_s == index)[:, None]
     keys = [jnp.where(is_new_s, kk.astype(cache_dtype)[None], cached_half).astype(F32)
@@ -681,11 +715,18 @@ class _FusedNorm:
   two_rows: bool
 
 
+def _o_proj_tiles(w_ref, j, s, *, plan: GemvPlan, hd: int) -> list:
+  """Output column block j, K split s of Wo: its heads' (hd, bn) tiles, one load each."""
+  heads_per_split = plan.chunk(w_ref.shape[0]) // hd
+  cols = pl.ds(pl.multiple_of(j * plan.bn, plan.bn), plan.bn)
+  return [w_ref[pl.ds(pl.multiple_of((s * heads_per_split + t) * hd, hd), hd), cols] for t in range(heads_per_split)]
+
+
 def _o_proj_item(o_ref, max_ref, sum_ref, w_ref, out_ref, j, s, *, plan: GemvPlan, group: int, dtype, early: bool,
-                 uncached: bool = False, wait=None):
+                 uncached: bool = False, wait=None, tiles=None):
   """Output column block j, K split s (whole heads) of the attention @ Wo into out[s] (zeros for a padding split),
   each head's chunks combined first; `uncached`: the chunks read from L2 (written by the same kernel), after
-  `wait()` (which the weight tiles' loads precede)."""
+  `wait()` (which the weight tiles' loads precede); `tiles`: the item's `_o_proj_tiles`, loaded by the caller."""
   hd = o_ref.shape[3]
   heads_per_split = plan.chunk(w_ref.shape[0]) // hd
   cols = pl.ds(pl.multiple_of(j * plan.bn, plan.bn), plan.bn)
@@ -693,7 +734,9 @@ def _o_proj_item(o_ref, max_ref, sum_ref, w_ref, out_ref, j, s, *, plan: GemvPla
   def split():
     heads = [s * heads_per_split + t for t in range(heads_per_split)]
     tile = lambda h: w_ref[pl.ds(pl.multiple_of(h * hd, hd), hd), cols]  # noqa: E731 - head h's rows of Wo
-    tiles = [tile(h) for h in heads] if early else None  # the weights stream while the chunks are combined
+    item_tiles = tiles
+    if item_tiles is None and early:  # the weights stream while the chunks are combined
+      item_tiles = _o_proj_tiles(w_ref, j, s, plan=plan, hd=hd)
     if wait is not None:
       wait()
     acc = jnp.zeros((hd, plan.bn), F32)
@@ -704,7 +747,7 @@ def _o_proj_item(o_ref, max_ref, sum_ref, w_ref, out_ref, j, s, *, plan: GemvPla
       num = jnp.sum(weight_c[:, None] * _load(o_ref.at[g, i, :, :], uncached), axis=0)
       total = jnp.sum(weight_c * _load(sum_ref.at[g, i, :], uncached))
       attn = (num / total).astype(dtype).astype(F32)  # compute dtype, as XLA
-      acc = acc + attn[:, None] * (tiles[t] if early else tile(h)).astype(F32)
+      acc = acc + attn[:, None] * (item_tiles[t] if item_tiles is not None else tile(h)).astype(F32)
     out_ref[s, cols] = jnp.sum(acc, axis=0)
 
   _split_or_padding_row(out_ref, s, cols, plan, split)
@@ -809,6 +852,7 @@ class _BlockPlan:
   layer: int
   two_rows: bool
   apart: bool  # the interpreter: phase k runs as grid row k (in order), not all phases in every program
+  hoist: bool  # BLOCK_HOIST
 
 
 def _attention_block_kernel(*refs, plan: _BlockPlan, dtype, early: bool):
@@ -821,6 +865,19 @@ def _attention_block_kernel(*refs, plan: _BlockPlan, dtype, early: bool):
   hd = k_in.shape[3]
   group = plan.n_heads // k_in.shape[2]
 
+  # BLOCK_HOIST: where a phase has at most one item a program (item p), its loads that depend on nothing computed
+  # in the step are issued here, first (indices clamped into range for programs without a real item).
+  attend_items, o_items = plan.n_heads * plan.chunks, plan.o_cols * plan.o.padded
+  attend_loaded = o_tiles = None
+  if plan.hoist and attend_items <= programs:
+    it = jnp.minimum(p, attend_items - 1)
+    attend_loaded = _attend_loads(k_in, v_in, valid, plan.layer, it // plan.chunks // group,
+                                  jnp.minimum(it % plan.chunks, k_in.shape[1] // ATTEND_CHUNK - 1))
+  if plan.hoist and o_items <= programs:
+    it = jnp.minimum(p, o_items - 1)
+    o_tiles = _o_proj_tiles(wo, it // plan.o.padded, jnp.minimum(it % plan.o.padded, plan.o.splits - 1),
+                            plan=plan.o, hd=hd)
+
   def share(n_items, fn):  # this program's items: p, p + programs, ... below n_items
     for r in range(-(-n_items // programs)):
       item = p + r * programs
@@ -830,9 +887,9 @@ def _attention_block_kernel(*refs, plan: _BlockPlan, dtype, early: bool):
         pl.when(item < n_items)(functools.partial(fn, item))
 
   def qkv():
-    row_input = _gemv_rows(row_refs, plan.norm_in, x_mid_ref, p == 0)
+    rows_fn = _gemv_rows(row_refs, plan.norm_in, x_mid_ref, p == 0)
     pad = plan.qkv.padded
-    share(plan.qkv_offsets[-1] * pad, lambda it: _gemv_item(row_input, (wq, wk, wv), qkv_ref, it // pad, it % pad,
+    share(plan.qkv_offsets[-1] * pad, lambda it: _gemv_item(rows_fn, (wq, wk, wv), qkv_ref, it // pad, it % pad,
                                                             col_offsets=plan.qkv_offsets, plan=plan.qkv))
     _arrive(count_ref, base)
 
@@ -841,7 +898,7 @@ def _attention_block_kernel(*refs, plan: _BlockPlan, dtype, early: bool):
     share(plan.n_heads * plan.chunks, lambda it: _attend_kernel(
         qkv_ref, bq, bk, bv, cos, sin, valid, index, k_in, v_in, k_out, v_out, o_ref, max_ref, sum_ref,
         layer=plan.layer, n_heads=plan.n_heads, group=group, scale=hd ** -0.5, early=early,
-        program=(it // plan.chunks, it % plan.chunks), uncached=True, wait=wait))
+        program=(it // plan.chunks, it % plan.chunks), uncached=True, wait=wait, loaded=attend_loaded))
     _arrive(count_ref, base + 1)
 
   def o_proj():
@@ -849,7 +906,7 @@ def _attention_block_kernel(*refs, plan: _BlockPlan, dtype, early: bool):
     pad = plan.o.padded
     share(plan.o_cols * pad, lambda it: _o_proj_item(o_ref, max_ref, sum_ref, wo, o_parts_ref, it // pad, it % pad,
                                                      plan=plan.o, group=group, dtype=dtype, early=early,
-                                                     uncached=True, wait=wait))
+                                                     uncached=True, wait=wait, tiles=o_tiles))
     arrived = _arrive(count_ref, base + 2)
 
     @pl.when(arrived == programs - 1)
@@ -913,7 +970,7 @@ def attention_block(x_d: Array, parts_sd: Array | None, norm_weight_d: Array, ep
   offsets = (0,) + tuple(itertools.accumulate(w // qkv_plan.bn for w in widths))
   o_parts = jax.ShapeDtypeStruct((o_plan.padded, d), F32)
   plan = _BlockPlan(programs, qkv_plan, offsets, chunks, o_plan, d // o_plan.bn, _NormSpec.of(x_d, parts_sd, eps),
-                    _NormSpec.of(x_d, o_parts, post_eps), n_heads, layer, two_rows, _interpreting())
+                    _NormSpec.of(x_d, o_parts, post_eps), n_heads, layer, two_rows, _interpreting(), BLOCK_HOIST)
   bias_q, bias_k, bias_v = (b.astype(x_d.dtype).reshape(-1, hd) for b in biases)
   args = (*plan.norm_in.inputs(x_d, parts_sd, norm_weight_d), *qkv_kn, bias_q, bias_k, bias_v,
           *_position_inputs(cos_k, sin_k, valid_s, index), k_cache, v_cache, w_od, post_weight_d, counts_l)
@@ -926,7 +983,7 @@ def attention_block(x_d: Array, parts_sd: Array | None, norm_weight_d: Array, ep
   kernel = functools.partial(_attention_block_kernel, plan=plan, dtype=x_d.dtype, early=EARLY_LOADS)
   k_cache, v_cache, counts_l, x_out, h_out = _call(
       kernel, out, (3 if plan.apart else 1, programs), n_in=n_in, aliases={n_in - 5: 0, n_in - 4: 1, n_in - 1: 2},
-      name="decode_attention_block")(*args)[:5]
+      name="decode_attention_block", warps=BLOCK_WARPS)(*args)[:5]
   return x_out, h_out, k_cache, v_cache, counts_l
 
 
