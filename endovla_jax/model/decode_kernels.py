@@ -113,11 +113,23 @@ BLOCK_PROGRAMS = 0
 # hoisted tiles hold ~40 KB a program at 2B). Untimed; read at trace time (decode_step.py NAME+block+hoist, +w8).
 BLOCK_HOIST = False
 BLOCK_WARPS = 4
+# How `attention_block`'s programs hand a phase over (session 41's stamps, H100: the wait for q/k/v ended 2.2-3 us
+# after the last program arrived, o_proj's 0.9-2). False: each program adds 1 to one counter and waits until it
+# reads `programs` there, then acquires with one more atomic on it (256 atomics on one address queue at the L2).
+# True: each program sets its own flag (an atomic add of 1 to it: 256 addresses, no queue); it waits until they sum
+# to `programs`, then acquires on its own flag. The post-attention norm's last-arrival count stays a counter.
+# Untimed; read at trace time (NAME+block+flags).
+BLOCK_FLAGS = False
+# How a kernel reads what other programs of it wrote in L2 (never from L1, which is not coherent across SMs):
+# "volatile" (ld.volatile: never reordered or merged, which may cost its vector width) or "cg" (ld.global.cg: an
+# ordinary load that skips L1). Untimed; read at trace time (NAME+cg).
+UNCACHED_LOADS = "volatile"
 # The switches above by the short names benchmarks take (decode_step.py / latency.py "NAME+flag+flag"):
 SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows2": ("XLA_MLP_ROWS", "two"),
             "rows2in": ("XLA_MLP_ROWS", "two_in"), "late": ("EARLY_LOADS", False),
             "prefetcho": ("PREFETCH_O_PROJ", True), "fusenorm": ("FUSE_POST_NORM", True),
-            "block": ("FUSE_ATTENTION_BLOCK", True), "hoist": ("BLOCK_HOIST", True), "w8": ("BLOCK_WARPS", 8)}
+            "block": ("FUSE_ATTENTION_BLOCK", True), "hoist": ("BLOCK_HOIST", True), "w8": ("BLOCK_WARPS", 8),
+            "flags": ("BLOCK_FLAGS", True), "cg": ("UNCACHED_LOADS", "cg")}
 # what `switched` sets and `switch_state` reports
 _SWITCHED = tuple(sorted({attr for attr, _ in SWITCHES.values()})) + ("TARGET_PROGRAMS", "BLOCK_PROGRAMS")
 
@@ -283,8 +295,22 @@ class _NormSpec:
 
 def _load(ref, uncached: bool):
   """The whole ref (view); `uncached`: from L2, bypassing L1, as a kernel must read what other programs of it
-  wrote (volatile: jax 0.10's lowering cannot name ".cg", its table's keys lack the dot)."""
-  return pl_triton.load(ref, volatile=True) if uncached else ref[...]
+  wrote (UNCACHED_LOADS)."""
+  if not uncached:
+    return ref[...]
+  if UNCACHED_LOADS == "cg" and not _interpreting():
+    _allow_cg_loads()
+    return pl_triton.load(ref, cache_modifier=".cg")
+  return pl_triton.load(ref, volatile=True)
+
+
+def _allow_cg_loads() -> None:
+  """jax 0.10-0.11's Triton lowering accepts cache_modifier=".cg" but then looks it up in a table keyed without
+  the dot (a KeyError): the key added, where that table exists and lacks it."""
+  from jax._src.pallas.triton import lowering as triton_lowering  # private: no public spelling of this fix
+  table = getattr(triton_lowering, "_STR_TO_CACHE_MODIFIER", None)
+  if isinstance(table, dict) and ".cg" not in table and "cg" in table:
+    table[".cg"] = table["cg"]
 
 
 def _residual(x_ref, parts_ref, rows, dtype, uncached: bool = False):
@@ -821,9 +847,9 @@ def _wait_for(count_ref, index: int, target: int) -> None:
   """Until count[index] reaches `target` (every program of the kernel has arrived there), then a barrier: the
   programs of one kernel handing work from phase to phase. It polls with volatile loads (plain reads: hundreds of
   programs polling one counter by atomics would queue on it) and then acquires with one atomic read. A no-op in
-  the interpreter, which runs the phases one after the other (`attention_block`)."""
+  the interpreter, which runs the phases one after the other (`attention_block`). Returns the count it saw."""
   if _interpreting():
-    return
+    return jnp.int32(target)
   at = count_ref.at[pl.ds(index, 1)]
 
   def poll(carry):
@@ -832,8 +858,47 @@ def _wait_for(count_ref, index: int, target: int) -> None:
   seen, _ = jax.lax.while_loop(lambda c: (c[0] < target) & (c[1] < _SPIN_LIMIT), poll, (jnp.int32(0), jnp.int32(0)))
   # Acquire (the other programs' stores visible), adding min(seen, 0) = 0: a use of the loop's result that no
   # compiler can fold away, so that neither JAX nor Triton drops the loop as unused reads.
-  pl_triton.atomic_add(count_ref, jnp.int32(index), jnp.minimum(seen, 0))
+  seen = pl_triton.atomic_add(count_ref, jnp.int32(index), jnp.minimum(seen, 0))
   _barrier()
+  return seen
+
+
+def _wait_for_flags(count_ref, start: int, programs: int, own: int) -> Array:
+  """BLOCK_FLAGS' wait: until the flags count[start:start + programs] (one per program, set to 1 by an atomic
+  add) sum to `programs`, then acquire on this program's own flag (count[own], one of them) and a barrier.
+  Returns the sum it saw (`_wait_for`)."""
+  if _interpreting():
+    return jnp.int32(programs)
+  width = pl.next_power_of_2(programs)
+  at = count_ref.at[pl.ds(start, width)]
+  live = jnp.arange(width) < programs
+
+  def poll(carry):
+    return jnp.sum(pl_triton.load(at, mask=live, other=0, volatile=True)), carry[1] + 1
+
+  seen, _ = jax.lax.while_loop(lambda c: (c[0] < programs) & (c[1] < _SPIN_LIMIT), poll,
+                               (jnp.int32(0), jnp.int32(0)))
+  seen = pl_triton.atomic_add(count_ref, jnp.int32(own), jnp.minimum(seen, 0))  # adds 0: see `_wait_for`
+  _barrier()
+  return seen
+
+
+def block_counts_size(n_layers: int, programs: int) -> int:
+  """Length of `attention_block`'s int32 counts vector: three counters a layer and, with BLOCK_FLAGS, two blocks
+  of flags a layer (q/k/v and attend done), each `programs` rounded up to a power of two long."""
+  return 3 * n_layers + (2 * n_layers * pl.next_power_of_2(programs) if BLOCK_FLAGS else 0)
+
+
+# The stamps `attention_block(stamps=True)` takes per program (globaltimer ns, low 32 bits), in this order:
+BLOCK_STAMPS = ("start", "qkv done", "attend may start", "attend done", "o_proj may start", "o_proj done")
+
+
+def _clock(after: Array) -> Array:
+  """The GPU's global nanosecond timer (low 32 bits) once `after` (an int32 scalar) is known: the data dependency
+  keeps the read from being moved above whatever produced `after`."""
+  return pl_triton.elementwise_inline_asm("mov.u32 $0, %globaltimer_lo;", args=[after.astype(jnp.int32).reshape(1)],
+                                          constraints="=r,r", pack=1,
+                                          result_shape_dtypes=[jax.ShapeDtypeStruct((1,), jnp.int32)])[0]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -853,14 +918,26 @@ class _BlockPlan:
   two_rows: bool
   apart: bool  # the interpreter: phase k runs as grid row k (in order), not all phases in every program
   hoist: bool  # BLOCK_HOIST
+  stamps: bool  # an extra output: BLOCK_STAMPS per program
+  flags: int  # BLOCK_FLAGS: where this layer's two blocks of flags start in the counts vector (0: counters)
 
 
 def _attention_block_kernel(*refs, plan: _BlockPlan, dtype, early: bool):
   n_rows_in = 2 + (plan.norm_in.n_parts > 0)
   row_refs, refs = refs[:n_rows_in], refs[n_rows_in:]
+  if plan.stamps:
+    *refs, stamp_ref = refs
   (wq, wk, wv, bq, bk, bv, cos, sin, valid, index, k_in, v_in, wo, nw_post, _,
    k_out, v_out, count_ref, x_out, h_out, qkv_ref, o_ref, max_ref, sum_ref, o_parts_ref, x_mid_ref) = refs
   phase, p = pl.program_id(0), pl.program_id(1)
+
+  def stamp(k: int, after: Array, clock: bool = True) -> None:
+    if plan.stamps:  # the interpreter has no GPU timer: zeros there
+      stamp_ref[p, pl.ds(k, 1)] = _clock(after) if clock and not _interpreting() else (after * 0).reshape(1)
+
+  stamp(0, p)
+  for k in (2, 4):  # stays 0 where a program has no item to wait for
+    stamp(k, p, clock=False)
   programs, base = plan.programs, 3 * plan.layer
   hd = k_in.shape[3]
   group = plan.n_heads // k_in.shape[2]
@@ -891,23 +968,35 @@ def _attention_block_kernel(*refs, plan: _BlockPlan, dtype, early: bool):
     pad = plan.qkv.padded
     share(plan.qkv_offsets[-1] * pad, lambda it: _gemv_item(rows_fn, (wq, wk, wv), qkv_ref, it // pad, it % pad,
                                                             col_offsets=plan.qkv_offsets, plan=plan.qkv))
-    _arrive(count_ref, base)
+    stamp(1, arrive(0))
+
+  width = pl.next_power_of_2(programs)
+
+  def arrive(phase: int) -> Array:  # after q/k/v (0) or attend (1): this program's flag or the phase's counter
+    return _arrive(count_ref, (plan.flags + phase * width + p) if plan.flags else base + phase)
+
+  def waits(phase: int, k: int):  # the wait for every program to arrive after `phase`, stamped as k
+    if not plan.flags:
+      return lambda: stamp(k, _wait_for(count_ref, base + phase, programs))
+    start = plan.flags + phase * width
+    return lambda: stamp(k, _wait_for_flags(count_ref, start, programs, start + p))
 
   def attend():
-    wait = functools.partial(_wait_for, count_ref, base, programs)
+    wait = waits(0, 2)
     share(plan.n_heads * plan.chunks, lambda it: _attend_kernel(
         qkv_ref, bq, bk, bv, cos, sin, valid, index, k_in, v_in, k_out, v_out, o_ref, max_ref, sum_ref,
         layer=plan.layer, n_heads=plan.n_heads, group=group, scale=hd ** -0.5, early=early,
         program=(it // plan.chunks, it % plan.chunks), uncached=True, wait=wait, loaded=attend_loaded))
-    _arrive(count_ref, base + 1)
+    stamp(3, arrive(1))
 
   def o_proj():
-    wait = functools.partial(_wait_for, count_ref, base + 1, programs)
+    wait = waits(1, 4)
     pad = plan.o.padded
     share(plan.o_cols * pad, lambda it: _o_proj_item(o_ref, max_ref, sum_ref, wo, o_parts_ref, it // pad, it % pad,
                                                      plan=plan.o, group=group, dtype=dtype, early=early,
                                                      uncached=True, wait=wait, tiles=o_tiles))
     arrived = _arrive(count_ref, base + 2)
+    stamp(5, arrived)
 
     @pl.when(arrived == programs - 1)
     def _last():  # every partial is in (the count is acquire-release): the post-attention norm
@@ -947,30 +1036,35 @@ def attention_block(x_d: Array, parts_sd: Array | None, norm_weight_d: Array, ep
                     biases: tuple[Array, Array, Array], cos_k: Array, sin_k: Array, valid_s: Array, index: Array,
                     k_cache: Array, v_cache: Array, w_od: Array, post_weight_d: Array, post_eps: float,
                     counts_l: Array, *, layer: int, n_heads: int, two_rows: bool = False,
-                    programs: int | None = None) -> tuple[Array, ...]:
+                    programs: int | None = None, stamps: bool = False) -> tuple[Array, ...]:
   """A decoder layer's attention block as one kernel: the residual add and input RMSNorm, q/k/v (`rmsnorm_gemv_
   partials`), bias, rotary, the cache write and attention (`attend_chunks`), @ Wo (`o_proj_partials`), the residual
   add and post-attention RMSNorm (`residual_rmsnorm`), with their rounding points. Returns (x + attention, its
-  RMSNorm (row 0 of two with `two_rows`), k_cache, v_cache, counts).
+  RMSNorm (row 0 of two with `two_rows`), k_cache, v_cache, counts) and, with `stamps`, each program's
+  BLOCK_STAMPS (programs, 6) int32 (GPU nanoseconds, low 32 bits: benchmarks/block_phases.py).
 
   Its `programs` programs (`block_programs()`) share each phase's work items and wait for one another between
-  phases on counts_l[3 layer + phase] (an int32 vector, zeros on entry: returned updated, for the next layer);
-  the program that arrives last after o_proj runs the norm. One launch instead of three or four, and each
+  phases on counts_l[3 layer + phase] (an int32 vector of `block_counts_size`, zeros on entry: returned updated,
+  for the next layer; with BLOCK_FLAGS on per-program flags after it); the program that arrives last after o_proj
+  runs the norm. One launch instead of three or four, and each
   phase's independent loads (attend's cache chunks, o_proj's weight tiles) are in flight before its wait. In the
   interpreter the phases run as the rows of a (3, programs) grid, in order."""
   d = x_d.shape[0]
   n_layers, hd = k_cache.shape[0], k_cache.shape[3]
-  if counts_l.dtype != jnp.int32 or counts_l.shape != (3 * n_layers,):
-    raise ValueError(f"attention_block: counts {counts_l.dtype}{list(counts_l.shape)}; expected int32 "
-                     f"[{3 * n_layers}] (3 per layer)")
-  chunks, chunk_out = _attend_outputs("attention_block", k_cache, n_heads)
   programs = programs or block_programs()
+  size = block_counts_size(n_layers, programs)
+  if counts_l.dtype != jnp.int32 or counts_l.shape != (size,):
+    raise ValueError(f"attention_block: counts {counts_l.dtype}{list(counts_l.shape)}; expected int32 "
+                     f"[{size}] (block_counts_size)")
+  chunks, chunk_out = _attend_outputs("attention_block", k_cache, n_heads)
+  flags = 3 * n_layers + 2 * layer * pl.next_power_of_2(programs) if BLOCK_FLAGS else 0
   widths = tuple(w.shape[1] for w in qkv_kn)
   qkv_plan, o_plan = block_gemv_plans(d, widths, w_od.shape[0], hd, programs)
   offsets = (0,) + tuple(itertools.accumulate(w // qkv_plan.bn for w in widths))
   o_parts = jax.ShapeDtypeStruct((o_plan.padded, d), F32)
   plan = _BlockPlan(programs, qkv_plan, offsets, chunks, o_plan, d // o_plan.bn, _NormSpec.of(x_d, parts_sd, eps),
-                    _NormSpec.of(x_d, o_parts, post_eps), n_heads, layer, two_rows, _interpreting(), BLOCK_HOIST)
+                    _NormSpec.of(x_d, o_parts, post_eps), n_heads, layer, two_rows, _interpreting(), BLOCK_HOIST,
+                    stamps, flags)
   bias_q, bias_k, bias_v = (b.astype(x_d.dtype).reshape(-1, hd) for b in biases)
   args = (*plan.norm_in.inputs(x_d, parts_sd, norm_weight_d), *qkv_kn, bias_q, bias_k, bias_v,
           *_position_inputs(cos_k, sin_k, valid_s, index), k_cache, v_cache, w_od, post_weight_d, counts_l)
@@ -979,15 +1073,33 @@ def attention_block(x_d: Array, parts_sd: Array | None, norm_weight_d: Array, ep
          jax.ShapeDtypeStruct(((2,) if two_rows else ()) + x_d.shape, x_d.dtype),
          jax.ShapeDtypeStruct((qkv_plan.padded, sum(widths)), F32),  # scratch from here on: phase to phase
          *chunk_out, o_parts, jax.ShapeDtypeStruct(x_d.shape, x_d.dtype))
+  out = out + ((jax.ShapeDtypeStruct((programs, len(BLOCK_STAMPS)), jnp.int32),) if stamps else ())
   n_in = len(args)
   kernel = functools.partial(_attention_block_kernel, plan=plan, dtype=x_d.dtype, early=EARLY_LOADS)
-  k_cache, v_cache, counts_l, x_out, h_out = _call(
+  results = _call(
       kernel, out, (3 if plan.apart else 1, programs), n_in=n_in, aliases={n_in - 5: 0, n_in - 4: 1, n_in - 1: 2},
-      name="decode_attention_block", warps=BLOCK_WARPS)(*args)[:5]
-  return x_out, h_out, k_cache, v_cache, counts_l
+      name="decode_attention_block", warps=BLOCK_WARPS)(*args)
+  k_cache, v_cache, counts_l, x_out, h_out = results[:5]
+  return (x_out, h_out, k_cache, v_cache, counts_l) + ((results[-1],) if stamps else ())
 
 
 # --- one decode step of the whole decoder ----------------------------------------------------------------------
+
+_STAMP_SINK: list | None = None
+
+
+@contextlib.contextmanager
+def block_stamps():
+  """Decode steps traced within the block stamp their attention blocks (`attention_block(stamps=True)`, with
+  FUSE_ATTENTION_BLOCK) and append each layer's (programs, 6) stamps to the list it yields, in layer order: a
+  function jitted there returns them (benchmarks/block_phases.py). Read at trace time, like the switches."""
+  global _STAMP_SINK
+  saved, _STAMP_SINK = _STAMP_SINK, []
+  try:
+    yield _STAMP_SINK
+  finally:
+    _STAMP_SINK = saved
+
 
 def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Array, v_cache: Array,
                 valid_s: Array, index: Array) -> tuple[Array, Array, Array]:
@@ -997,6 +1109,7 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
   decode form is "pallas_attention" the MLP runs as XLA's GEMMs (the attention block and norms stay fused, the
   input norm inside the q/k/v GEMV)."""
   cfg = text_model.cfg
+  stamps = _STAMP_SINK
   dtype = text_model.dtype
   hd, n, m = cfg.head_dim, cfg.num_heads, cfg.num_kv_heads
   xla_mlp = text_model.decode_kernels_in_use() == "pallas_attention"
@@ -1006,7 +1119,8 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
   w = lambda lin: lin.kernel[...]  # noqa: E731 - stored dtype; the kernels compute in float32
   parts = None
   counts = jnp.zeros((len(text_model.layers),), jnp.int32) if FUSE_POST_NORM else None  # o_proj_norm's counters
-  block_counts = jnp.zeros((3 * len(text_model.layers),), jnp.int32) if FUSE_ATTENTION_BLOCK else None
+  block_counts = (jnp.zeros((block_counts_size(len(text_model.layers), block_programs()),), jnp.int32)
+                  if FUSE_ATTENTION_BLOCK else None)
   for i, layer in enumerate(text_model.layers):
     attn, mlp = layer.self_attn, layer.mlp
     norm, qkv_w = layer.input_layernorm, (w(attn.q_proj), w(attn.k_proj), w(attn.v_proj))
@@ -1014,9 +1128,11 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
     biases = [lin.bias[...].astype(dtype).reshape(-1, hd) for lin in (attn.q_proj, attn.k_proj, attn.v_proj)]
     o_w = w(attn.o_proj)
     if FUSE_ATTENTION_BLOCK:
-      x_d, h_d, k_cache, v_cache, block_counts = attention_block(
+      x_d, h_d, k_cache, v_cache, block_counts, *layer_stamps = attention_block(
           x_d, parts, norm.weight[...], norm.eps, qkv_w, biases, cos_k, sin_k, valid_s, index, k_cache, v_cache, o_w,
-          post.weight[...], post.eps, block_counts, layer=i, n_heads=n, two_rows=two_rows)
+          post.weight[...], post.eps, block_counts, layer=i, n_heads=n, two_rows=two_rows, stamps=stamps is not None)
+      if stamps is not None:
+        stamps.append(layer_stamps[0])
     else:
       if FOLD_INPUT_NORM and (parts is None or parts.shape[0] <= 2):
         x_d, qkv = rmsnorm_gemv_partials(x_d, parts, norm.weight[...], norm.eps, qkv_w)
