@@ -428,17 +428,23 @@ def _touch_rows(p, view_refs, touched_ref, plan: _TouchPlan):
 # --- gemv: split-K partials of one row times one or more matrices ----------------------------------------------
 
 def _gemv_rows(row_refs, norm: _NormSpec | None, x_out_ref, first):
-  """`rows_fn`: rows_fn() builds `row_input(rows)`, the GEMV's input row as float32 (`_gemv_item` calls it after
-  issuing its weight loads: the norm's reductions are barriers that a later load is not hoisted over). With `norm`,
-  row_refs are (x, [partials,] norm weight): the residual stream x + partials, which the program where `first`
-  holds writes to x_out, RMS-normalised (every program recomputes 1 / RMS: the whole residual is a few KB)."""
+  """`rows_fn`: rows_fn(early) builds `row_input(rows, t=None)`, the GEMV's input row as float32 (`_gemv_item`
+  calls it after issuing its weight loads: the norm's reductions are barriers that a later load is not hoisted
+  over); the inputs of the row slices in `early` are loaded before its reductions too (row_input(early[t], t)).
+  With `norm`, row_refs are (x, [partials,] norm weight): the residual stream x + partials, which the program where
+  `first` holds writes to x_out, RMS-normalised (every program recomputes 1 / RMS: the whole residual is a few
+  KB)."""
   x_ref = row_refs[0]
   if norm is None:
-    return lambda: (lambda rows: x_ref[rows].astype(F32))
+    def plain_rows(early=()):
+      pre = [x_ref[rows].astype(F32) for rows in early]
+      return lambda rows, t=None: pre[t] if t is not None else x_ref[rows].astype(F32)
+    return plain_rows
   parts_ref, nw_ref = (row_refs[1] if norm.n_parts else None), row_refs[-1]
   dtype = x_out_ref.dtype
 
-  def rows_fn():
+  def rows_fn(early=()):
+    pre = [(nw_ref[rows], _residual(x_ref, parts_ref, rows, dtype)) for rows in early]
     blocks, values, inv = _residual_blocks(x_ref, parts_ref, norm.block, dtype, norm.eps)
 
     @pl.when(first)
@@ -446,7 +452,11 @@ def _gemv_rows(row_refs, norm: _NormSpec | None, x_out_ref, first):
       for cols, v in zip(blocks, values):
         x_out_ref[cols] = v
 
-    return lambda rows: _normed(nw_ref[rows], _residual(x_ref, parts_ref, rows, dtype), inv, dtype).astype(F32)
+    def row_input(rows, t=None):
+      w, v = pre[t] if t is not None else (nw_ref[rows], _residual(x_ref, parts_ref, rows, dtype))
+      return _normed(w, v, inv, dtype).astype(F32)
+
+    return row_input
 
   return rows_fn
 
@@ -454,10 +464,11 @@ def _gemv_rows(row_refs, norm: _NormSpec | None, x_out_ref, first):
 _UNROLL_TILE_BYTES = 32 * 1024  # a GEMV item's weight tiles up to this size are loaded at once (else tile by tile)
 
 
-def _gemv_item(rows_fn, w_refs, out_ref, j, s, *, col_offsets: tuple[int, ...], plan: GemvPlan):
+def _gemv_item(rows_fn, w_refs, out_ref, j, s, *, col_offsets: tuple[int, ...], plan: GemvPlan, mark=None):
   """Output column block j, K split s of row_input @ [W_1 | W_2 ...] into out[s] (zeros for a padding split);
   `rows_fn` as `_gemv_rows` returns it. With EARLY_LOADS and a chunk of at most _UNROLL_TILE_BYTES every tile's
-  load is issued first (one HBM round trip, not one per tile: at 2B q/k/v is 3 tiles of 64 x 64 a program)."""
+  load is issued first (one HBM round trip, not one per tile: at 2B q/k/v is 3 tiles of 64 x 64 a program).
+  `mark(value)` (`attention_block`'s stamps) is called with the product before it is stored."""
   chunk = plan.chunk(w_refs[0].shape[0])
   n_tiles = chunk // plan.bk
   cols = pl.ds(pl.multiple_of(j * plan.bn, plan.bn), plan.bn)
@@ -470,14 +481,17 @@ def _gemv_item(rows_fn, w_refs, out_ref, j, s, *, col_offsets: tuple[int, ...], 
     acc = jnp.zeros((plan.bk, plan.bn), F32)
     if at_once:
       tiles = [w_ref[tile_rows(t), w_cols] for t in range(n_tiles)]
-      row_input = rows_fn()
+      row_input = rows_fn([tile_rows(t) for t in range(n_tiles)])
       for t, w in enumerate(tiles):
-        acc = acc + row_input(tile_rows(t))[:, None] * w.astype(F32)
+        acc = acc + row_input(tile_rows(t), t)[:, None] * w.astype(F32)
     else:
       row_input = rows_fn()
       tile = lambda t, acc: acc + row_input(tile_rows(t))[:, None] * w_ref[tile_rows(t), w_cols].astype(F32)  # noqa
       acc = jax.lax.fori_loop(0, n_tiles, tile, acc)
-    out_ref[s, cols] = jnp.sum(acc, axis=0)
+    out = jnp.sum(acc, axis=0)
+    if mark is not None:
+      mark(jnp.sum(out))
+    out_ref[s, cols] = out
 
   def split():
     if len(w_refs) == 1:
@@ -583,7 +597,8 @@ def _attend_loads(k_ref, v_ref, valid_ref, layer: int, g, c):
 
 def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_ref, index_ref, k_ref, v_ref,
                    k_out_ref, v_out_ref, o_ref, max_ref, sum_ref, *, layer: int, n_heads: int, group: int,
-                   scale: float, early: bool, program=None, uncached: bool = False, wait=None, loaded=None):
+                   scale: float, early: bool, program=None, uncached: bool = False, wait=None, loaded=None,
+                   mark=None):
   # One program per (query head, chunk): every load of a program is independent of the others, so they are all in
   # flight at once (a program looping over its KV head's query group was latency-bound: 16 us per layer on an H100).
   # k_out_ref / v_out_ref alias k_ref / v_ref (one buffer on a GPU): the chunk is read through the inputs, the new
@@ -591,7 +606,8 @@ def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_re
   # `program`: (head, chunk) read by a caller outside its `pl.when` (interpret mode cannot read them inside one).
   # The q/k/v partials come as (splits, heads, head_dim) or, flat, (splits, heads * head_dim); `uncached`: read from
   # L2 (written by the same kernel, `attention_block`), after `wait()` (which the chunk's own loads precede);
-  # `loaded`: the chunk's `_attend_loads`, issued by the caller (earlier still).
+  # `loaded`: the chunk's `_attend_loads`, issued by the caller (earlier still); `mark(value)`: called with q once
+  # q/k/v are summed (`attention_block`'s stamps).
   h, c = program if program is not None else (pl.program_id(0), pl.program_id(1))
   g, i = h // group, h % group
   m = k_ref.shape[2]
@@ -600,8 +616,12 @@ def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_re
   first, second = pl.ds(0, half), pl.ds(half, half)
   index = index_ref[0]
 
-  def projected(head, bias_ref, bias_row):
-    """One head's q/k/v (two halves): the summed split-K partials plus bias, rounded as XLA rounds them."""
+  def bias_halves(bias_ref, bias_row):
+    return bias_ref[bias_row, first], bias_ref[bias_row, second]
+
+  def projected(head, bias):
+    """One head's q/k/v (two halves): the summed split-K partials plus the bias halves, rounded as XLA rounds
+    them."""
     if parts_ref.ndim == 2:
       at = lambda off: parts_ref.at[:, pl.ds(pl.multiple_of(head * 2 * half + off, half), half)]  # noqa: E731
       a_ref, b_ref = at(0), at(half)
@@ -609,8 +629,8 @@ def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_re
       a_ref, b_ref = parts_ref.at[:, head, first], parts_ref.at[:, head, second]
     a = jnp.sum(_load(a_ref, uncached), axis=0)
     b = jnp.sum(_load(b_ref, uncached), axis=0)
-    a = (a.astype(dtype) + bias_ref[bias_row, first]).astype(F32)
-    b = (b.astype(dtype) + bias_ref[bias_row, second]).astype(F32)
+    a = (a.astype(dtype) + bias[0]).astype(F32)
+    b = (b.astype(dtype) + bias[1]).astype(F32)
     return a, b
 
   cos1, cos2 = cos_ref[first], cos_ref[second]
@@ -636,11 +656,16 @@ def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_re
     chunk = loaded
     if chunk is None and early:  # the chunk streams in while q/k/v are summed from their partials
       chunk = _attend_loads(k_ref, v_ref, valid_ref, layer, g, c)
+    bias = lambda: (bias_halves(bk_ref, g), bias_halves(bv_ref, g), bias_halves(bq_ref, h))  # noqa: E731
+    biases = bias() if early else None  # and the biases (loaded after the partials' sums otherwise)
     if wait is not None:
       wait()
-    k1, k2 = rotary(*projected(n_heads + g, bk_ref, g))
-    v1, v2 = projected(n_heads + m + g, bv_ref, g)
-    q1, q2 = rotary(*projected(h, bq_ref, h))
+    bias_k, bias_v, bias_q = biases or bias()
+    k1, k2 = rotary(*projected(n_heads + g, bias_k))
+    v1, v2 = projected(n_heads + m + g, bias_v)
+    q1, q2 = rotary(*projected(h, bias_q))
+    if mark is not None:
+      mark(jnp.sum(q1))
     k_cached, v_cached, valid_s = chunk or _attend_loads(k_ref, v_ref, valid_ref, layer, g, c)
     slot_s = c * ATTEND_CHUNK + jnp.arange(ATTEND_CHUNK)
     is_new_s = (slot_s == index)[:, None]
@@ -749,10 +774,11 @@ def _o_proj_tiles(w_ref, j, s, *, plan: GemvPlan, hd: int) -> list:
 
 
 def _o_proj_item(o_ref, max_ref, sum_ref, w_ref, out_ref, j, s, *, plan: GemvPlan, group: int, dtype, early: bool,
-                 uncached: bool = False, wait=None, tiles=None):
+                 uncached: bool = False, wait=None, tiles=None, mark=None):
   """Output column block j, K split s (whole heads) of the attention @ Wo into out[s] (zeros for a padding split),
   each head's chunks combined first; `uncached`: the chunks read from L2 (written by the same kernel), after
-  `wait()` (which the weight tiles' loads precede); `tiles`: the item's `_o_proj_tiles`, loaded by the caller."""
+  `wait()` (which the weight tiles' loads precede); `tiles`: the item's `_o_proj_tiles`, loaded by the caller;
+  `mark(value)`: called once the last head's chunks are combined (`attention_block`'s stamps)."""
   hd = o_ref.shape[3]
   heads_per_split = plan.chunk(w_ref.shape[0]) // hd
   cols = pl.ds(pl.multiple_of(j * plan.bn, plan.bn), plan.bn)
@@ -773,6 +799,8 @@ def _o_proj_item(o_ref, max_ref, sum_ref, w_ref, out_ref, j, s, *, plan: GemvPla
       num = jnp.sum(weight_c[:, None] * _load(o_ref.at[g, i, :, :], uncached), axis=0)
       total = jnp.sum(weight_c * _load(sum_ref.at[g, i, :], uncached))
       attn = (num / total).astype(dtype).astype(F32)  # compute dtype, as XLA
+      if mark is not None and t == len(heads) - 1:
+        mark(total)
       acc = acc + attn[:, None] * (item_tiles[t] if item_tiles is not None else tile(h)).astype(F32)
     out_ref[s, cols] = jnp.sum(acc, axis=0)
 
@@ -890,7 +918,9 @@ def block_counts_size(n_layers: int, programs: int) -> int:
 
 
 # The stamps `attention_block(stamps=True)` takes per program (globaltimer ns, low 32 bits), in this order:
-BLOCK_STAMPS = ("start", "qkv done", "attend may start", "attend done", "o_proj may start", "o_proj done")
+BLOCK_STAMPS = ("start", "qkv product", "qkv done", "attend may start", "attend q/k/v in", "attend done",
+                "o_proj may start", "o_proj chunks in", "o_proj done")
+_STAMP = {name: k for k, name in enumerate(BLOCK_STAMPS)}
 
 
 def _clock(after: Array) -> Array:
@@ -931,13 +961,18 @@ def _attention_block_kernel(*refs, plan: _BlockPlan, dtype, early: bool):
    k_out, v_out, count_ref, x_out, h_out, qkv_ref, o_ref, max_ref, sum_ref, o_parts_ref, x_mid_ref) = refs
   phase, p = pl.program_id(0), pl.program_id(1)
 
-  def stamp(k: int, after: Array, clock: bool = True) -> None:
+  def stamp(name: str, after: Array, clock: bool = True) -> None:
     if plan.stamps:  # the interpreter has no GPU timer: zeros there
-      stamp_ref[p, pl.ds(k, 1)] = _clock(after) if clock and not _interpreting() else (after * 0).reshape(1)
+      k = _STAMP[name]
+      stamp_ref[p, pl.ds(k, 1)] = (_clock(after) if clock and not _interpreting()
+                                   else (after.astype(jnp.int32) * 0).reshape(1))
 
-  stamp(0, p)
-  for k in (2, 4):  # stays 0 where a program has no item to wait for
-    stamp(k, p, clock=False)
+  def marker(name: str):
+    return functools.partial(stamp, name) if plan.stamps else None
+
+  stamp("start", p)
+  for name in BLOCK_STAMPS[1:]:  # stays 0 where a program has no item there
+    stamp(name, p, clock=False)
   programs, base = plan.programs, 3 * plan.layer
   hd = k_in.shape[3]
   group = plan.n_heads // k_in.shape[2]
@@ -967,36 +1002,39 @@ def _attention_block_kernel(*refs, plan: _BlockPlan, dtype, early: bool):
     rows_fn = _gemv_rows(row_refs, plan.norm_in, x_mid_ref, p == 0)
     pad = plan.qkv.padded
     share(plan.qkv_offsets[-1] * pad, lambda it: _gemv_item(rows_fn, (wq, wk, wv), qkv_ref, it // pad, it % pad,
-                                                            col_offsets=plan.qkv_offsets, plan=plan.qkv))
-    stamp(1, arrive(0))
+                                                            col_offsets=plan.qkv_offsets, plan=plan.qkv,
+                                                            mark=marker("qkv product")))
+    stamp("qkv done", arrive(0))
 
   width = pl.next_power_of_2(programs)
 
   def arrive(phase: int) -> Array:  # after q/k/v (0) or attend (1): this program's flag or the phase's counter
     return _arrive(count_ref, (plan.flags + phase * width + p) if plan.flags else base + phase)
 
-  def waits(phase: int, k: int):  # the wait for every program to arrive after `phase`, stamped as k
+  def waits(phase: int, name: str):  # the wait for every program to arrive after `phase`, stamped as `name`
     if not plan.flags:
-      return lambda: stamp(k, _wait_for(count_ref, base + phase, programs))
+      return lambda: stamp(name, _wait_for(count_ref, base + phase, programs))
     start = plan.flags + phase * width
-    return lambda: stamp(k, _wait_for_flags(count_ref, start, programs, start + p))
+    return lambda: stamp(name, _wait_for_flags(count_ref, start, programs, start + p))
 
   def attend():
-    wait = waits(0, 2)
+    wait = waits(0, "attend may start")
     share(plan.n_heads * plan.chunks, lambda it: _attend_kernel(
         qkv_ref, bq, bk, bv, cos, sin, valid, index, k_in, v_in, k_out, v_out, o_ref, max_ref, sum_ref,
         layer=plan.layer, n_heads=plan.n_heads, group=group, scale=hd ** -0.5, early=early,
-        program=(it // plan.chunks, it % plan.chunks), uncached=True, wait=wait, loaded=attend_loaded))
-    stamp(3, arrive(1))
+        program=(it // plan.chunks, it % plan.chunks), uncached=True, wait=wait, loaded=attend_loaded,
+        mark=marker("attend q/k/v in")))
+    stamp("attend done", arrive(1))
 
   def o_proj():
-    wait = waits(1, 4)
+    wait = waits(1, "o_proj may start")
     pad = plan.o.padded
     share(plan.o_cols * pad, lambda it: _o_proj_item(o_ref, max_ref, sum_ref, wo, o_parts_ref, it // pad, it % pad,
                                                      plan=plan.o, group=group, dtype=dtype, early=early,
-                                                     uncached=True, wait=wait, tiles=o_tiles))
+                                                     uncached=True, wait=wait, tiles=o_tiles,
+                                                     mark=marker("o_proj chunks in")))
     arrived = _arrive(count_ref, base + 2)
-    stamp(5, arrived)
+    stamp("o_proj done", arrived)
 
     @pl.when(arrived == programs - 1)
     def _last():  # every partial is in (the count is acquire-release): the post-attention norm
@@ -1041,7 +1079,7 @@ def attention_block(x_d: Array, parts_sd: Array | None, norm_weight_d: Array, ep
   partials`), bias, rotary, the cache write and attention (`attend_chunks`), @ Wo (`o_proj_partials`), the residual
   add and post-attention RMSNorm (`residual_rmsnorm`), with their rounding points. Returns (x + attention, its
   RMSNorm (row 0 of two with `two_rows`), k_cache, v_cache, counts) and, with `stamps`, each program's
-  BLOCK_STAMPS (programs, 6) int32 (GPU nanoseconds, low 32 bits: benchmarks/block_phases.py).
+  BLOCK_STAMPS (programs, 9) int32 (GPU nanoseconds, low 32 bits: benchmarks/block_phases.py).
 
   Its `programs` programs (`block_programs()`) share each phase's work items and wait for one another between
   phases on counts_l[3 layer + phase] (an int32 vector of `block_counts_size`, zeros on entry: returned updated,
@@ -1091,7 +1129,7 @@ _STAMP_SINK: list | None = None
 @contextlib.contextmanager
 def block_stamps():
   """Decode steps traced within the block stamp their attention blocks (`attention_block(stamps=True)`, with
-  FUSE_ATTENTION_BLOCK) and append each layer's (programs, 6) stamps to the list it yields, in layer order: a
+  FUSE_ATTENTION_BLOCK) and append each layer's (programs, 9) stamps to the list it yields, in layer order: a
   function jitted there returns them (benchmarks/block_phases.py). Read at trace time, like the switches."""
   global _STAMP_SINK
   saved, _STAMP_SINK = _STAMP_SINK, []
