@@ -3,10 +3,11 @@
 The block runs a layer's input norm + q/k/v, attend, o_proj and post-attention norm as one kernel whose programs
 wait for one another between the phases. Each program stamps the GPU's nanosecond timer at the points of
 `decode_kernels.BLOCK_STAMPS` (start; q/k/v's product summed, then stored and arrived; attend may start, has its
-q/k/v, is done; o_proj may start, has the attention chunks combined, is done) in decode steps of the random 2B model from a prefilled cache (XLA's MLP streaming its weights between the
-blocks, as in the sampler). Printed per variant, relative to the block's first program start, medians over the
-layers (the first layer, after the embedding and not an MLP, left out) of the first, median and last program to
-reach each point, and how long each phase takes between them.
+q/k/v, is done; o_proj may start, has the attention chunks combined, is done) in decode steps of the random 2B
+model from a prefilled cache (XLA's MLP streaming its weights between the blocks, as in the sampler). Printed
+per variant, relative to the block's first program start, medians over the layers (the first layer, after the
+embedding and not an MLP, left out) of the first, median and last program to reach each point, and how long each
+phase takes between them.
 
   python benchmarks/block_phases.py                                 # GPU: 2B, variants block and block+hoist
   python benchmarks/block_phases.py --variants block,block+hoist+w8

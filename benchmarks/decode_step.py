@@ -240,13 +240,15 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--variants", default=",".join(k for k in DECODE_KERNELS if k != "auto"),
                   help=f"comma list of Qwen2VLConfig.decode_kernels ({', '.join(DECODE_KERNELS)}), each optionally "
                        "@N: its split-K GEMVs aim for N programs (decode_kernels.TARGET_PROGRAMS), +norm: the input "
-                       "norm as its own kernel (decode_kernels.FOLD_INPUT_NORM off), +rows2 / +rows2in: "
-                       "pallas_attention's XLA MLP on two rows, the second zeros, throughout / into gate and up only "
-                       "(decode_kernels.XLA_MLP_ROWS \"two\" / \"two_in\"), +late: each kernel's independent loads "
+                       "norm as its own kernel (decode_kernels.FOLD_INPUT_NORM off), +rows1 / +rows2 / +rows2in: "
+                       "pallas_attention's XLA MLP on one row, on two rows (the second zeros) throughout / into gate "
+                       "and up only (decode_kernels.XLA_MLP_ROWS \"one\" / \"two\" / \"two_in\", the default), "
+                       "+late: each kernel's independent loads "
                        "in program order, after its reductions (decode_kernels.EARLY_LOADS off), +prefetcho: attend's "
                        "extra programs read o_proj's weight (decode_kernels.PREFETCH_O_PROJ), +fusenorm: the "
                        "post-attention norm in o_proj's kernel (decode_kernels.FUSE_POST_NORM), +block: the attention "
-                       "block as one kernel (decode_kernels.FUSE_ATTENTION_BLOCK), e.g. "
+                       "block as one kernel (decode_kernels.FUSE_ATTENTION_BLOCK; +hoist, +w8, +flags, +cg: its "
+                       "BLOCK_HOIST, BLOCK_WARPS 8, BLOCK_FLAGS, UNCACHED_LOADS \"cg\"), e.g. "
                        "pallas_attention@96+norm+rows2, pallas_attention+prefetcho; xla is the reference")
   ap.add_argument("--step-trace", action="store_true", help="per-kernel device time of each variant's decode step")
   ap.add_argument("--no-sweep", action="store_true", help="kernels at their default launch parameters only")

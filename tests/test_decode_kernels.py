@@ -223,9 +223,10 @@ def test_attention_block_equals_its_kernels_one_after_another(monkeypatch, progr
   """FUSE_ATTENTION_BLOCK's kernel (in the interpreter its phases run as grid rows, in order) gives what the four
   kernels it replaces give with the same split-K plans (the same op order; to float32 rounding, as the
   interpreter's XLA may contract the multiply-adds of the inlined code differently), and every program arrives at
-  each of the layer's three counters; so with BLOCK_HOIST (attend's and o_proj's loads at the start: 16 programs for 8 attend
-  and 4 o_proj items; 3 programs hoist o_proj's 2 items, attend's 8 load for themselves) and with BLOCK_FLAGS
-  (every program sets its flag after q/k/v and after attend; the o_proj counter as before). Its plans fill
+  each of the layer's three counters; so with BLOCK_HOIST (attend's and o_proj's loads at the start: 16 programs
+  for 8 attend and 4 o_proj items; 3 programs hoist o_proj's 2 items, attend's 8 load for themselves) and with
+  BLOCK_FLAGS (every program sets its flag after q/k/v and after attend; the o_proj counter as before). Its plans
+  fill
   one round of its programs where they can (2B widths, 256 programs: q/k/v in 8 splits, o_proj in 6 padded to
   8)."""
   monkeypatch.setattr(dk, "BLOCK_HOIST", hoist)
@@ -355,25 +356,26 @@ def test_supports_one_row_without_active_lora_only():
     _tiny(decode_kernels="triton")
 
 
-@pytest.mark.parametrize("kernels", ["pallas", "pallas_attention", "auto", "auto+rows2in", "auto+prefetcho",
+@pytest.mark.parametrize("kernels", ["pallas", "pallas_attention", "auto", "auto+rows1", "auto+prefetcho",
                                      "pallas+fusenorm", "auto+block", "pallas+block", "auto+block+hoist",
                                      "auto+block+flags+cg"])
 def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   """Lowered for a GPU from this CPU (no compile): every kernel passes Pallas' Triton lowering (power-of-two
   blocks, supported ops) at the real shapes. "auto", traced as if the default backend were a GPU, is
-  "pallas_attention" for this bf16 model; "+rows2in" the post-attention norm writing two rows for gate/up
-  (XLA_MLP_ROWS = "two_in"); "+prefetcho" attend with 128 programs reading o_proj's weight (PREFETCH_O_PROJ);
-  "+fusenorm" the post-attention norm in o_proj's kernel (FUSE_POST_NORM: its barriers and atomic count);
-  "+block" the attention block as one kernel (FUSE_ATTENTION_BLOCK: its phases in one program, the waits' polling
-  loops, two programs per SM of an H100 / H200; "+hoist" with attend's and o_proj's loads at its start and its
-  phases stamped; "+flags+cg" handing over on per-program flags, reading each other's writes with ld.global.cg)."""
+  "pallas_attention" for this bf16 model, the post-attention norm writing two rows for gate/up (XLA_MLP_ROWS
+  "two_in", the default); "+rows1" the one-row MLP (pads around each GEMM); "+prefetcho" attend with 128 programs
+  reading o_proj's weight (PREFETCH_O_PROJ); "+fusenorm" the post-attention norm in o_proj's kernel
+  (FUSE_POST_NORM: its barriers and atomic count); "+block" the attention block as one kernel
+  (FUSE_ATTENTION_BLOCK: its phases in one program, the waits' polling loops, two programs per SM of an H100 /
+  H200; "+hoist" with attend's and o_proj's loads at its start and its phases stamped; "+flags+cg" handing over on
+  per-program flags, reading each other's writes with ld.global.cg)."""
   monkeypatch.setattr(dk, "INTERPRET", False)
   kernels, *flags = kernels.split("+")
   flag, hoist = (flags or [""])[0], "hoist" in flags
   monkeypatch.setattr(dk, "BLOCK_HOIST", hoist)
   monkeypatch.setattr(dk, "BLOCK_FLAGS", "flags" in flags)
   monkeypatch.setattr(dk, "UNCACHED_LOADS", "cg" if "cg" in flags else "volatile")
-  monkeypatch.setattr(dk, "XLA_MLP_ROWS", "two_in" if flag == "rows2in" else "one")
+  monkeypatch.setattr(dk, "XLA_MLP_ROWS", "one" if flag == "rows1" else "two_in")
   monkeypatch.setattr(dk, "PREFETCH_O_PROJ", flag == "prefetcho")
   monkeypatch.setattr(dk, "FUSE_POST_NORM", flag == "fusenorm")
   monkeypatch.setattr(dk, "FUSE_ATTENTION_BLOCK", flag == "block")

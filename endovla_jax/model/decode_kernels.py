@@ -44,7 +44,10 @@ two-row MLP). Handing XLA's MLP two rows (`XLA_MLP_ROWS`, session 17) measured s
 each issues its independent loads before its reductions (`EARLY_LOADS`; session 37: no effect, the wait moves to
 the next kernel); `swiglu` streams at 57% of HBM bandwidth against XLA's gate+up GEMV at 78%. A split-K form of
 "pallas"'s MLP (gate/up balanced over the SMs, SwiGLU applied as the down GEMV read its rows, 6 kernels per layer)
-was slower still (session 37: 2.48 vs 2.11 ms per step) and was removed. benchmarks/RESULTS.md has the figures.
+was slower still (session 37: 2.48 vs 2.11 ms per step) and was removed. Session 41 (H100): each GEMV item loads
+its tiles at once (1.731 vs 1.815 ms a step), and XLA's MLP gets two rows into gate/up ("two_in": 1.687 vs 1.726);
+the attention block as one kernel (`attention_block`) is correct but no faster, and its phase stamps show each
+phase as a chain of dependent round trips (`FUSE_ATTENTION_BLOCK`). benchmarks/RESULTS.md has the figures.
 """
 
 from __future__ import annotations
@@ -78,14 +81,20 @@ FOLD_INPUT_NORM = True
 #   "two"     two rows (the second zeros) through both GEMMs, the (2, D) output the next norm's partials (no pads,
 #             but SwiGLU and the down GEMM's split-K sum become kernels of their own and the next q/k/v GEMV reads
 #             two bf16 partials: 1.538 vs 1.492 ms a step on an H200, session 38; 1.742 vs 1.700 on an H100);
-#   "two_in"  two rows into gate/up (no first pad), row 0 on from there as under "one" (untimed).
-# Read at trace time (decode_step.py NAME+rows2 / NAME+rows2in).
-XLA_MLP_ROWS = "one"
+#   "two_in"  two rows into gate/up (no first pad), row 0 on from there as under "one": the default since session
+#             41 (H100, `decode_step.py`: 1.687 vs 1.726 ms a step, and with the attention block as one kernel 1.669
+#             vs 1.705, 1.736 vs 1.798 on another H100; `latency.py` 1 x 20 24.5 vs 24.1 frames/s, 1 x 6 57.8 vs
+#             56.5).
+# Read at trace time (decode_step.py NAME+rows1 / NAME+rows2 / NAME+rows2in).
+XLA_MLP_ROWS = "two_in"
 _XLA_MLP_ROWS = ("one", "two", "two_in")
 # Issue each kernel's loads that depend on nothing computed (norm scales, o_proj's weight tiles, attend's cache
 # chunk) before its reductions: a reduction across warps is a barrier that a later load cannot be hoisted over, so
 # in program order the cold HBM load would wait for it (in the decode step the small kernels run 2-3x longer than
-# alone, session 36's profile). Same values either way. Read at trace time (decode_step.py NAME+late sets it False).
+# alone, session 36's profile). A GEMV item's weight tiles are loaded at once (with the norm's scale and row), not
+# one per loop step, and attend's biases before its wait (session 41, H100: 1.731 vs 1.815 ms a step with
+# NAME+late; the norm + q/k/v GEMV 5.48 vs 6.94 us a layer). Same values either way. Read at trace time
+# (decode_step.py NAME+late sets it False).
 EARLY_LOADS = True
 _MIN_TILE_ROWS = 32  # rows a split-K program streams per tile (fewer: too little in flight per load)
 # attend is latency-bound in the step (~7 us a layer, HBM mostly idle). With PREFETCH_O_PROJ it gets
@@ -98,35 +107,45 @@ PREFETCH_O_PROJ = False
 PREFETCH_PROGRAMS = 128
 # Run the post-attention norm in o_proj's kernel: its last program to finish (an atomic count) sums the split-K
 # partials (`o_proj_norm`). One launch less a layer; in the step the norm kernel alone took 3.75 us a layer on an
-# H200 (session 38), mostly waiting on its cold loads. Untimed; read at trace time (decode_step.py NAME+fusenorm).
+# H200 (session 38), mostly waiting on its cold loads. Off: no gain (session 41, H100: o_proj_norm 7.66 us a layer
+# against o_proj 4.59 + norm 3.73; the step 1.722 vs 1.726 ms). Read at trace time (decode_step.py NAME+fusenorm).
 FUSE_POST_NORM = False
 # Run each layer's attention block (input norm, q/k/v, attend, o_proj, post-attention norm) as one kernel whose
 # programs wait for one another between those phases (`attention_block`): one launch a layer instead of three or
 # four (the small kernels take 2-3x their time alone in the step, mostly waiting to start and on cold loads).
-# Untimed; read at trace time (decode_step.py NAME+block). BLOCK_PROGRAMS: its program count (0: `block_programs`).
+# Off: correct (the same logits as the kernels) but no faster (session 41: 19.15-21.5 us a layer on an H100 against
+# 21.0 for the four kernels; the step 1.705 vs 1.726 ms on one H100, 1.743 vs 1.710 on another, 1.525 vs 1.476 on
+# an H200). Its stamps (benchmarks/block_phases.py, H100) say why: q/k/v takes ~5 us, the hand-over to attend 2-3,
+# attend 3.5, the hand-over to o_proj up to 1-2, o_proj 4.6, the norm ~2.7: each phase is a chain of dependent
+# round trips and barriers, not a wait on HBM. Read at trace time (decode_step.py NAME+block). BLOCK_PROGRAMS: its
+# program count (0: `block_programs`).
 FUSE_ATTENTION_BLOCK = False
 BLOCK_PROGRAMS = 0
 # With BLOCK_HOIST every program of `attention_block` issues its attend item's cache loads and its o_proj item's
 # weight tiles at the kernel's start (where each phase has at most one item a program), so that both are in
-# registers by the time the phase's wait ends: the block then waits on one HBM round trip, not three (session 41:
-# 19.15 us a layer on an H100 for work whose weights stream in ~3 us). BLOCK_WARPS: its warps per program (the
-# hoisted tiles hold ~40 KB a program at 2B). Untimed; read at trace time (decode_step.py NAME+block+hoist, +w8).
+# registers by the time the phase's wait ends. Off: slower (session 41, H100: 22.3 us a layer against 21.5, with
+# 8 warps 24.5; the stamps: q/k/v ends 2.8 us later, as its arrive waits for all those loads, and attend and
+# o_proj take as long as before, so loads were not what they waited on). BLOCK_WARPS: warps per program. Read at
+# trace time (decode_step.py NAME+block+hoist, +w8).
 BLOCK_HOIST = False
 BLOCK_WARPS = 4
-# How `attention_block`'s programs hand a phase over (session 41's stamps, H100: the wait for q/k/v ended 2.2-3 us
-# after the last program arrived, o_proj's 0.9-2). False: each program adds 1 to one counter and waits until it
-# reads `programs` there, then acquires with one more atomic on it (256 atomics on one address queue at the L2).
-# True: each program sets its own flag (an atomic add of 1 to it: 256 addresses, no queue); it waits until they sum
-# to `programs`, then acquires on its own flag. The post-attention norm's last-arrival count stays a counter.
-# Untimed; read at trace time (NAME+block+flags).
+# How `attention_block`'s programs hand a phase over (its stamps, H100: the wait for q/k/v ended 2.2-3 us after
+# the last program arrived, o_proj's 0-2). False: each program adds 1 to one counter and waits until it reads
+# `programs` there, then acquires with one more atomic on it (256 atomics on one address). True: each program sets
+# its own flag (an atomic add of 1 to it: 256 addresses) and waits until they sum to `programs`, then acquires on
+# its own flag; the post-attention norm's last-arrival count stays a counter. Off: no change (session 41, H200:
+# the stamps within 0.1 us, the step 1.549 vs 1.525 ms), so the atomics do not queue; most likely the acquire
+# waits for the program's own loads still in flight (attend's cache chunk, issued just before). Read at trace time
+# (NAME+block+flags).
 BLOCK_FLAGS = False
 # How a kernel reads what other programs of it wrote in L2 (never from L1, which is not coherent across SMs):
 # "volatile" (ld.volatile: never reordered or merged, which may cost its vector width) or "cg" (ld.global.cg: an
-# ordinary load that skips L1). Untimed; read at trace time (NAME+cg).
+# ordinary load that skips L1). The same time (session 41, H200: `attention_block` stamps within 0.1-0.4 us, the
+# step 1.540 vs 1.525 ms). Read at trace time (NAME+cg).
 UNCACHED_LOADS = "volatile"
 # The switches above by the short names benchmarks take (decode_step.py / latency.py "NAME+flag+flag"):
-SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows2": ("XLA_MLP_ROWS", "two"),
-            "rows2in": ("XLA_MLP_ROWS", "two_in"), "late": ("EARLY_LOADS", False),
+SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows1": ("XLA_MLP_ROWS", "one"),
+            "rows2": ("XLA_MLP_ROWS", "two"), "rows2in": ("XLA_MLP_ROWS", "two_in"), "late": ("EARLY_LOADS", False),
             "prefetcho": ("PREFETCH_O_PROJ", True), "fusenorm": ("FUSE_POST_NORM", True),
             "block": ("FUSE_ATTENTION_BLOCK", True), "hoist": ("BLOCK_HOIST", True), "w8": ("BLOCK_WARPS", 8),
             "flags": ("BLOCK_FLAGS", True), "cg": ("UNCACHED_LOADS", "cg")}
