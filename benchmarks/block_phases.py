@@ -9,8 +9,8 @@ per variant, relative to the block's first program start, medians over the layer
 embedding and not an MLP, left out) of the first, median and last program to reach each point, and how long each
 phase takes between them.
 
-  python benchmarks/block_phases.py                                 # GPU: 2B, variants block and block+hoist
-  python benchmarks/block_phases.py --variants block,block+hoist+w8
+  python benchmarks/block_phases.py                                 # GPU: 2B, the block with XLA's MLP
+  python benchmarks/block_phases.py --variants block,block+rows1
   python benchmarks/block_phases.py --tiny                          # CPU smoke test (interpreter: no timer)
 """
 
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> None:
   ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   ap.add_argument("--sizes", default="2b")
   ap.add_argument("--tiny", action="store_true")
-  ap.add_argument("--variants", default="block,block+hoist",
+  ap.add_argument("--variants", default="block",
                   help="decode_kernels switches joined by + (block is added where missing)")
   ap.add_argument("--steps", type=int, default=3, help="decode steps per call (the first is left out)")
   ap.add_argument("--calls", type=int, default=5)

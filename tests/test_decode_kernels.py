@@ -4,6 +4,7 @@ in tests/test_sampling.py."""
 
 import contextlib
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -217,20 +218,13 @@ def test_attention_kernels_match_numpy_attention():
                      v_cache[:, :40], layer=0, n_heads=n)
 
 
-@pytest.mark.parametrize("programs,two_rows,hoist,flags", [(3, False, False, False), (16, True, True, False),
-                                                          (3, False, True, True)])
-def test_attention_block_equals_its_kernels_one_after_another(monkeypatch, programs, two_rows, hoist, flags):
-  """FUSE_ATTENTION_BLOCK's kernel (in the interpreter its phases run as grid rows, in order) gives what the four
-  kernels it replaces give with the same split-K plans (the same op order; to float32 rounding, as the
-  interpreter's XLA may contract the multiply-adds of the inlined code differently), and every program arrives at
-  each of the layer's three counters; so with BLOCK_HOIST (attend's and o_proj's loads at the start: 16 programs
-  for 8 attend and 4 o_proj items; 3 programs hoist o_proj's 2 items, attend's 8 load for themselves) and with
-  BLOCK_FLAGS (every program sets its flag after q/k/v and after attend; the o_proj counter as before). Its plans
-  fill
-  one round of its programs where they can (2B widths, 256 programs: q/k/v in 8 splits, o_proj in 6 padded to
-  8)."""
-  monkeypatch.setattr(dk, "BLOCK_HOIST", hoist)
-  monkeypatch.setattr(dk, "BLOCK_FLAGS", flags)
+@pytest.mark.parametrize("programs,two_rows", [(3, False), (16, True)])
+def test_attention_block_equals_its_kernels_one_after_another(programs, two_rows):
+  """FUSE_ATTENTION_BLOCK's kernel (in the interpreter its phases run as grid rows, in order) gives bit for bit
+  what the four kernels it replaces give with the same split-K plans, and every program arrives at each of the
+  layer's three counters; with `stamps`, a (programs, 9) int32 output more (zeros in the
+  interpreter), the rest unchanged. Its plans fill one round of its programs where they can (2B widths, 256
+  programs: q/k/v in 8 splits, o_proj in 6 padded to 8)."""
   q2b, o2b = dk.block_gemv_plans(1536, (1536, 256, 256), 1536, 128, 256)
   assert (q2b.splits, q2b.padded, o2b.splits, o2b.padded) == (8, 8, 6, 8)
   rng = np.random.default_rng(5)
@@ -243,10 +237,10 @@ def test_attention_block_equals_its_kernels_one_after_another(monkeypatch, progr
   cos, sin = (jnp.asarray(f(np.concatenate([angle, angle])), jnp.float32) for f in (np.cos, np.sin))
   valid = jnp.asarray(np.arange(slots) <= index)
   k_cache, v_cache = _rand(rng, layers, slots, m, hd), _rand(rng, layers, slots, m, hd)
-  x_b, h_b, k_b, v_b, counts = dk.attention_block(
-      x, parts, nw, 1e-6, (wq, wk, wv), biases, cos, sin, valid, jnp.int32(index), k_cache, v_cache, wo, pw, 1e-5,
-      jnp.zeros((dk.block_counts_size(layers, programs),), jnp.int32), layer=layer, n_heads=n, two_rows=two_rows,
-      programs=programs)
+  block = functools.partial(dk.attention_block, x, parts, nw, 1e-6, (wq, wk, wv), biases, cos, sin, valid,
+                            jnp.int32(index), k_cache, v_cache, wo, pw, 1e-5, jnp.zeros((3 * layers,), jnp.int32),
+                            layer=layer, n_heads=n, two_rows=two_rows, programs=programs)
+  x_b, h_b, k_b, v_b, counts = block()
   q_plan, o_plan = dk.block_gemv_plans(d, (n * hd, m * hd, m * hd), n * hd, hd, programs)
   x_mid, qkv = dk.rmsnorm_gemv_partials(x, parts, nw, 1e-6, (wq, wk, wv), q_plan)
   k_c, v_c, o, top, total = dk.attend_chunks(qkv.reshape(qkv.shape[0], n + 2 * m, hd), *biases, cos, sin, valid,
@@ -254,13 +248,13 @@ def test_attention_block_equals_its_kernels_one_after_another(monkeypatch, progr
   x_c, h_c = dk.residual_rmsnorm(x_mid, dk.o_proj_partials(o, top, total, wo, dtype=jnp.float32, plan=o_plan), pw,
                                  1e-5, two_rows=two_rows)
   for got, want in ((x_b, x_c), (h_b, h_c), (k_b, k_c), (v_b, v_c)):
-    np.testing.assert_allclose(_f64(got), _f64(want), rtol=1e-5, atol=1e-6 * np.abs(_f64(want)).max())
-  if flags:  # layer 1's counters (only o_proj's counts), then its two blocks of 4 flags (3 programs, one padding)
-    np.testing.assert_array_equal(np.asarray(counts), [0] * 5 + [programs] + [0] * 8 + [1, 1, 1, 0] * 2)
-  else:
-    np.testing.assert_array_equal(np.asarray(counts), [0, 0, 0] + [programs] * 3)
-  size = dk.block_counts_size(layers, programs)
-  with pytest.raises(ValueError, match=rf"attention_block: counts int32\[3\]; expected int32 \[{size}\]"):
+    np.testing.assert_array_equal(_f64(got), _f64(want))
+  np.testing.assert_array_equal(np.asarray(counts), [0, 0, 0] + [programs] * 3)
+  *stamped, stamps = block(stamps=True)
+  assert stamps.shape == (programs, len(dk.BLOCK_STAMPS)) == (programs, 9) and not np.asarray(stamps).any()
+  for got, want in zip(stamped, (x_b, h_b, k_b, v_b, counts)):
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+  with pytest.raises(ValueError, match=r"attention_block: counts int32\[3\]; expected int32 \[6\]"):
     dk.attention_block(x, parts, nw, 1e-6, (wq, wk, wv), biases, cos, sin, valid, jnp.int32(index), k_cache,
                        v_cache, wo, pw, 1e-5, jnp.zeros((3,), jnp.int32), layer=layer, n_heads=n, programs=programs)
 
@@ -275,8 +269,7 @@ def _tiny(**kw):
     ("pallas_attention", "one", True, True, ""), ("pallas_attention", "two_in", True, False, ""),
     ("pallas", "one", False, False, "norm"), ("pallas_attention", "two_in", True, False, "block@3"),
     ("pallas_attention", "one", False, False, "block@8"), ("pallas", "one", True, False, "block@5"),
-    ("pallas_attention", "one", True, False, "block+hoist@64"), ("pallas_attention", "two_in", True, False,
-                                                                  "block+flags+cg@5")])
+    ("pallas_attention", "two_in", True, False, "block@64")])
 # prefetch: PREFETCH_O_PROJ (8 programs); fuse: FUSE_POST_NORM ("norm") or FUSE_ATTENTION_BLOCK with N programs
 def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, mlp_rows, early, prefetch, fuse):
   """From one prefilled cache, two decode steps through the fused kernels (all of them, or the attention block's
@@ -289,9 +282,6 @@ def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, mlp_rows, 
   monkeypatch.setattr(dk, "FUSE_POST_NORM", fuse == "norm")
   monkeypatch.setattr(dk, "FUSE_ATTENTION_BLOCK", fuse.startswith("block"))
   monkeypatch.setattr(dk, "BLOCK_PROGRAMS", int(fuse.partition("@")[2] or 0))
-  monkeypatch.setattr(dk, "BLOCK_HOIST", "+hoist" in fuse)
-  monkeypatch.setattr(dk, "BLOCK_FLAGS", "+flags" in fuse)
-  monkeypatch.setattr(dk, "UNCACHED_LOADS", "cg" if "+cg" in fuse else "volatile")
   monkeypatch.setattr(dk, "PREFETCH_PROGRAMS", 8)
   monkeypatch.setattr(dk, "XLA_MLP_ROWS", mlp_rows)
   monkeypatch.setattr(dk, "EARLY_LOADS", early)
@@ -357,8 +347,7 @@ def test_supports_one_row_without_active_lora_only():
 
 
 @pytest.mark.parametrize("kernels", ["pallas", "pallas_attention", "auto", "auto+rows1", "auto+prefetcho",
-                                     "pallas+fusenorm", "auto+block", "pallas+block", "auto+block+hoist",
-                                     "auto+block+flags+cg"])
+                                     "pallas+fusenorm", "auto+block", "pallas+block", "auto+block+stamps"])
 def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   """Lowered for a GPU from this CPU (no compile): every kernel passes Pallas' Triton lowering (power-of-two
   blocks, supported ops) at the real shapes. "auto", traced as if the default backend were a GPU, is
@@ -367,14 +356,10 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   reading o_proj's weight (PREFETCH_O_PROJ); "+fusenorm" the post-attention norm in o_proj's kernel
   (FUSE_POST_NORM: its barriers and atomic count); "+block" the attention block as one kernel
   (FUSE_ATTENTION_BLOCK: its phases in one program, the waits' polling loops, two programs per SM of an H100 /
-  H200; "+hoist" with attend's and o_proj's loads at its start and its phases stamped; "+flags+cg" handing over on
-  per-program flags, reading each other's writes with ld.global.cg)."""
+  H200; "+stamps" with its phases stamped: `block_stamps`, the GPU timer read by inline PTX)."""
   monkeypatch.setattr(dk, "INTERPRET", False)
   kernels, *flags = kernels.split("+")
-  flag, hoist = (flags or [""])[0], "hoist" in flags
-  monkeypatch.setattr(dk, "BLOCK_HOIST", hoist)
-  monkeypatch.setattr(dk, "BLOCK_FLAGS", "flags" in flags)
-  monkeypatch.setattr(dk, "UNCACHED_LOADS", "cg" if "cg" in flags else "volatile")
+  flag, stamped = (flags or [""])[0], "stamps" in flags
   monkeypatch.setattr(dk, "XLA_MLP_ROWS", "one" if flag == "rows1" else "two_in")
   monkeypatch.setattr(dk, "PREFETCH_O_PROJ", flag == "prefetcho")
   monkeypatch.setattr(dk, "FUSE_POST_NORM", flag == "fusenorm")
@@ -392,11 +377,11 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
     h, cache = m.decode(m.embed(tok), jnp.ones((1, 1), jnp.int32), kv_cache=cache, cache_index=index)
     return m.logits(h[:, 0]), cache
 
-  stamping = dk.block_stamps() if hoist else contextlib.nullcontext([])  # "+hoist": the blocks stamped too
+  stamping = dk.block_stamps() if stamped else contextlib.nullcontext([])
   with stamping as stamps:
     lowered = jax.jit(step).trace(abstract, cache, jax.ShapeDtypeStruct((1, 1), jnp.int32),
                                   jax.ShapeDtypeStruct((), jnp.int32)).lower(lowering_platforms=("cuda",))
-  assert len(stamps) == (cfg.text.num_layers if hoist else 0)
+  assert len(stamps) == (cfg.text.num_layers if stamped else 0)
   # The input norm is folded into the q/k/v GEMV where it sums <= 2 partials: always with XLA's MLP, in the first
   # layer only with `swiglu` (16 down-projection partials after it).
   n_layers = cfg.text.num_layers

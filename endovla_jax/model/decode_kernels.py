@@ -121,34 +121,14 @@ FUSE_POST_NORM = False
 # program count (0: `block_programs`).
 FUSE_ATTENTION_BLOCK = False
 BLOCK_PROGRAMS = 0
-# With BLOCK_HOIST every program of `attention_block` issues its attend item's cache loads and its o_proj item's
-# weight tiles at the kernel's start (where each phase has at most one item a program), so that both are in
-# registers by the time the phase's wait ends. Off: slower (session 41, H100: 22.3 us a layer against 21.5, with
-# 8 warps 24.5; the stamps: q/k/v ends 2.8 us later, as its arrive waits for all those loads, and attend and
-# o_proj take as long as before, so loads were not what they waited on). BLOCK_WARPS: warps per program. Read at
-# trace time (decode_step.py NAME+block+hoist, +w8).
-BLOCK_HOIST = False
-BLOCK_WARPS = 4
-# How `attention_block`'s programs hand a phase over (its stamps, H100: the wait for q/k/v ended 2.2-3 us after
-# the last program arrived, o_proj's 0-2). False: each program adds 1 to one counter and waits until it reads
-# `programs` there, then acquires with one more atomic on it (256 atomics on one address). True: each program sets
-# its own flag (an atomic add of 1 to it: 256 addresses) and waits until they sum to `programs`, then acquires on
-# its own flag; the post-attention norm's last-arrival count stays a counter. Off: no change (session 41, H200:
-# the stamps within 0.1 us, the step 1.549 vs 1.525 ms), so the atomics do not queue; most likely the acquire
-# waits for the program's own loads still in flight (attend's cache chunk, issued just before). Read at trace time
-# (NAME+block+flags).
-BLOCK_FLAGS = False
-# How a kernel reads what other programs of it wrote in L2 (never from L1, which is not coherent across SMs):
-# "volatile" (ld.volatile: never reordered or merged, which may cost its vector width) or "cg" (ld.global.cg: an
-# ordinary load that skips L1). The same time (session 41, H200: `attention_block` stamps within 0.1-0.4 us, the
-# step 1.540 vs 1.525 ms). Read at trace time (NAME+cg).
-UNCACHED_LOADS = "volatile"
+# Removed after timing (session 41, benchmarks/RESULTS.md): attend's and o_proj's loads hoisted to the block's
+# start (slower: q/k/v's arrive then waits for all of them), 8 warps a program (slower), a flag per program instead
+# of one counter and ld.global.cg instead of ld.volatile for what other programs wrote (both no change).
 # The switches above by the short names benchmarks take (decode_step.py / latency.py "NAME+flag+flag"):
 SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows1": ("XLA_MLP_ROWS", "one"),
             "rows2": ("XLA_MLP_ROWS", "two"), "rows2in": ("XLA_MLP_ROWS", "two_in"), "late": ("EARLY_LOADS", False),
             "prefetcho": ("PREFETCH_O_PROJ", True), "fusenorm": ("FUSE_POST_NORM", True),
-            "block": ("FUSE_ATTENTION_BLOCK", True), "hoist": ("BLOCK_HOIST", True), "w8": ("BLOCK_WARPS", 8),
-            "flags": ("BLOCK_FLAGS", True), "cg": ("UNCACHED_LOADS", "cg")}
+            "block": ("FUSE_ATTENTION_BLOCK", True)}
 # what `switched` sets and `switch_state` reports
 _SWITCHED = tuple(sorted({attr for attr, _ in SWITCHES.values()})) + ("TARGET_PROGRAMS", "BLOCK_PROGRAMS")
 
@@ -314,22 +294,8 @@ class _NormSpec:
 
 def _load(ref, uncached: bool):
   """The whole ref (view); `uncached`: from L2, bypassing L1, as a kernel must read what other programs of it
-  wrote (UNCACHED_LOADS)."""
-  if not uncached:
-    return ref[...]
-  if UNCACHED_LOADS == "cg" and not _interpreting():
-    _allow_cg_loads()
-    return pl_triton.load(ref, cache_modifier=".cg")
-  return pl_triton.load(ref, volatile=True)
-
-
-def _allow_cg_loads() -> None:
-  """jax 0.10-0.11's Triton lowering accepts cache_modifier=".cg" but then looks it up in a table keyed without
-  the dot (a KeyError): the key added, where that table exists and lacks it."""
-  from jax._src.pallas.triton import lowering as triton_lowering  # private: no public spelling of this fix
-  table = getattr(triton_lowering, "_STR_TO_CACHE_MODIFIER", None)
-  if isinstance(table, dict) and ".cg" not in table and "cg" in table:
-    table[".cg"] = table["cg"]
+  wrote (volatile; ld.global.cg timed the same, session 41)."""
+  return pl_triton.load(ref, volatile=True) if uncached else ref[...]
 
 
 def _residual(x_ref, parts_ref, rows, dtype, uncached: bool = False):
@@ -616,8 +582,7 @@ def _attend_loads(k_ref, v_ref, valid_ref, layer: int, g, c):
 
 def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_ref, index_ref, k_ref, v_ref,
                    k_out_ref, v_out_ref, o_ref, max_ref, sum_ref, *, layer: int, n_heads: int, group: int,
-                   scale: float, early: bool, program=None, uncached: bool = False, wait=None, loaded=None,
-                   mark=None):
+                   scale: float, early: bool, program=None, uncached: bool = False, wait=None, mark=None):
   # One program per (query head, chunk): every load of a program is independent of the others, so they are all in
   # flight at once (a program looping over its KV head's query group was latency-bound: 16 us per layer on an H100).
   # k_out_ref / v_out_ref alias k_ref / v_ref (one buffer on a GPU): the chunk is read through the inputs, the new
@@ -625,8 +590,7 @@ def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_re
   # `program`: (head, chunk) read by a caller outside its `pl.when` (interpret mode cannot read them inside one).
   # The q/k/v partials come as (splits, heads, head_dim) or, flat, (splits, heads * head_dim); `uncached`: read from
   # L2 (written by the same kernel, `attention_block`), after `wait()` (which the chunk's own loads precede);
-  # `loaded`: the chunk's `_attend_loads`, issued by the caller (earlier still); `mark(value)`: called with q once
-  # q/k/v are summed (`attention_block`'s stamps).
+  # `mark(value)`: called with q once q/k/v are summed (`attention_block`'s stamps).
   h, c = program if program is not None else (pl.program_id(0), pl.program_id(1))
   g, i = h // group, h % group
   m = k_ref.shape[2]
@@ -672,9 +636,8 @@ def _attend_kernel(parts_ref, bq_ref, bk_ref, bv_ref, cos_ref, sin_ref, valid_re
 
   @pl.when(c < chunks)
   def _chunk():
-    chunk = loaded
-    if chunk is None and early:  # the chunk streams in while q/k/v are summed from their partials
-      chunk = _attend_loads(k_ref, v_ref, valid_ref, layer, g, c)
+    # the chunk streams in while q/k/v are summed from their partials
+    chunk = _attend_loads(k_ref, v_ref, valid_ref, layer, g, c) if early else None
     bias = lambda: (bias_halves(bk_ref, g), bias_halves(bv_ref, g), bias_halves(bq_ref, h))  # noqa: E731
     biases = bias() if early else None  # and the biases (loaded after the partials' sums otherwise)
     if wait is not None:
@@ -793,11 +756,11 @@ def _o_proj_tiles(w_ref, j, s, *, plan: GemvPlan, hd: int) -> list:
 
 
 def _o_proj_item(o_ref, max_ref, sum_ref, w_ref, out_ref, j, s, *, plan: GemvPlan, group: int, dtype, early: bool,
-                 uncached: bool = False, wait=None, tiles=None, mark=None):
+                 uncached: bool = False, wait=None, mark=None):
   """Output column block j, K split s (whole heads) of the attention @ Wo into out[s] (zeros for a padding split),
   each head's chunks combined first; `uncached`: the chunks read from L2 (written by the same kernel), after
-  `wait()` (which the weight tiles' loads precede); `tiles`: the item's `_o_proj_tiles`, loaded by the caller;
-  `mark(value)`: called once the last head's chunks are combined (`attention_block`'s stamps)."""
+  `wait()` (which the weight tiles' loads precede); `mark(value)`: called once the last head's chunks are combined
+  (`attention_block`'s stamps)."""
   hd = o_ref.shape[3]
   heads_per_split = plan.chunk(w_ref.shape[0]) // hd
   cols = pl.ds(pl.multiple_of(j * plan.bn, plan.bn), plan.bn)
@@ -805,9 +768,8 @@ def _o_proj_item(o_ref, max_ref, sum_ref, w_ref, out_ref, j, s, *, plan: GemvPla
   def split():
     heads = [s * heads_per_split + t for t in range(heads_per_split)]
     tile = lambda h: w_ref[pl.ds(pl.multiple_of(h * hd, hd), hd), cols]  # noqa: E731 - head h's rows of Wo
-    item_tiles = tiles
-    if item_tiles is None and early:  # the weights stream while the chunks are combined
-      item_tiles = _o_proj_tiles(w_ref, j, s, plan=plan, hd=hd)
+    # the weights stream while the chunks are combined
+    item_tiles = _o_proj_tiles(w_ref, j, s, plan=plan, hd=hd) if early else None
     if wait is not None:
       wait()
     acc = jnp.zeros((hd, plan.bn), F32)
@@ -910,32 +872,6 @@ def _wait_for(count_ref, index: int, target: int) -> None:
   return seen
 
 
-def _wait_for_flags(count_ref, start: int, programs: int, own: int) -> Array:
-  """BLOCK_FLAGS' wait: until the flags count[start:start + programs] (one per program, set to 1 by an atomic
-  add) sum to `programs`, then acquire on this program's own flag (count[own], one of them) and a barrier.
-  Returns the sum it saw (`_wait_for`)."""
-  if _interpreting():
-    return jnp.int32(programs)
-  width = pl.next_power_of_2(programs)
-  at = count_ref.at[pl.ds(start, width)]
-  live = jnp.arange(width) < programs
-
-  def poll(carry):
-    return jnp.sum(pl_triton.load(at, mask=live, other=0, volatile=True)), carry[1] + 1
-
-  seen, _ = jax.lax.while_loop(lambda c: (c[0] < programs) & (c[1] < _SPIN_LIMIT), poll,
-                               (jnp.int32(0), jnp.int32(0)))
-  seen = pl_triton.atomic_add(count_ref, jnp.int32(own), jnp.minimum(seen, 0))  # adds 0: see `_wait_for`
-  _barrier()
-  return seen
-
-
-def block_counts_size(n_layers: int, programs: int) -> int:
-  """Length of `attention_block`'s int32 counts vector: three counters a layer and, with BLOCK_FLAGS, two blocks
-  of flags a layer (q/k/v and attend done), each `programs` rounded up to a power of two long."""
-  return 3 * n_layers + (2 * n_layers * pl.next_power_of_2(programs) if BLOCK_FLAGS else 0)
-
-
 # The stamps `attention_block(stamps=True)` takes per program (globaltimer ns, low 32 bits), in this order:
 BLOCK_STAMPS = ("start", "qkv product", "qkv done", "attend may start", "attend q/k/v in", "attend done",
                 "o_proj may start", "o_proj chunks in", "o_proj done")
@@ -966,9 +902,7 @@ class _BlockPlan:
   layer: int
   two_rows: bool
   apart: bool  # the interpreter: phase k runs as grid row k (in order), not all phases in every program
-  hoist: bool  # BLOCK_HOIST
   stamps: bool  # an extra output: BLOCK_STAMPS per program
-  flags: int  # BLOCK_FLAGS: where this layer's two blocks of flags start in the counts vector (0: counters)
 
 
 def _attention_block_kernel(*refs, plan: _BlockPlan, dtype, early: bool):
@@ -996,19 +930,6 @@ def _attention_block_kernel(*refs, plan: _BlockPlan, dtype, early: bool):
   hd = k_in.shape[3]
   group = plan.n_heads // k_in.shape[2]
 
-  # BLOCK_HOIST: where a phase has at most one item a program (item p), its loads that depend on nothing computed
-  # in the step are issued here, first (indices clamped into range for programs without a real item).
-  attend_items, o_items = plan.n_heads * plan.chunks, plan.o_cols * plan.o.padded
-  attend_loaded = o_tiles = None
-  if plan.hoist and attend_items <= programs:
-    it = jnp.minimum(p, attend_items - 1)
-    attend_loaded = _attend_loads(k_in, v_in, valid, plan.layer, it // plan.chunks // group,
-                                  jnp.minimum(it % plan.chunks, k_in.shape[1] // ATTEND_CHUNK - 1))
-  if plan.hoist and o_items <= programs:
-    it = jnp.minimum(p, o_items - 1)
-    o_tiles = _o_proj_tiles(wo, it // plan.o.padded, jnp.minimum(it % plan.o.padded, plan.o.splits - 1),
-                            plan=plan.o, hd=hd)
-
   def share(n_items, fn):  # this program's items: p, p + programs, ... below n_items
     for r in range(-(-n_items // programs)):
       item = p + r * programs
@@ -1023,35 +944,25 @@ def _attention_block_kernel(*refs, plan: _BlockPlan, dtype, early: bool):
     share(plan.qkv_offsets[-1] * pad, lambda it: _gemv_item(rows_fn, (wq, wk, wv), qkv_ref, it // pad, it % pad,
                                                             col_offsets=plan.qkv_offsets, plan=plan.qkv,
                                                             mark=marker("qkv product")))
-    stamp("qkv done", arrive(0))
-
-  width = pl.next_power_of_2(programs)
-
-  def arrive(phase: int) -> Array:  # after q/k/v (0) or attend (1): this program's flag or the phase's counter
-    return _arrive(count_ref, (plan.flags + phase * width + p) if plan.flags else base + phase)
+    stamp("qkv done", _arrive(count_ref, base))
 
   def waits(phase: int, name: str):  # the wait for every program to arrive after `phase`, stamped as `name`
-    if not plan.flags:
-      return lambda: stamp(name, _wait_for(count_ref, base + phase, programs))
-    start = plan.flags + phase * width
-    return lambda: stamp(name, _wait_for_flags(count_ref, start, programs, start + p))
+    return lambda: stamp(name, _wait_for(count_ref, base + phase, programs))
 
   def attend():
     wait = waits(0, "attend may start")
     share(plan.n_heads * plan.chunks, lambda it: _attend_kernel(
         qkv_ref, bq, bk, bv, cos, sin, valid, index, k_in, v_in, k_out, v_out, o_ref, max_ref, sum_ref,
         layer=plan.layer, n_heads=plan.n_heads, group=group, scale=hd ** -0.5, early=early,
-        program=(it // plan.chunks, it % plan.chunks), uncached=True, wait=wait, loaded=attend_loaded,
-        mark=marker("attend q/k/v in")))
-    stamp("attend done", arrive(1))
+        program=(it // plan.chunks, it % plan.chunks), uncached=True, wait=wait, mark=marker("attend q/k/v in")))
+    stamp("attend done", _arrive(count_ref, base + 1))
 
   def o_proj():
     wait = waits(1, "o_proj may start")
     pad = plan.o.padded
     share(plan.o_cols * pad, lambda it: _o_proj_item(o_ref, max_ref, sum_ref, wo, o_parts_ref, it // pad, it % pad,
                                                      plan=plan.o, group=group, dtype=dtype, early=early,
-                                                     uncached=True, wait=wait, tiles=o_tiles,
-                                                     mark=marker("o_proj chunks in")))
+                                                     uncached=True, wait=wait, mark=marker("o_proj chunks in")))
     arrived = _arrive(count_ref, base + 2)
     stamp("o_proj done", arrived)
 
@@ -1101,27 +1012,23 @@ def attention_block(x_d: Array, parts_sd: Array | None, norm_weight_d: Array, ep
   BLOCK_STAMPS (programs, 9) int32 (GPU nanoseconds, low 32 bits: benchmarks/block_phases.py).
 
   Its `programs` programs (`block_programs()`) share each phase's work items and wait for one another between
-  phases on counts_l[3 layer + phase] (an int32 vector of `block_counts_size`, zeros on entry: returned updated,
-  for the next layer; with BLOCK_FLAGS on per-program flags after it); the program that arrives last after o_proj
-  runs the norm. One launch instead of three or four, and each
+  phases on counts_l[3 layer + phase] (an int32 vector, zeros on entry: returned updated, for the next layer);
+  the program that arrives last after o_proj runs the norm. One launch instead of three or four, and each
   phase's independent loads (attend's cache chunks, o_proj's weight tiles) are in flight before its wait. In the
   interpreter the phases run as the rows of a (3, programs) grid, in order."""
   d = x_d.shape[0]
   n_layers, hd = k_cache.shape[0], k_cache.shape[3]
-  programs = programs or block_programs()
-  size = block_counts_size(n_layers, programs)
-  if counts_l.dtype != jnp.int32 or counts_l.shape != (size,):
+  if counts_l.dtype != jnp.int32 or counts_l.shape != (3 * n_layers,):
     raise ValueError(f"attention_block: counts {counts_l.dtype}{list(counts_l.shape)}; expected int32 "
-                     f"[{size}] (block_counts_size)")
+                     f"[{3 * n_layers}] (3 per layer)")
   chunks, chunk_out = _attend_outputs("attention_block", k_cache, n_heads)
-  flags = 3 * n_layers + 2 * layer * pl.next_power_of_2(programs) if BLOCK_FLAGS else 0
+  programs = programs or block_programs()
   widths = tuple(w.shape[1] for w in qkv_kn)
   qkv_plan, o_plan = block_gemv_plans(d, widths, w_od.shape[0], hd, programs)
   offsets = (0,) + tuple(itertools.accumulate(w // qkv_plan.bn for w in widths))
   o_parts = jax.ShapeDtypeStruct((o_plan.padded, d), F32)
   plan = _BlockPlan(programs, qkv_plan, offsets, chunks, o_plan, d // o_plan.bn, _NormSpec.of(x_d, parts_sd, eps),
-                    _NormSpec.of(x_d, o_parts, post_eps), n_heads, layer, two_rows, _interpreting(), BLOCK_HOIST,
-                    stamps, flags)
+                    _NormSpec.of(x_d, o_parts, post_eps), n_heads, layer, two_rows, _interpreting(), stamps)
   bias_q, bias_k, bias_v = (b.astype(x_d.dtype).reshape(-1, hd) for b in biases)
   args = (*plan.norm_in.inputs(x_d, parts_sd, norm_weight_d), *qkv_kn, bias_q, bias_k, bias_v,
           *_position_inputs(cos_k, sin_k, valid_s, index), k_cache, v_cache, w_od, post_weight_d, counts_l)
@@ -1135,7 +1042,7 @@ def attention_block(x_d: Array, parts_sd: Array | None, norm_weight_d: Array, ep
   kernel = functools.partial(_attention_block_kernel, plan=plan, dtype=x_d.dtype, early=EARLY_LOADS)
   results = _call(
       kernel, out, (3 if plan.apart else 1, programs), n_in=n_in, aliases={n_in - 5: 0, n_in - 4: 1, n_in - 1: 2},
-      name="decode_attention_block", warps=BLOCK_WARPS)(*args)
+      name="decode_attention_block")(*args)
   k_cache, v_cache, counts_l, x_out, h_out = results[:5]
   return (x_out, h_out, k_cache, v_cache, counts_l) + ((results[-1],) if stamps else ())
 
@@ -1176,8 +1083,7 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
   w = lambda lin: lin.kernel[...]  # noqa: E731 - stored dtype; the kernels compute in float32
   parts = None
   counts = jnp.zeros((len(text_model.layers),), jnp.int32) if FUSE_POST_NORM else None  # o_proj_norm's counters
-  block_counts = (jnp.zeros((block_counts_size(len(text_model.layers), block_programs()),), jnp.int32)
-                  if FUSE_ATTENTION_BLOCK else None)
+  block_counts = jnp.zeros((3 * len(text_model.layers),), jnp.int32) if FUSE_ATTENTION_BLOCK else None
   for i, layer in enumerate(text_model.layers):
     attn, mlp = layer.self_attn, layer.mlp
     norm, qkv_w = layer.input_layernorm, (w(attn.q_proj), w(attn.k_proj), w(attn.v_proj))
