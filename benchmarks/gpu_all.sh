@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|14  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|15  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -21,7 +21,8 @@
 #               norm in o_proj (FUSE_POST_NORM), the attention block as one kernel (FUSE_ATTENTION_BLOCK)
 #           12: the fused kernels alone, inputs in L2 vs the L2 flushed before each call (decode_step.py --cold)
 #           13: grammar-constrained decoding as Policy.act runs it, loop logits over the alphabet vs the vocabulary
-#           14: session 41's defaults end to end (2B and 7B latency), the attention block's in-phase stamps
+#           14: the attention block without its acquiring atomic, its in-phase stamps, 2B batch-1 latency
+#           15: session 41's defaults on the other targets: 2B batch 64, 7B batch 1, constrained decoding
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -176,15 +177,26 @@ pallas_attention+prefetcho,pallas_attention+block,pallas_attention+block+rows2in
     run constrained_decode 240 python benchmarks/constrained_decode.py --sizes 2b --batches 1,64 --prompt-types ib,ia \
       --tokenizer "$tok" ;;
   14)
-    # Needs no .whl (~500 s). Session 41 made XLA_MLP_ROWS="two_in" and the GEMVs' tiles-at-once loads the default
-    # (timed in the 2B step on H100s only): the 2B and 7B latency targets with them, then where attend's 3.5 us and
-    # o_proj's 4.6 us after their waits go (block_phases.py: q/k/v summed, chunks combined, stored and arrived).
-    run latency_defaults 260 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6,64x20 \
-      --attention cudnn --exit-check-interval 0 --repeats 5 --tokenizer "$tok"
+    # Needs no .whl (~420 s). Session 41 made XLA_MLP_ROWS="two_in" and the GEMVs' tiles-at-once loads the default
+    # (timed in the 2B step on H100s only). The attention block without its waits' acquiring atomic (+noacq:
+    # correct? the error column; faster?), then where attend's 3.5 us and o_proj's 4.6 us after their waits go
+    # (block_phases.py: q/k/v summed, chunks combined, stored and arrived), then the batch-1 targets.
+    run decode_step_block 130 python benchmarks/decode_step.py --sizes 2b --no-sweep --no-kernels --rounds 3 \
+      --variants pallas_attention,pallas_attention+rows1,pallas_attention+block,pallas_attention+block+noacq \
+      --out /tmp/block_trace
+    run block_phases 110 python benchmarks/block_phases.py --variants block,block+noacq --steps 3 --calls 5
+    run latency_defaults 180 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6 \
+      --attention cudnn --exit-check-interval 0 --repeats 5 --tokenizer "$tok" ;;
+  15)
+    # Needs no .whl (~450 s). The other targets with session 41's defaults: 2B batch 64, 7B batch 1, and the
+    # grammar constraint over its alphabet (part 13, shortened).
+    run latency_64 150 python benchmarks/latency.py --sizes 2b --skip-torch --cases 64x20 --attention cudnn \
+      --exit-check-interval 0 --repeats 3 --tokenizer "$tok"
     run latency_7b 160 python benchmarks/latency.py --sizes 7b --skip-torch --cases 1x20 --attention cudnn \
       --exit-check-interval 0 --repeats 3 --tokenizer "$tok"
-    run block_phases 90 python benchmarks/block_phases.py --variants block --steps 3 --calls 5 ;;
-  *) echo "part must be 1 to 14"; exit 2 ;;
+    run constrained_decode 140 python benchmarks/constrained_decode.py --sizes 2b --batches 1 --prompt-types ib \
+      --tokenizer "$tok" ;;
+  *) echo "part must be 1 to 15"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

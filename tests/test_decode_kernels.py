@@ -347,7 +347,8 @@ def test_supports_one_row_without_active_lora_only():
 
 
 @pytest.mark.parametrize("kernels", ["pallas", "pallas_attention", "auto", "auto+rows1", "auto+prefetcho",
-                                     "pallas+fusenorm", "auto+block", "pallas+block", "auto+block+stamps"])
+                                     "pallas+fusenorm", "auto+block", "pallas+block", "auto+block+stamps",
+                                     "auto+block+noacq"])
 def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   """Lowered for a GPU from this CPU (no compile): every kernel passes Pallas' Triton lowering (power-of-two
   blocks, supported ops) at the real shapes. "auto", traced as if the default backend were a GPU, is
@@ -356,10 +357,12 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   reading o_proj's weight (PREFETCH_O_PROJ); "+fusenorm" the post-attention norm in o_proj's kernel
   (FUSE_POST_NORM: its barriers and atomic count); "+block" the attention block as one kernel
   (FUSE_ATTENTION_BLOCK: its phases in one program, the waits' polling loops, two programs per SM of an H100 /
-  H200; "+stamps" with its phases stamped: `block_stamps`, the GPU timer read by inline PTX)."""
+  H200; "+stamps" with its phases stamped: `block_stamps`, the GPU timer read by inline PTX; "+noacq" its waits
+  without the acquiring atomic, the poll loop kept by a masked store)."""
   monkeypatch.setattr(dk, "INTERPRET", False)
   kernels, *flags = kernels.split("+")
   flag, stamped = (flags or [""])[0], "stamps" in flags
+  monkeypatch.setattr(dk, "WAIT_ACQUIRE", "noacq" not in flags)
   monkeypatch.setattr(dk, "XLA_MLP_ROWS", "one" if flag == "rows1" else "two_in")
   monkeypatch.setattr(dk, "PREFETCH_O_PROJ", flag == "prefetcho")
   monkeypatch.setattr(dk, "FUSE_POST_NORM", flag == "fusenorm")

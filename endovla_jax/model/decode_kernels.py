@@ -121,6 +121,14 @@ FUSE_POST_NORM = False
 # program count (0: `block_programs`).
 FUSE_ATTENTION_BLOCK = False
 BLOCK_PROGRAMS = 0
+# How `attention_block`'s waits acquire (`_wait_for`). True: once the poll sees every program arrived, an
+# acquire-release atomic add of 0 orders this program's later loads after the other programs' stores; its release
+# half also waits for this program's own loads still in flight (attend's cache chunk, issued before the wait: the
+# block's stamps end that wait 2.2-3 us after the last arrival, session 41). False: no atomic. The loop's exit
+# depends on the polled value and the loads after it read L2, where the other programs' released stores already
+# are; the PTX memory model asks for the acquire, NVIDIA GPUs do not issue loads past an unresolved branch.
+# Untimed (decode_step.py NAME+block+noacq; its logits error column shows a stale read).
+WAIT_ACQUIRE = True
 # Removed after timing (session 41, benchmarks/RESULTS.md): attend's and o_proj's loads hoisted to the block's
 # start (slower: q/k/v's arrive then waits for all of them), 8 warps a program (slower), a flag per program instead
 # of one counter and ld.global.cg instead of ld.volatile for what other programs wrote (both no change).
@@ -128,7 +136,7 @@ BLOCK_PROGRAMS = 0
 SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows1": ("XLA_MLP_ROWS", "one"),
             "rows2": ("XLA_MLP_ROWS", "two"), "rows2in": ("XLA_MLP_ROWS", "two_in"), "late": ("EARLY_LOADS", False),
             "prefetcho": ("PREFETCH_O_PROJ", True), "fusenorm": ("FUSE_POST_NORM", True),
-            "block": ("FUSE_ATTENTION_BLOCK", True)}
+            "block": ("FUSE_ATTENTION_BLOCK", True), "noacq": ("WAIT_ACQUIRE", False)}
 # what `switched` sets and `switch_state` reports
 _SWITCHED = tuple(sorted({attr for attr, _ in SWITCHES.values()})) + ("TARGET_PROGRAMS", "BLOCK_PROGRAMS")
 
@@ -865,9 +873,12 @@ def _wait_for(count_ref, index: int, target: int) -> None:
     return jnp.max(pl_triton.load(at, volatile=True)), carry[1] + 1
 
   seen, _ = jax.lax.while_loop(lambda c: (c[0] < target) & (c[1] < _SPIN_LIMIT), poll, (jnp.int32(0), jnp.int32(0)))
-  # Acquire (the other programs' stores visible), adding min(seen, 0) = 0: a use of the loop's result that no
-  # compiler can fold away, so that neither JAX nor Triton drops the loop as unused reads.
-  seen = pl_triton.atomic_add(count_ref, jnp.int32(index), jnp.minimum(seen, 0))
+  if WAIT_ACQUIRE:
+    # Acquire (the other programs' stores visible), adding min(seen, 0) = 0: a use of the loop's result that no
+    # compiler can fold away, so that neither JAX nor Triton drops the loop as unused reads.
+    seen = pl_triton.atomic_add(count_ref, jnp.int32(index), jnp.minimum(seen, 0))
+  else:  # the same use of the loop's result: a store its value masks off (counts are never negative)
+    pl_triton.store(at, seen.reshape(1), mask=(seen < 0).reshape(1))
   _barrier()
   return seen
 
