@@ -860,7 +860,7 @@ def o_proj_norm(o_mgck: Array, max_mgc: Array, sum_mgc: Array, w_od: Array, x_d:
 _SPIN_LIMIT = 1 << 14  # polls before a wait gives up (~10 ms): a wrong result, which the benchmarks catch, not a hang
 
 
-def _wait_for(count_ref, index: int, target: int) -> None:
+def _wait_for(count_ref, index: int, target: int) -> Array:
   """Until count[index] reaches `target` (every program of the kernel has arrived there), then a barrier: the
   programs of one kernel handing work from phase to phase. It polls with volatile loads (plain reads: hundreds of
   programs polling one counter by atomics would queue on it) and then acquires with one atomic read. A no-op in
