@@ -7,7 +7,7 @@ q/k/v, is done; o_proj may start, has the attention chunks combined, is done) in
 model from a prefilled cache (XLA's MLP streaming its weights between the blocks, as in the sampler). Printed
 per variant, relative to the block's first program start, medians over the layers (the first layer, after the
 embedding and not an MLP, left out) of the first, median and last program to reach each point, and how long each
-phase takes between them.
+phase takes between them; each variant's stamps are saved (.npy, us) with a plot of one layer's programs (.png).
 
   python benchmarks/block_phases.py                                 # GPU: 2B, the block with XLA's MLP
   python benchmarks/block_phases.py --variants block,block+rows1
@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -49,19 +50,44 @@ def stamped_steps(graphdef, steps: int):
   return run
 
 
-def phase_table(stamps_lpk: np.ndarray) -> list[tuple[str, float, float, float]]:
-  """(point, first, median, last program in us after the layer's first start) medians over layers 1..L-1; a
-  wait's stamp is 0 in a program with no item to wait for (left out)."""
-  raw = stamps_lpk.astype(np.int64)
-  start = raw[:, :, 0].min(axis=1, keepdims=True)
-  rel = ((raw - start[:, :, None]) % (1 << 32)).astype(np.float64)  # low 32 bits: wraps every ~4.3 s
+def relative_us(stamps_nlpk: np.ndarray) -> np.ndarray:
+  """Stamps (steps, layers, programs, points) as us after each block's first program start; NaN where a program
+  has no item at that point (its stamp is 0)."""
+  raw = stamps_nlpk.astype(np.int64)
+  start = raw[..., 0].min(axis=-1)[..., None, None]
+  rel = ((raw - start) % (1 << 32)).astype(np.float64) / 1e3  # low 32 bits: wraps every ~4.3 s
   rel[raw == 0] = np.nan
+  return rel
+
+
+def phase_table(rel_nlpk: np.ndarray) -> list[tuple[str, float, float, float]]:
+  """(point, first, median, last program) medians over the steps' layers 1..L-1 (`relative_us`)."""
+  rel = rel_nlpk[:, 1:].reshape(-1, *rel_nlpk.shape[2:])
   rows = []
-  for k, point in enumerate(dk.BLOCK_STAMPS):
-    per_layer = rel[1:, :, k] / 1e3
-    rows.append((point, float(np.median(np.nanmin(per_layer, axis=1))),
-                 float(np.median(np.nanmedian(per_layer, axis=1))), float(np.median(np.nanmax(per_layer, axis=1)))))
+  with np.errstate(all="ignore"), warnings.catch_warnings():
+    warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN points (the interpreter, or no program there)
+    for k, point in enumerate(dk.BLOCK_STAMPS):
+      rows.append((point, float(np.median(np.nanmin(rel[:, :, k], axis=1))),
+                   float(np.median(np.nanmedian(rel[:, :, k], axis=1))),
+                   float(np.median(np.nanmax(rel[:, :, k], axis=1)))))
   return rows
+
+
+def plot_programs(rel_lpk: np.ndarray, title: str, path: str) -> None:
+  """One step's middle layer: every program's stamps (x: us after the block's start, y: program), so the
+  phases, their spread over the programs and the hand-overs can be seen."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  layer = rel_lpk.shape[0] // 2
+  fig, ax = plt.subplots(figsize=(10, 5))
+  for k, point in enumerate(dk.BLOCK_STAMPS):
+    ax.scatter(rel_lpk[layer, :, k], np.arange(rel_lpk.shape[1]), s=3, label=point)
+  ax.set(xlabel="us after the block's first program starts", ylabel="program", title=f"{title}, layer {layer}")
+  ax.legend(markerscale=4, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+  fig.tight_layout()
+  fig.savefig(path, dpi=120)
+  plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -72,7 +98,10 @@ def main(argv: list[str] | None = None) -> None:
                   help="decode_kernels switches joined by + (block is added where missing)")
   ap.add_argument("--steps", type=int, default=3, help="decode steps per call (the first is left out)")
   ap.add_argument("--calls", type=int, default=5)
+  ap.add_argument("--out", default=os.environ.get("OUT", "/tmp"),
+                  help="where each variant's stamps (.npy, us) and a plot of one layer's programs (.png) go")
   args = ap.parse_args(argv)
+  os.makedirs(args.out, exist_ok=True)
   dev = jax.devices()[0]
   print(f"device: {getattr(dev, 'device_kind', dev)}; jax {jax.__version__}; block programs {dk.block_programs()}")
   for size, cfg in L.model_configs(args.sizes.split(","), args.tiny).items():
@@ -85,7 +114,11 @@ def main(argv: list[str] | None = None) -> None:
         run = stamped_steps(gd, args.steps)
         jax.block_until_ready(run(model[1], cache, tok))
         calls = [np.asarray(s) for _ in range(args.calls) for s in run(model[1], cache, tok)[1][1:]]
-      rows = phase_table(np.concatenate(calls))  # (calls x steps x layers, programs, stamps)
+      rel = relative_us(np.stack(calls))  # (calls x steps, layers, programs, points)
+      rows = phase_table(rel)
+      name = f"block_phases_{size}_{'+'.join(flags)}"
+      np.save(os.path.join(args.out, name + ".npy"), rel.astype(np.float32))
+      plot_programs(rel[-1], f"[{size}] {'+'.join(flags)}", os.path.join(args.out, name + ".png"))
       print(f"\n### [{size}] {'+'.join(flags)}: attention block phases (us after its first program starts; "
             f"medians over layers 1-{cfg.text.num_layers - 1}, {len(calls)} steps)\n")
       print("| point | first program | median program | last program | phase (median program, since the "
@@ -95,7 +128,7 @@ def main(argv: list[str] | None = None) -> None:
       for point, first, median, last in rows:
         print(f"| {point} | {first:.2f} | {median:.2f} | {last:.2f} | {median - previous:.2f} |")
         previous = median if np.isfinite(median) else previous
-      print(flush=True)
+      print(f"(stamps and a plot of one layer's programs: {os.path.join(args.out, name)}.npy / .png)", flush=True)
 
 
 if __name__ == "__main__":
