@@ -245,10 +245,9 @@ def main(argv: list[str] | None = None) -> None:
                        "and up only (decode_kernels.XLA_MLP_ROWS \"one\" / \"two\" / \"two_in\", the default), "
                        "+late: each kernel's independent loads "
                        "in program order, after its reductions (decode_kernels.EARLY_LOADS off), +prefetcho: attend's "
-                       "extra programs read o_proj's weight (decode_kernels.PREFETCH_O_PROJ), +fusenorm: the "
-                       "post-attention norm in o_proj's kernel (decode_kernels.FUSE_POST_NORM), +block: the attention "
-                       "block as one kernel (decode_kernels.FUSE_ATTENTION_BLOCK; +hoist, +w8, +flags, +cg: its "
-                       "BLOCK_HOIST, BLOCK_WARPS 8, BLOCK_FLAGS, UNCACHED_LOADS \"cg\"), e.g. "
+                       "extra programs read o_proj's weight (decode_kernels.PREFETCH_O_PROJ), +block: the attention "
+                       "block as one kernel (decode_kernels.FUSE_ATTENTION_BLOCK; +noacq: its waits without the "
+                       "acquiring atomic, decode_kernels.WAIT_ACQUIRE off), e.g. "
                        "pallas_attention@96+norm+rows2, pallas_attention+prefetcho; xla is the reference")
   ap.add_argument("--step-trace", action="store_true", help="per-kernel device time of each variant's decode step")
   ap.add_argument("--no-sweep", action="store_true", help="kernels at their default launch parameters only")

@@ -17,8 +17,8 @@
 #            9: session 36's open questions: early loads in the fused kernels (interleaved rounds), q/k/v and
 #               gate/up merged or apart by row count (prefill_forms.py --parts siblings, sibling_projections)
 #           10: the fused MLP: XLA's GEMV tiles in the step, the Pallas MLP in the step and swept alone
-#           11: the one-row MLP's pads (XLA_MLP_ROWS), attend prefetching o_proj (PREFETCH_O_PROJ), the post-attention
-#               norm in o_proj (FUSE_POST_NORM), the attention block as one kernel (FUSE_ATTENTION_BLOCK)
+#           11: the one-row MLP's pads (XLA_MLP_ROWS), attend prefetching o_proj (PREFETCH_O_PROJ), the attention
+#               block as one kernel (FUSE_ATTENTION_BLOCK)
 #           12: the fused kernels alone, inputs in L2 vs the L2 flushed before each call (decode_step.py --cold)
 #           13: grammar-constrained decoding as Policy.act runs it, loop logits over the alphabet vs the vocabulary
 #           14: the attention block without its acquiring atomic, its in-phase stamps, 2B batch-1 latency
@@ -154,15 +154,14 @@ case $part in
     # pads, a slice + convert) cost 3.9 us a layer, +rows2 replaces them by three others. +rows2in hands gate/up the
     # norm's two rows (the first pad gone) and keeps the rest as one row. Then the sampler end to end with the
     # default pack_weights="auto" ("vectors" on one device: +5-8% at batch 1 on an H200) against "none".
-    # Session 39: +fusenorm (the post-attention norm run by o_proj's last program, decode_kernels.FUSE_POST_NORM).
     # Session 40: +block (the attention block as one kernel, FUSE_ATTENTION_BLOCK), last: a wait that times out
-    # gives wrong logits (the error column) and slow steps, not a hang.
+    # gives wrong logits (the error column) and slow steps, not a hang. Session 41: "two_in" became the default
+    # (+rows1 is the one-row MLP) and session 39's +fusenorm was removed (no gain).
     run decode_step_rows 300 python benchmarks/decode_step.py --sizes 2b --no-sweep --no-kernels --rounds 3 \
-      --step-trace --variants pallas_attention,pallas_attention+fusenorm,pallas_attention+rows2in+fusenorm,\
-pallas_attention+prefetcho,pallas_attention+block,pallas_attention+block+rows2in --out /tmp/rows_trace
+      --step-trace --variants pallas_attention,pallas_attention+rows1,pallas_attention+prefetcho,\
+pallas_attention+block,pallas_attention+block+rows1 --out /tmp/rows_trace
     run latency_switches 200 python benchmarks/latency.py --sizes 2b --skip-torch --cases 1x20,1x6 --attention cudnn \
-      --exit-check-interval 0 --repeats 5 --decode-kernels auto,auto+fusenorm,auto+fusenorm+rows2in,auto+block \
-      --tokenizer "$tok" ;;
+      --exit-check-interval 0 --repeats 5 --decode-kernels auto,auto+rows1,auto+block --tokenizer "$tok" ;;
   12)
     # Needs no .whl (~250 s). In the step attend takes 7.1 us a layer, alone 0.9; the norms and o_proj 2-3x their
     # time alone. The kernels alone with their inputs in L2 (weights cycled from HBM), then with the L2 flushed

@@ -310,7 +310,7 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--decode-kernels", default=model_config.Qwen2VLConfig.decode_kernels,
                   help="comma list of Qwen2VLConfig.decode_kernels: how a batch-1 decode step runs "
                        f"({', '.join(model_config.DECODE_KERNELS)}), each optionally with +switches of the fused "
-                       f"kernels ({', '.join(decode_kernels.SWITCHES)}), e.g. auto+fusenorm")
+                       f"kernels ({', '.join(decode_kernels.SWITCHES)}), e.g. auto+block")
   ap.add_argument("--pack-weights", default="auto",
                   help=f"comma list of Sampler(pack_weights=...): {', '.join(sampling.PACK_WEIGHTS)}")
   ap.add_argument("--sibling-projections", default=model_config.Qwen2VLConfig.sibling_projections,
@@ -359,7 +359,7 @@ def main(argv: list[str] | None = None) -> None:
                for case in cases for m in pads}
     for variant in variants:
       # Same weights under another graph definition: only the attention kernel / decode-step forms differ.
-      kernels, *switches = variant.decode_kernels.split("+")  # e.g. auto+fusenorm (decode_kernels.SWITCHES)
+      kernels, *switches = variant.decode_kernels.split("+")  # e.g. auto+block (decode_kernels.SWITCHES)
       vmodel = (graph_def(cfg.replace(attention=variant.attention, single_row_matmul=variant.single_row,
                                       decode_kernels=kernels, sibling_projections=variant.siblings)), model[1])
       for case in cases:

@@ -176,26 +176,17 @@ def test_attention_kernels_match_numpy_attention():
     p = np.exp(scores - scores.max())
     heads.append((p / p.sum()) @ v_ref[layer, allowed, g])
   np.testing.assert_allclose(out, np.concatenate(heads) @ _f64(wo), rtol=1e-4, atol=1e-4)
-  # The post-attention norm run by o_proj's last program (FUSE_POST_NORM): bit for bit the two kernels' outputs,
-  # which are x + out and its RMSNorm (numpy); the layer's counter ends at the number of programs.
+  # The post-attention norm over o_proj's split-K partials: x + out and its RMSNorm (numpy), one row or two.
   x, nw = _rand(rng, d), _rand(rng, d)
   parts_o = dk.o_proj_partials(o, top, total, wo, dtype=jnp.float32)
-  x_two, h_two = dk.residual_rmsnorm(x, parts_o, nw, 1e-6)
-  for two_rows in (False, True):
-    x_f, h_f, counts = dk.o_proj_norm(o, top, total, wo, x, nw, 1e-6, jnp.zeros((layers,), jnp.int32), layer=layer,
-                                      dtype=jnp.float32, two_rows=two_rows)
-    np.testing.assert_array_equal(_f64(x_f), _f64(x_two))
-    np.testing.assert_array_equal(_f64(h_f[0] if two_rows else h_f), _f64(h_two))
-    if two_rows:
-      np.testing.assert_array_equal(_f64(h_f[1]), 0)
-    plan = dk.gemv_plan(n * hd, d, split_unit=hd)
-    np.testing.assert_array_equal(np.asarray(counts), [0, d // plan.bn * plan.padded, 0])
   resid = _f64(x) + out
-  np.testing.assert_allclose(_f64(x_f), resid, rtol=1e-5, atol=1e-4)
-  np.testing.assert_allclose(_f64(h_f[0]), _f64(nw) * resid / np.sqrt(np.mean(resid ** 2) + 1e-6), rtol=1e-4,
-                             atol=1e-4)
-  with pytest.raises(ValueError, match="o_proj_norm: counts float32"):
-    dk.o_proj_norm(o, top, total, wo, x, nw, 1e-6, jnp.zeros((layers,)), layer=layer, dtype=jnp.float32)
+  for two_rows in (False, True):
+    x_n, h_n = dk.residual_rmsnorm(x, parts_o, nw, 1e-6, two_rows=two_rows)
+    np.testing.assert_allclose(_f64(x_n), resid, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(_f64(h_n[0] if two_rows else h_n),
+                               _f64(nw) * resid / np.sqrt(np.mean(resid ** 2) + 1e-6), rtol=1e-4, atol=1e-4)
+    if two_rows:
+      np.testing.assert_array_equal(_f64(h_n[1]), 0)
   # With programs reading o_proj's weight into L2 (PREFETCH_O_PROJ): whole grid rows of 2 chunks, so a request of
   # 3 programs runs 2 and one of 4 runs 4. Wo (128 x 48 = 3 x 2048) has 3 view rows, 0 for each of 4 programs: an
   # error; as (12, 512), 3 rows a program. The same outputs, and each program's sum is its rows' (numpy).
@@ -270,16 +261,17 @@ def _tiny(**kw):
     ("pallas", "one", False, False, "norm"), ("pallas_attention", "two_in", True, False, "block@3"),
     ("pallas_attention", "one", False, False, "block@8"), ("pallas", "one", True, False, "block@5"),
     ("pallas_attention", "two_in", True, False, "block@64")])
-# prefetch: PREFETCH_O_PROJ (8 programs); fuse: FUSE_POST_NORM ("norm") or FUSE_ATTENTION_BLOCK with N programs
+# prefetch: PREFETCH_O_PROJ (8 programs); fuse: the input norm as its own kernel ("norm", FOLD_INPUT_NORM off) or
+# FUSE_ATTENTION_BLOCK with N programs
 def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, mlp_rows, early, prefetch, fuse):
   """From one prefilled cache, two decode steps through the fused kernels (all of them, or the attention block's
   with XLA's MLP on the model's one row, two rows throughout or two into gate/up; independent loads first or in
-  program order; attend with programs prefetching o_proj's weight; the post-attention norm in o_proj's kernel;
-  the whole attention block as one kernel, its programs sharing each phase's items: with 3 programs some take two
+  program order; attend with programs prefetching o_proj's weight; the input norm as its own kernel; the whole
+  attention block as one kernel, its programs sharing each phase's items: with 3 programs some take two
   items of a phase, with 8 some none) give the XLA path's hidden states and caches (float32). An MLP width of
   192 = 3 x 64 makes the down GEMV take 12 splits (padded to 16 partials)."""
   monkeypatch.setattr(dk, "PREFETCH_O_PROJ", prefetch)
-  monkeypatch.setattr(dk, "FUSE_POST_NORM", fuse == "norm")
+  monkeypatch.setattr(dk, "FOLD_INPUT_NORM", fuse != "norm")
   monkeypatch.setattr(dk, "FUSE_ATTENTION_BLOCK", fuse.startswith("block"))
   monkeypatch.setattr(dk, "BLOCK_PROGRAMS", int(fuse.partition("@")[2] or 0))
   monkeypatch.setattr(dk, "PREFETCH_PROGRAMS", 8)
@@ -347,25 +339,23 @@ def test_supports_one_row_without_active_lora_only():
 
 
 @pytest.mark.parametrize("kernels", ["pallas", "pallas_attention", "auto", "auto+rows1", "auto+prefetcho",
-                                     "pallas+fusenorm", "auto+block", "pallas+block", "auto+block+stamps",
+                                     "auto+block", "pallas+block", "auto+block+stamps",
                                      "auto+block+noacq"])
 def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   """Lowered for a GPU from this CPU (no compile): every kernel passes Pallas' Triton lowering (power-of-two
   blocks, supported ops) at the real shapes. "auto", traced as if the default backend were a GPU, is
   "pallas_attention" for this bf16 model, the post-attention norm writing two rows for gate/up (XLA_MLP_ROWS
   "two_in", the default); "+rows1" the one-row MLP (pads around each GEMM); "+prefetcho" attend with 128 programs
-  reading o_proj's weight (PREFETCH_O_PROJ); "+fusenorm" the post-attention norm in o_proj's kernel
-  (FUSE_POST_NORM: its barriers and atomic count); "+block" the attention block as one kernel
-  (FUSE_ATTENTION_BLOCK: its phases in one program, the waits' polling loops, two programs per SM of an H100 /
-  H200; "+stamps" with its phases stamped: `block_stamps`, the GPU timer read by inline PTX; "+noacq" its waits
-  without the acquiring atomic, the poll loop kept by a masked store)."""
+  reading o_proj's weight (PREFETCH_O_PROJ); "+block" the attention block as one kernel (FUSE_ATTENTION_BLOCK:
+  its phases in one program, the waits' polling loops and atomic counts, two programs per SM of an H100 / H200;
+  "+stamps" with its phases stamped: `block_stamps`, the GPU timer read by inline PTX; "+noacq" its waits without
+  the acquiring atomic, the poll loop kept by a masked store)."""
   monkeypatch.setattr(dk, "INTERPRET", False)
   kernels, *flags = kernels.split("+")
   flag, stamped = (flags or [""])[0], "stamps" in flags
   monkeypatch.setattr(dk, "WAIT_ACQUIRE", "noacq" not in flags)
   monkeypatch.setattr(dk, "XLA_MLP_ROWS", "one" if flag == "rows1" else "two_in")
   monkeypatch.setattr(dk, "PREFETCH_O_PROJ", flag == "prefetcho")
-  monkeypatch.setattr(dk, "FUSE_POST_NORM", flag == "fusenorm")
   monkeypatch.setattr(dk, "FUSE_ATTENTION_BLOCK", flag == "block")
   monkeypatch.setattr(dk, "BLOCK_PROGRAMS", 256)
   if kernels == "auto":
@@ -388,23 +378,22 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   # The input norm is folded into the q/k/v GEMV where it sums <= 2 partials: always with XLA's MLP, in the first
   # layer only with `swiglu` (16 down-projection partials after it).
   n_layers = cfg.text.num_layers
-  expected = (7 * n_layers if kernels == "pallas" else 4 * n_layers + 1) - (n_layers if flag == "fusenorm" else 0)
+  expected = 7 * n_layers if kernels == "pallas" else 4 * n_layers + 1
   if flag == "block":  # per layer the block (+ swiglu and the down GEMV for "pallas"), then the final norm
     expected = (3 if kernels == "pallas" else 1) * n_layers + 1
   text = lowered.as_text()
   assert text.count("__gpu$xla.gpu.triton") == expected
   assert text.count('name = "decode_attend_prefetch"') == (n_layers if flag == "prefetcho" else 0)
-  assert text.count('name = "decode_o_proj_norm"') == (n_layers if flag == "fusenorm" else 0)
   assert text.count('name = "decode_attention_block"') == (n_layers if flag == "block" else 0)
 
 
 def test_switched_sets_the_named_switches_for_its_block_only():
   before = dk.switch_state()
-  with dk.switched("fusenorm", "rows2in", "late", target=64):
-    assert (dk.FUSE_POST_NORM, dk.XLA_MLP_ROWS, dk.EARLY_LOADS, dk.TARGET_PROGRAMS) == (True, "two_in", False, 64)
+  with dk.switched("block", "rows1", "late", target=64):
+    assert (dk.FUSE_ATTENTION_BLOCK, dk.XLA_MLP_ROWS, dk.EARLY_LOADS, dk.TARGET_PROGRAMS) == (True, "one", False, 64)
     assert dk.switch_state() != before  # a sampler made here gets its own jitted function
   assert dk.switch_state() == before
   with pytest.raises(ValueError, match=r"switches \['fast'\]"):
-    with dk.switched("fusenorm", "fast"):
+    with dk.switched("block", "fast"):
       pass
   assert dk.switch_state() == before

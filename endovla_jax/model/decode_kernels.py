@@ -12,7 +12,6 @@ Here one layer is 7 kernels, each either a weight-streaming GEMV or a small late
                                                                                               heads x chunks
   o_proj   the chunks' partial softmaxes combined, @ Wo as split-K partials                   cols x splits
   norm     residual add + post-attention RMSNorm                                               1 program
-           (with FUSE_POST_NORM run by o_proj's last program instead: `o_proj_norm`, one launch less)
   (with FUSE_ATTENTION_BLOCK the input norm + q/k/v, attend, o_proj and this norm are one kernel whose programs
   wait for one another between the phases on counters: `attention_block`)
   swiglu   silu(h @ Wg) * (h @ Wu)                                                             cols
@@ -105,11 +104,6 @@ _MIN_TILE_ROWS = 32  # rows a split-K program streams per tile (fewer: too littl
 # (decode_step.py NAME+prefetcho sets it).
 PREFETCH_O_PROJ = False
 PREFETCH_PROGRAMS = 128
-# Run the post-attention norm in o_proj's kernel: its last program to finish (an atomic count) sums the split-K
-# partials (`o_proj_norm`). One launch less a layer; in the step the norm kernel alone took 3.75 us a layer on an
-# H200 (session 38), mostly waiting on its cold loads. Off: no gain (session 41, H100: o_proj_norm 7.66 us a layer
-# against o_proj 4.59 + norm 3.73; the step 1.722 vs 1.726 ms). Read at trace time (decode_step.py NAME+fusenorm).
-FUSE_POST_NORM = False
 # Run each layer's attention block (input norm, q/k/v, attend, o_proj, post-attention norm) as one kernel whose
 # programs wait for one another between those phases (`attention_block`): one launch a layer instead of three or
 # four (the small kernels take 2-3x their time alone in the step, mostly waiting to start and on cold loads).
@@ -129,13 +123,15 @@ BLOCK_PROGRAMS = 0
 # are; the PTX memory model asks for the acquire, NVIDIA GPUs do not issue loads past an unresolved branch.
 # Untimed (decode_step.py NAME+block+noacq; its logits error column shows a stale read).
 WAIT_ACQUIRE = True
-# Removed after timing (session 41, benchmarks/RESULTS.md): attend's and o_proj's loads hoisted to the block's
-# start (slower: q/k/v's arrive then waits for all of them), 8 warps a program (slower), a flag per program instead
-# of one counter and ld.global.cg instead of ld.volatile for what other programs wrote (both no change).
+# Removed after timing (session 41, benchmarks/RESULTS.md): the post-attention norm run by o_proj's last program
+# (sessions 39-41's FUSE_POST_NORM: 7.66 us a layer against o_proj 4.59 + norm 3.73, the step 1.722 vs 1.726 ms on
+# an H100); in `attention_block` attend's and o_proj's loads hoisted to its start (slower: q/k/v's arrive then
+# waits for all of them), 8 warps a program (slower), a flag per program instead of one counter and ld.global.cg
+# instead of ld.volatile for what other programs wrote (both no change).
 # The switches above by the short names benchmarks take (decode_step.py / latency.py "NAME+flag+flag"):
 SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows1": ("XLA_MLP_ROWS", "one"),
             "rows2": ("XLA_MLP_ROWS", "two"), "rows2in": ("XLA_MLP_ROWS", "two_in"), "late": ("EARLY_LOADS", False),
-            "prefetcho": ("PREFETCH_O_PROJ", True), "fusenorm": ("FUSE_POST_NORM", True),
+            "prefetcho": ("PREFETCH_O_PROJ", True),
             "block": ("FUSE_ATTENTION_BLOCK", True), "noacq": ("WAIT_ACQUIRE", False)}
 # what `switched` sets and `switch_state` reports
 _SWITCHED = tuple(sorted({attr for attr, _ in SWITCHES.values()})) + ("TARGET_PROGRAMS", "BLOCK_PROGRAMS")
@@ -747,15 +743,6 @@ def attend_chunks(parts_shk: Array, bias_q: Array, bias_k: Array, bias_v: Array,
 
 # --- o_proj: combine the chunks, then @ Wo as split-K partials ------------------------------------------------
 
-@dataclasses.dataclass(frozen=True)
-class _FusedNorm:
-  """The post-attention norm run by o_proj's last program (`o_proj_norm`): its spec, the layer's counter, and
-  whether it writes two rows."""
-  norm: _NormSpec
-  layer: int
-  two_rows: bool
-
-
 def _o_proj_tiles(w_ref, j, s, *, plan: GemvPlan, hd: int) -> list:
   """Output column block j, K split s of Wo: its heads' (hd, bn) tiles, one load each."""
   heads_per_split = plan.chunk(w_ref.shape[0]) // hd
@@ -796,63 +783,20 @@ def _o_proj_item(o_ref, max_ref, sum_ref, w_ref, out_ref, j, s, *, plan: GemvPla
   _split_or_padding_row(out_ref, s, cols, plan, split)
 
 
-def _o_proj_kernel(o_ref, max_ref, sum_ref, w_ref, *refs, plan: GemvPlan, group: int, dtype, early: bool,
-                   fused: _FusedNorm | None = None):
-  if fused is None:
-    (out_ref,) = refs
-  else:
-    x_ref, nw_ref, _, out_ref, x_out_ref, h_out_ref, count_ref = refs  # _: the counts' input (= count_ref)
+def _o_proj_kernel(o_ref, max_ref, sum_ref, w_ref, out_ref, *, plan: GemvPlan, group: int, dtype, early: bool):
   _o_proj_item(o_ref, max_ref, sum_ref, w_ref, out_ref, pl.program_id(0), pl.program_id(1), plan=plan, group=group,
                dtype=dtype, early=early)
-  if fused is None:
-    return
-  # Split-K's last program to finish sums every program's partial into the norm. The barrier orders all of this
-  # program's stores before the (acquire-release, GPU-scope) count; the last one reads the partials from L2.
-  arrived = _arrive(count_ref, fused.layer)
-
-  @pl.when(arrived == pl.num_programs(0) * pl.num_programs(1) - 1)
-  def _last():
-    _barrier()
-    _write_norm(x_ref, out_ref, nw_ref, x_out_ref, h_out_ref, norm=fused.norm, two_rows=fused.two_rows,
-                early=early, uncached=True)
-
-
-def _o_proj_args(o_mgck: Array, w_od: Array, plan: GemvPlan | None):
-  plan = plan or gemv_plan(w_od.shape[0], w_od.shape[1], split_unit=o_mgck.shape[3])
-  return plan, (w_od.shape[1] // plan.bn, plan.padded), jax.ShapeDtypeStruct((plan.padded, w_od.shape[1]), F32)
 
 
 def o_proj_partials(o_mgck: Array, max_mgc: Array, sum_mgc: Array, w_od: Array, *, dtype, plan: GemvPlan | None = None,
                     warps: int = 4, stages: int = 3) -> Array:
   """Split-K partials (plan.padded, D) of (the chunks' attention combined, heads concatenated) @ Wo (n * hd, D); the
   chunks' (m, group, C, hd) weighted values and (m, group, C) maxima and sums come from `attend_chunks`."""
-  plan, grid, out = _o_proj_args(o_mgck, w_od, plan)
+  plan = plan or gemv_plan(w_od.shape[0], w_od.shape[1], split_unit=o_mgck.shape[3])
+  grid, out = (w_od.shape[1] // plan.bn, plan.padded), jax.ShapeDtypeStruct((plan.padded, w_od.shape[1]), F32)
   kernel = functools.partial(_o_proj_kernel, plan=plan, group=o_mgck.shape[1], dtype=dtype, early=EARLY_LOADS)
   return _call(kernel, out, grid, n_in=4, name="decode_o_proj", warps=warps, stages=stages)(
       o_mgck, max_mgc, sum_mgc, w_od)
-
-
-def o_proj_norm(o_mgck: Array, max_mgc: Array, sum_mgc: Array, w_od: Array, x_d: Array, norm_weight_d: Array,
-                eps: float, counts_l: Array, *, layer: int, dtype, two_rows: bool = False, plan: GemvPlan | None = None,
-                warps: int = 4, stages: int = 3) -> tuple[Array, Array, Array]:
-  """`o_proj_partials` then `residual_rmsnorm` of x and those partials in one kernel (one launch, and no wait for
-  it, less per layer): (x + attention @ Wo, its RMSNorm, counts). The program that finishes last runs the norm;
-  it knows itself by counts_l[layer] (an (L,) int32 array, zero there on entry, counting programs: returned
-  updated, to hand to the next layer)."""
-  if counts_l.dtype != jnp.int32 or counts_l.ndim != 1 or not 0 <= layer < counts_l.shape[0]:
-    raise ValueError(f"o_proj_norm: counts {counts_l.dtype}{list(counts_l.shape)} for layer {layer}; expected "
-                     f"an int32 vector with an entry per layer")
-  plan, grid, parts = _o_proj_args(o_mgck, w_od, plan)
-  fused = _FusedNorm(_NormSpec.of(x_d, parts, eps), layer, two_rows)  # the norm sums the partials o_proj writes
-  out = (parts, jax.ShapeDtypeStruct(x_d.shape, x_d.dtype),
-         jax.ShapeDtypeStruct(((2,) if two_rows else ()) + x_d.shape, x_d.dtype),
-         jax.ShapeDtypeStruct(counts_l.shape, counts_l.dtype))
-  kernel = functools.partial(_o_proj_kernel, plan=plan, group=o_mgck.shape[1], dtype=dtype, early=EARLY_LOADS,
-                             fused=fused)
-  _, x_out, h_out, counts_l = _call(kernel, out, grid, n_in=7, aliases={6: 3}, name="decode_o_proj_norm",
-                                    warps=warps, stages=stages)(
-      o_mgck, max_mgc, sum_mgc, w_od, x_d, norm_weight_d, counts_l)
-  return x_out, h_out, counts_l
 
 
 # --- the whole attention block in one kernel ---------------------------------------------------------------------
@@ -1093,7 +1037,6 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
     raise ValueError(f"decode_kernels.XLA_MLP_ROWS={mlp_rows!r}; expected one of {_XLA_MLP_ROWS}")
   w = lambda lin: lin.kernel[...]  # noqa: E731 - stored dtype; the kernels compute in float32
   parts = None
-  counts = jnp.zeros((len(text_model.layers),), jnp.int32) if FUSE_POST_NORM else None  # o_proj_norm's counters
   block_counts = jnp.zeros((3 * len(text_model.layers),), jnp.int32) if FUSE_ATTENTION_BLOCK else None
   for i, layer in enumerate(text_model.layers):
     attn, mlp = layer.self_attn, layer.mlp
@@ -1121,12 +1064,8 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
       k_cache, v_cache, o, top, total = attend_chunks(
           qkv.reshape(qkv.shape[0], n + 2 * m, hd), *biases, cos_k, sin_k, valid_s, index, k_cache, v_cache,
           layer=i, n_heads=n, **touch)[:5]
-      if FUSE_POST_NORM:
-        x_d, h_d, counts = o_proj_norm(o, top, total, o_w, x_d, post.weight[...], post.eps, counts, layer=i,
-                                       dtype=dtype, two_rows=two_rows)
-      else:
-        parts = o_proj_partials(o, top, total, o_w, dtype=dtype)
-        x_d, h_d = residual_rmsnorm(x_d, parts, post.weight[...], post.eps, two_rows=two_rows)
+      parts = o_proj_partials(o, top, total, o_w, dtype=dtype)
+      x_d, h_d = residual_rmsnorm(x_d, parts, post.weight[...], post.eps, two_rows=two_rows)
     if not xla_mlp:
       parts = gemv_partials(swiglu(h_d, w(mlp.gate_proj), w(mlp.up_proj)), (w(mlp.down_proj),))
     elif mlp_rows == "two":
