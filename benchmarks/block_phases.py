@@ -64,7 +64,7 @@ def phase_table(rel_nlpk: np.ndarray) -> list[tuple[str, float, float, float]]:
   """(point, first, median, last program) medians over the steps' layers 1..L-1 (`relative_us`)."""
   rel = rel_nlpk[:, 1:].reshape(-1, *rel_nlpk.shape[2:])
   rows = []
-  with np.errstate(all="ignore"), warnings.catch_warnings():
+  with warnings.catch_warnings():
     warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN points (the interpreter, or no program there)
     for k, point in enumerate(dk.BLOCK_STAMPS):
       rows.append((point, float(np.median(np.nanmin(rel[:, :, k], axis=1))),

@@ -213,9 +213,9 @@ def test_attention_kernels_match_numpy_attention():
 def test_attention_block_equals_its_kernels_one_after_another(programs, two_rows):
   """FUSE_ATTENTION_BLOCK's kernel (in the interpreter its phases run as grid rows, in order) gives bit for bit
   what the four kernels it replaces give with the same split-K plans, and every program arrives at each of the
-  layer's three counters; with `stamps`, a (programs, 9) int32 output more (zeros in the
-  interpreter), the rest unchanged. Its plans fill one round of its programs where they can (2B widths, 256
-  programs: q/k/v in 8 splits, o_proj in 6 padded to 8)."""
+  layer's three counters; with `stamps`, a (programs, 9) int32 output more (zeros in the interpreter), the rest
+  unchanged. Its plans fill one round of its programs where they can (2B widths, 256 programs: q/k/v in 8 splits,
+  o_proj in 6 padded to 8)."""
   q2b, o2b = dk.block_gemv_plans(1536, (1536, 256, 256), 1536, 128, 256)
   assert (q2b.splits, q2b.padded, o2b.splits, o2b.padded) == (8, 8, 6, 8)
   rng = np.random.default_rng(5)

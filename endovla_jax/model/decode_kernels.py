@@ -743,11 +743,9 @@ def attend_chunks(parts_shk: Array, bias_q: Array, bias_k: Array, bias_v: Array,
 
 # --- o_proj: combine the chunks, then @ Wo as split-K partials ------------------------------------------------
 
-def _o_proj_tiles(w_ref, j, s, *, plan: GemvPlan, hd: int) -> list:
-  """Output column block j, K split s of Wo: its heads' (hd, bn) tiles, one load each."""
-  heads_per_split = plan.chunk(w_ref.shape[0]) // hd
-  cols = pl.ds(pl.multiple_of(j * plan.bn, plan.bn), plan.bn)
-  return [w_ref[pl.ds(pl.multiple_of((s * heads_per_split + t) * hd, hd), hd), cols] for t in range(heads_per_split)]
+def _wo_tile(w_ref, h, cols, hd: int) -> Array:
+  """Head h's rows of Wo in the column block `cols`: an (hd, bn) tile."""
+  return w_ref[pl.ds(pl.multiple_of(h * hd, hd), hd), cols]
 
 
 def _o_proj_item(o_ref, max_ref, sum_ref, w_ref, out_ref, j, s, *, plan: GemvPlan, group: int, dtype, early: bool,
@@ -762,9 +760,8 @@ def _o_proj_item(o_ref, max_ref, sum_ref, w_ref, out_ref, j, s, *, plan: GemvPla
 
   def split():
     heads = [s * heads_per_split + t for t in range(heads_per_split)]
-    tile = lambda h: w_ref[pl.ds(pl.multiple_of(h * hd, hd), hd), cols]  # noqa: E731 - head h's rows of Wo
     # the weights stream while the chunks are combined
-    item_tiles = _o_proj_tiles(w_ref, j, s, plan=plan, hd=hd) if early else None
+    item_tiles = [_wo_tile(w_ref, h, cols, hd) for h in heads] if early else None
     if wait is not None:
       wait()
     acc = jnp.zeros((hd, plan.bn), F32)
@@ -777,7 +774,7 @@ def _o_proj_item(o_ref, max_ref, sum_ref, w_ref, out_ref, j, s, *, plan: GemvPla
       attn = (num / total).astype(dtype).astype(F32)  # compute dtype, as XLA
       if mark is not None and t == len(heads) - 1:
         mark(total)
-      acc = acc + attn[:, None] * (item_tiles[t] if item_tiles is not None else tile(h)).astype(F32)
+      acc = acc + attn[:, None] * (item_tiles[t] if early else _wo_tile(w_ref, h, cols, hd)).astype(F32)
     out_ref[s, cols] = jnp.sum(acc, axis=0)
 
   _split_or_padding_row(out_ref, s, cols, plan, split)
