@@ -10,9 +10,11 @@ first step, per GEMM of the prefill at the sampler's shapes (2B, 400x400 frame, 
   xla        the model's form, `act(x @ w + b)` jitted: every kernel's device time (CUPTI), the GEMM's and the rest
   mosaic     jax's own Hopper GEMM (`jax.experimental.pallas.ops.gpu.hopper_matmul_mgpu`, plain `x @ w`) over a
              small sweep of its tile configs, rows zero-padded to its tile (outside the timing), checked against XLA
-  own        endovla_jax's `prefill_kernels.fused_matmul`, plain (against jax's GEMM at the same tiles) and, where
+  own        endovla_jax's `prefill_kernels.fused_matmul` (rows as they are where a multiple of 8, as the model
+             calls it), plain (against jax's GEMM at the same tiles) and, where
              the model applies an activation, with bias and activation in its epilogue (own_fused, against XLA's
-             whole form; SwiGLU reads gate and up as two weights, split from [gate | up] outside the timing)
+             whole form; SwiGLU reads gate and up as two weights, split from [gate | up] outside the timing), with
+             its tiles chained into one pipeline a program (the default; never with a bias) or "unchained"
 
 The table: the best Mosaic GEMM against XLA's GEMM kernel, what a Mosaic GEMM with the activation fused would take
 at best (its GEMM time; the output it writes is narrower for swiglu) against the whole XLA form, then
@@ -21,6 +23,7 @@ through jax's Mosaic GPU profiler).
 
   python benchmarks/prefill_gemm.py                        # batch 64 and 1, every GEMM of the 2B
   python benchmarks/prefill_gemm.py --frames 64 --gemms vit_fc1,text_gate_up
+  python benchmarks/prefill_gemm.py --frames 64 --gemms vit_fc1,text_gate_up --sweep none   # fused_matmul only
   python benchmarks/prefill_gemm.py --frames 64 --gemms text_qkv_7b,text_gate_up_7b,text_down_7b
 """
 
@@ -91,7 +94,9 @@ def kernel_times(fn, args, iterations: int) -> list[tuple[str, float]] | None:
 
 
 def mosaic_configs(sweep: str):
-  """jax's Hopper GEMM configs to try."""
+  """jax's Hopper GEMM configs to try (none for sweep="none")."""
+  if sweep == "none":
+    return
   from jax.experimental.pallas.ops.gpu import hopper_matmul_mgpu as hm
   dims = hm.MatmulDimension
   grid = [(128, 128, 64, 4, dims.N, 8, dims.N), (128, 128, 64, 4, dims.M, 8, dims.N),
@@ -153,7 +158,9 @@ def time_gemm(g: Gemm, frames: int, sweep: str, iterations: int, keys) -> dict:
   return row
 
 
-OWN_TILES = [dict(tile_m=128, tile_n=128, tile_k=64, stages=4), dict(tile_m=128, tile_n=128, tile_k=64, stages=3)]
+OWN_TILES = [dict(tile_m=128, tile_n=128, tile_k=64, stages=4),
+             dict(tile_m=128, tile_n=128, tile_k=64, stages=4, chain_tiles=False),
+             dict(tile_m=128, tile_n=128, tile_k=64, stages=3, chain_tiles=False)]
 
 
 def time_own(g: Gemm, x, w, b, m: int, iterations: int) -> dict:
@@ -165,7 +172,7 @@ def time_own(g: Gemm, x, w, b, m: int, iterations: int) -> dict:
   found = {}
   for kw in OWN_TILES:
     tiles = PK.GemmTiles(**kw)
-    xp = jnp.pad(x, ((0, -m % tiles.tile_m), (0, 0)))
+    xp = x if m % 8 == 0 and m >= tiles.tile_m else jnp.pad(x, ((0, max(tiles.tile_m, m + -m % 8) - m), (0, 0)))
     forms = {"own": (lambda xp, w, b, t=tiles: PK.fused_matmul(xp, w, tiles=t), (xp, w, b))}
     if g.act == "swiglu":  # w is [gate | up]: the two halves as their own arrays, split outside the timing
       halves = (w[:, :g.n // 2], w[:, g.n // 2:])
@@ -175,7 +182,8 @@ def time_own(g: Gemm, x, w, b, m: int, iterations: int) -> dict:
       forms["own_fused"] = (lambda xp, w, b, t=tiles: PK.fused_matmul(xp, w, b if g.bias else None,
                                                                       epilogue=g.act, tiles=t), (xp, w, b))
     for form, (f, args) in forms.items():
-      label = f"{form} tm{tiles.tile_m} tn{tiles.tile_n} tk{tiles.tile_k} s{tiles.stages}"
+      label = (f"{form} tm{tiles.tile_m} tn{tiles.tile_n} tk{tiles.tile_k} s{tiles.stages}"
+               f"{'' if tiles.chain_tiles else ' unchained'}")
       try:
         fn = jax.jit(f)
         out = np.asarray(fn(*args)[:m], np.float32)
@@ -199,7 +207,8 @@ def main(argv=None) -> None:
   p.add_argument("--frames", default="64,1", help="comma list: frames per call (rows = frames x 784 or x 327)")
   p.add_argument("--gemms", default=",".join(DEFAULT_GEMMS),
                  help=f"comma list of {', '.join(GEMMS)} (default: the 2B's)")
-  p.add_argument("--sweep", default="small", choices=("small", "wide"), help="Mosaic tile configs to try")
+  p.add_argument("--sweep", default="small", choices=("small", "wide", "none"),
+                 help="jax's Hopper GEMM configs to try (none: only fused_matmul against XLA)")
   p.add_argument("--iterations", type=int, default=10, help="calls timed per form (median per kernel)")
   args = p.parse_args(argv)
   unknown = set(args.gemms.split(",")) - set(GEMMS)

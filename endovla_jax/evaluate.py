@@ -86,8 +86,7 @@ def load_run_policy(run_dir: Path, plan: ShardingPlan | None = None):
     full, adapters = run_dir / "model" / phase, run_dir / "adapters" / phase
     if (full / "config.json").exists():
       return Policy.from_pretrained(str(full), dtype=tcfg.model.dtype, param_dtype=tcfg.model.param_dtype,
-                                    attention=tcfg.model.attention, decode_kernels=tcfg.model.decode_kernels,
-                                    plan=plan), tcfg
+                                    **C.kernel_options(tcfg.model), plan=plan), tcfg
     if (adapters / "adapter_model.safetensors").exists():
       base_dir = pipeline.resolve_model_dir(tcfg)
       if phase == "rft" and (run_dir / "model" / "sft" / "config.json").exists():
@@ -96,7 +95,7 @@ def load_run_policy(run_dir: Path, plan: ShardingPlan | None = None):
         base_dir = Path(tcfg.init_from) / "model" / "sft"
       from endovla_jax.model.hf_io import load_pretrained
       model, _ = load_pretrained(str(base_dir), dtype=tcfg.model.dtype, param_dtype=tcfg.model.param_dtype,
-                                 attention=tcfg.model.attention, decode_kernels=tcfg.model.decode_kernels)
+                                 **C.kernel_options(tcfg.model))
       L.load_peft(model, str(adapters), rngs=nnx.Rngs(0))
       return Policy(model, Processor.from_dir(base_dir, max_pixels=tcfg.model.max_pixels), plan=plan), tcfg
   raise FileNotFoundError(f"{run_dir}: no model/<phase>/config.json or adapters/<phase>/ (not a finished run?)")

@@ -1,7 +1,7 @@
 """The fused-epilogue prefill GEMM (Mosaic GPU, run in its interpret mode on the CPU) against numpy.
 
-Several output tiles per program (3 programs, 16 tiles), K over more pipeline steps than are in flight, both tile
-walks, and each epilogue: none, bias + quick_gelu (vision.quick_gelu), SwiGLU of separate gate and up weights.
+Several output tiles per program (3 programs, 16 tiles; chained into one pipeline a program by default), K over more
+pipeline steps than are in flight, both tile walks, and each epilogue: none, bias + quick_gelu (vision.quick_gelu), SwiGLU of separate gate and up weights.
 """
 
 import numpy as np
@@ -36,10 +36,11 @@ def assert_close(out, ref):
   np.testing.assert_allclose(out, ref, rtol=8e-3, atol=8e-3 * np.abs(ref).max())
 
 
-@pytest.mark.parametrize("grid_minor", ["m", "n"])
-def test_plain_gemm_over_many_tiles(operands, grid_minor):
+@pytest.mark.parametrize("grid_minor,chain_tiles", [("m", True), ("n", True), ("m", False)])
+def test_plain_gemm_over_many_tiles(operands, grid_minor, chain_tiles):
+  """Each program's 5-6 tiles as one chained pipeline (START, STEADY..., STOP) or one pipeline a tile."""
   x, w, _ = operands
-  tiles = PK.GemmTiles(**{**TILES.__dict__, "grid_minor": grid_minor})
+  tiles = PK.GemmTiles(**{**TILES.__dict__, "grid_minor": grid_minor, "chain_tiles": chain_tiles})
   out = PK.fused_matmul(x, w, tiles=tiles, num_programs=3, interpret=PK.interpret_params())
   assert_close(out, f32(x) @ f32(w))
 
@@ -60,11 +61,32 @@ def test_swiglu_of_gate_and_up(operands):
   assert_close(out, g / (1 + np.exp(-g)) * u)
 
 
+@pytest.mark.parametrize("epilogue", ["none", "swiglu"])
+def test_rows_past_the_last_full_tile(operands, epilogue):
+  """200 rows (3 full 64-row tiles + 8): the last tile starts 64 rows before the end, overlapping the third; every
+  row, the overlap's included, is right, and so are the first rows (a tile that ran past the end, or a last tile
+  that did not move back, would leave rows 192-199 unwritten or write beyond them)."""
+  x, w, _ = operands
+  x = x[:200]
+  if epilogue == "swiglu":
+    gate, up = w[:, :N // 2], w[:, N // 2:]
+    out = PK.fused_matmul(x, gate, up_kn=up, epilogue="swiglu", tiles=TILES, num_programs=3,
+                          interpret=PK.interpret_params())
+    g, u = f32(x) @ f32(gate), f32(x) @ f32(up)
+    ref = g / (1 + np.exp(-g)) * u
+  else:
+    out = PK.fused_matmul(x, w, tiles=TILES, num_programs=3, interpret=PK.interpret_params())
+    ref = f32(x) @ f32(w)
+  assert_close(out, ref)
+
+
 def test_bad_shapes_and_epilogues_are_named():
   x = jnp.zeros((100, 64), jnp.bfloat16)
   w = jnp.zeros((64, 256), jnp.bfloat16)
-  with pytest.raises(ValueError, match="M=100"):
+  with pytest.raises(ValueError, match="M=100 must be a multiple of 8"):
     PK.fused_matmul(x, w, tiles=TILES)
+  with pytest.raises(ValueError, match="M=56 must be a multiple of 8 and at least tile_m=64"):
+    PK.fused_matmul(x[:56], w, tiles=TILES)
   with pytest.raises(ValueError, match="epilogue='gelu'"):
     PK.fused_matmul(x[:64], w, epilogue="gelu", tiles=TILES)
   with pytest.raises(ValueError, match="bias"):
@@ -99,7 +121,7 @@ def fused_and_xla(monkeypatch, module, x):
 
 def test_vision_mlp_takes_the_fused_kernel_from_min_rows(monkeypatch):
   """The model's VisionMlp with kernels="mosaic": fc1 + bias + quick_gelu in the kernel over the stacked layout's
-  rows (zero-padded to tile_m and sliced back) equals the XLA form with the same weights; below MIN_ROWS, or with a
+  rows (160: two full tiles and a last one moved back) equals the XLA form with the same weights; below MIN_ROWS, or with a
   LoRA adapter on fc1, it stays on XLA's form."""
   from flax import nnx
 
@@ -142,7 +164,7 @@ def test_decoder_mlp_takes_the_fused_swiglu_from_min_rows(monkeypatch):
 
 @pytest.mark.parametrize("epilogue", ["quick_gelu", "swiglu"])
 def test_fused_linear_pads_rows_and_differentiates_as_its_reference(operands, monkeypatch, epilogue):
-  """Any row count (here 100: padded to 128 and sliced back), and gradients through the custom VJP (for every
+  """Any row count (here 100: padded to 104 and sliced back), and gradients through the custom VJP (for every
   operand) equal those of the XLA reference (a training step may run through the kernel)."""
   monkeypatch.setattr(PK, "MODEL_TILES", TILES)
   monkeypatch.setattr(PK, "INTERPRET", PK.interpret_params())

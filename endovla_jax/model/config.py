@@ -112,8 +112,9 @@ class Qwen2VLConfig:
   decode_kernels: str = "auto"
   # The ViT MLP's fc1 + quick_gelu and the decoder MLP's gate/up + SwiGLU over many rows (batched prefill): "xla"
   # (cuBLAS, then the activation as its own pass) or "mosaic" (one Mosaic GPU kernel with the activation in its
-  # epilogue, endovla_jax/model/prefill_kernels.py; Hopper GPUs, bf16/fp16, one device; from
-  # prefill_kernels.MIN_ROWS rows, LoRA-free layers; experimental, timed end to end: not yet, RESULTS.md session 43).
+  # epilogue, endovla_jax/model/prefill_kernels.py) where it applies: a Hopper GPU, bf16/fp16, one device, from
+  # prefill_kernels.MIN_ROWS rows, LoRA-free layers; elsewhere XLA's form. Experimental; H100: 2B batch 64 +3-5%
+  # frames/s, 7B batch 64 none, first call +32-49 s of compiles (benchmarks/RESULTS.md, session 44).
   prefill_kernels: str = "xla"
 
   def __post_init__(self):

@@ -8,15 +8,26 @@ XLA's Triton GEMMs that fuse them lose overall. On an H200, jax's own Mosaic GPU
 
 `fused_matmul(x, w, bias, epilogue=...)` = act(x @ w + bias) in one kernel. A memory warpgroup streams x and w
 tiles into swizzled SMEM with TMA; two compute warpgroups each accumulate one (tile_m, tile_n) half of a
-(tile_m, 2 tile_n) output tile with wgmma; the grid is persistent (one program per SM walking the output tiles).
+(tile_m, 2 tile_n) output tile with wgmma; the grid is persistent (one program per SM walking the output tiles),
+and a program's tiles form one chained pipeline where they can (`GemmTiles.chain_tiles`: the next tile's loads
+overlap this tile's epilogue; -3 to -4% on the SwiGLU GEMM, H100, session 44).
 The epilogue adds the bias and applies the activation to the f32 accumulator, then stores through SMEM with TMA.
+The activations go through one `tanh.approx.f32` per element (sigmoid(z) = (1 + tanh(z / 2)) / 2, approx math on):
+the epilogue stalls the tensor cores (both compute warpgroups finish a tile together), and exp + an IEEE divide
+take two special-function ops and several times the ALU work (H100, session 44: fc1 with that epilogue 1050 us,
+plain 885). tanh.approx's error (~2^-11 relative) is below the bf16 rounding of the output at the output's scale.
+Any row count that is a multiple of 8 (the TMA tiling) and at least tile_m: the last row tile starts tile_m rows
+before the end instead of running past it, so it recomputes (and rewrites, with the same values) rows of the tile
+before it; no padded copy of the input or sliced copy of the output (around the decoder's gate/up at batch 64 the
+slice alone copies a 375 MB output every layer, more than the fused epilogue saves: session 44's first timing).
 SwiGLU reads gate and up as two weights: each warpgroup accumulates tile_n / 2 columns of each (two accumulators,
 the registers of one) and writes silu(gate) * up, so the (rows, 2 x hidden) product never reaches memory.
 
 Runs in Mosaic GPU's interpret mode on a CPU (`interpret=interpret_params()`, tests/test_prefill_kernels.py).
-The model uses it for the ViT's fc1 + quick_gelu with `Qwen2VLConfig.prefill_kernels="mosaic"` and for the decoder's
-gate/up + SwiGLU with `Qwen2VLConfig.prefill_kernels="mosaic"` (off by default until it is timed end to end:
-`latency.py --prefill-kernels xla,mosaic`).
+With `Qwen2VLConfig.prefill_kernels="mosaic"` the model runs the ViT's fc1 + quick_gelu and the decoder's gate/up +
+SwiGLU through it (H100, session 44: alone 0.76 and 0.83 of XLA's GEMM + pass at batch 64; end to end 2B 64 x 20
++3-5% frames/s, 7B 64 x 20 none, first call +32-49 s of compiles). Off by default for that compile time and the
+7B's null result: `latency.py --prefill-kernels xla,mosaic`.
 """
 
 from __future__ import annotations
@@ -50,11 +61,14 @@ class GemmTiles:
   epi_m: int = 64            # output rows per SMEM -> GMEM store
   grid_minor: str = "m"      # the tile walk's fast index ("m" or "n"), in bands of grid_tile_width tiles
   grid_tile_width: int = 8
+  chain_tiles: bool = True   # one program's output tiles as one pipeline (no refill bubble), where the K steps
+                             # divide by `stages`, there is no bias, and every program has two tiles or more
 
 
 # Rows from which `applies` hands a GEMM to `fused_linear` (the model's VisionMlp with prefill_kernels="mosaic").
 # At 64 frames (50176 rows) fc1's bound is 0.77 of XLA's GEMM + pass, at one frame (784) 1.05 (H200, session 43);
-# the crossing is untimed: 8192 rows (~10 frames of 784 patches) is a guess.
+# the crossing is untimed: 8192 rows (~10 frames of 784 patches) is a guess. At batch 16 the ViT's 12544 rows take
+# the kernel and the decoder's 5232 do not: +1.3% end to end (H100, session 44).
 MIN_ROWS = 8192
 MODEL_TILES = GemmTiles()
 # Mosaic GPU interpret-mode parameters for the model's calls off a GPU (tests set them); None: only on a GPU.
@@ -63,12 +77,18 @@ INTERPRET: Any = None
 
 def applies(rows: int, k: int, n: int, dtype, *, epilogue: str) -> bool:
   """Whether `fused_linear` takes an (rows, k) x (k, n) GEMM (n: gate columns for swiglu) here: enough rows,
-  widths that fit MODEL_TILES, a 16-bit dtype, no sharding plan active, and a GPU (or interpret mode)."""
+  widths that fit MODEL_TILES, a 16-bit dtype, no sharding plan active, and a Hopper GPU (or interpret mode)."""
   from endovla_jax.sharding import active_plan  # a kernel call is one device's: not under a sharding plan
   t = MODEL_TILES
   return (rows >= MIN_ROWS and k % t.tile_k == 0 and n % (t.tile_n if epilogue == "swiglu" else 2 * t.tile_n) == 0
           and jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)) and active_plan() is None
-          and (INTERPRET is not None or jax.default_backend() == "gpu"))
+          and (INTERPRET is not None or on_hopper()))
+
+
+def on_hopper() -> bool:
+  """Whether the default device is a Hopper GPU (compute capability 9.0: wgmma, which Ampere and Blackwell lack)."""
+  dev = jax.devices()[0]
+  return dev.platform == "gpu" and str(getattr(dev, "compute_capability", "")) == "9.0"
 
 
 def fused_activation(x: jax.Array, linear: Any, *, epilogue: str, up: Any = None) -> jax.Array | None:
@@ -88,7 +108,8 @@ def fused_activation(x: jax.Array, linear: Any, *, epilogue: str, up: Any = None
 
 def fused_linear(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = None, *,
                  up_kn: jax.Array | None = None, epilogue: str) -> jax.Array:
-  """`fused_matmul` with MODEL_TILES for any row count (rows zero-padded to tile_m, the padding sliced off).
+  """`fused_matmul` with MODEL_TILES for any row count (rows zero-padded, and the padding sliced off, only when
+  they are not a multiple of 8 or fewer than tile_m).
   Differentiable: the backward pass is that of `reference` (XLA's ops), so a training step may run through it."""
   return _fused_linear(x_mk, w_kn, bias_n, up_kn, epilogue)
 
@@ -109,7 +130,7 @@ def reference(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = None,
 @functools.partial(jax.custom_vjp, nondiff_argnums=(4,))
 def _fused_linear(x_mk, w_kn, bias_n, up_kn, epilogue):
   m = x_mk.shape[0]
-  pad = -m % MODEL_TILES.tile_m
+  pad = max(MODEL_TILES.tile_m, m + -m % 8) - m
   out = fused_matmul(jnp.pad(x_mk, ((0, pad), (0, 0))) if pad else x_mk, w_kn, bias_n, up_kn=up_kn,
                      epilogue=epilogue, tiles=MODEL_TILES, interpret=INTERPRET)
   return out[:m] if pad else out
@@ -127,7 +148,7 @@ def _fused_linear_bwd(epilogue, operands, cotangent):
 _fused_linear.defvjp(_fused_linear_fwd, _fused_linear_bwd)
 
 
-def _quick_gelu(y: jax.Array) -> jax.Array:  # vision.quick_gelu, x * sigmoid(1.702 x), sigmoid written with exp
+def _quick_gelu(y: jax.Array) -> jax.Array:  # vision.quick_gelu, x * sigmoid(1.702 x)
   return y / (1.0 + jnp.exp(-1.702 * y))
 
 
@@ -139,8 +160,9 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
                  up_kn: jax.Array | None = None, epilogue: str = "none", tiles: GemmTiles = GemmTiles(),
                  num_programs: int | None = None, interpret: Any = None) -> jax.Array:
   """(M, N): x @ w + bias ("none"), quick_gelu(x @ w + bias) ("quick_gelu"), or silu(x @ w) * (x @ up) with w the
-  gate and `up_kn` the up projection ("swiglu", no bias). M, N and K must be multiples of tile_m, 2 tile_n
-  (tile_n for swiglu) and tile_k: pad rows outside (`fused_linear` does)."""
+  gate and `up_kn` the up projection ("swiglu", no bias). M must be a multiple of 8 and at least tile_m (the last
+  row tile overlaps the one before it), N and K multiples of 2 tile_n (tile_n for swiglu) and tile_k: pad rows
+  outside otherwise (`fused_linear` does)."""
   if epilogue not in EPILOGUES:
     raise ValueError(f"fused_matmul: epilogue={epilogue!r}, expected one of {EPILOGUES}")
   swiglu = epilogue == "swiglu"
@@ -156,31 +178,36 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
   # columns of each of gate and up (two accumulators, so its registers hold as much as one tile_n accumulator).
   wg_n = tiles.tile_n // 2 if swiglu else tiles.tile_n
   cta_n = 2 * wg_n
-  if m % tm or n % cta_n or k % tk or tm % epi_m or tm % 64:
-    raise ValueError(f"fused_matmul: M={m}, N={n}, K={k} must be multiples of tile_m={tm}, {cta_n} and "
-                     f"tile_k={tk} (and tile_m of 64 and of epi_m={epi_m})")
+  if m % 8 or m < tm or n % cta_n or k % tk or tm % epi_m or tm % 64:
+    raise ValueError(f"fused_matmul: M={m} must be a multiple of 8 and at least tile_m={tm}; N={n}, K={k} "
+                     f"multiples of {cta_n} and tile_k={tk} (and tile_m of 64 and of epi_m={epi_m})")
   if bias_n is not None and bias_n.shape != (n,):
     raise ValueError(f"fused_matmul: bias {bias_n.shape}, expected ({n},)")
   if tiles.grid_minor not in ("m", "n"):
     raise ValueError(f"fused_matmul: grid_minor={tiles.grid_minor!r}, expected 'm' or 'n'")
-  m_iters, n_iters, k_iters = m // tm, n // cta_n, k // tk
+  m_iters, n_iters, k_iters = pl.cdiv(m, tm), n // cta_n, k // tk
   dtype = x_mk.dtype
   if num_programs is None:
     dev = jax.devices()[0]
     num_programs = dev.core_count if dev.platform == "gpu" else 2
-  num_programs = min(num_programs, m_iters * n_iters)
+  # Chained tiles: the memory warpgroup loads a program's next tile while its compute warpgroups finish the current
+  # one (and run its epilogue), instead of refilling the pipeline from empty at every tile. jax's pipeline chains
+  # only when the K steps divide by the steps in flight, and a program needs a first and a last tile. Not with a
+  # bias: its per-tile TMA from the compute warpgroups deadlocks against a chained pipeline in interpret mode.
+  chained = tiles.chain_tiles and k_iters % tiles.stages == 0 and m_iters * n_iters >= 2 and bias_n is None
+  num_programs = min(num_programs, m_iters * n_iters // 2 if chained else m_iters * n_iters)
   n_weights = 2 if swiglu else 1
 
   def smem_transforms(columns: int):
     swizzle = plgpu.find_swizzle(columns * jnp.dtype(dtype).itemsize * 8)
     return plgpu.TilingTransform((8, swizzle // jnp.dtype(dtype).itemsize)), plgpu.SwizzleTransform(swizzle)
 
-  def pipeline(step, compute_context):
+  def pipeline(step, compute_context, state=None):
     weight_spec = plgpu.BlockSpec((tk, cta_n), lambda kk: (kk, 0), transforms=smem_transforms(tk),
                                   memory_space=plgpu.SMEM)
     return plgpu.emit_pipeline_warp_specialized(
         step, grid=(k_iters,), memory_registers=40, wg_axis="wg", num_compute_wgs=2,
-        max_concurrent_steps=tiles.stages, compute_context=compute_context,
+        max_concurrent_steps=tiles.stages, compute_context=compute_context, pipeline_state=state,
         in_specs=[plgpu.BlockSpec((tm, tk), lambda kk: (0, kk), transforms=smem_transforms(tk),
                                   memory_space=plgpu.SMEM)] + [weight_spec] * n_weights)
 
@@ -205,6 +232,7 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
         mi, ni = plgpu.planar_snake(linear, (m_iters, n_iters), 0 if tiles.grid_minor == "m" else 1,
                                     tiles.grid_tile_width)
         cols = pl.ds(ni * cta_n + wg * wg_n, wg_n)  # this warpgroup's columns of the output (and of w, bias)
+        row0 = pl.multiple_of(lax.min(mi * tm, m - tm), 8)  # the last tile ends at row m (see the module doc)
 
         def compute_context(run):
           @functools.partial(pl.run_scoped, accs=[plgpu.ACC((tm, wg_n), jnp.float32) for _ in range(n_weights)])
@@ -216,16 +244,18 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
             if bias_gmem is not None:
               plgpu.barrier_wait(bias_arrived.at[wg])
               y = y + lax.broadcast_in_dim(bias_smem[wg].astype(jnp.float32), (tm, wg_n), [1])
-            if epilogue == "quick_gelu":
-              y = _quick_gelu(y)
-            elif swiglu:
-              y = _silu(y) * accs[1][...]
+            if epilogue == "quick_gelu":  # y sigmoid(1.702 y) = y/2 + y/2 tanh(0.851 y)
+              half = 0.5 * y
+              y = half + half * jnp.tanh(0.851 * y)
+            elif swiglu:  # silu(g) u = (g u / 2) (1 + tanh(g / 2))
+              half = 0.5 * y * accs[1][...]
+              y = half + half * jnp.tanh(0.5 * y)
             y = y.astype(dtype)
             for e in range(tm // epi_m):
               plgpu.wait_smem_to_gmem(0, wait_read_only=True)  # this warpgroup's store slot is free again
               out_smem[wg] = y[e * epi_m:(e + 1) * epi_m]
               plgpu.commit_smem()
-              plgpu.copy_smem_to_gmem(out_smem.at[wg], out_gmem.at[pl.ds(mi * tm + e * epi_m, epi_m), cols])
+              plgpu.copy_smem_to_gmem(out_smem.at[wg], out_gmem.at[pl.ds(row0 + e * epi_m, epi_m), cols])
 
         def step(_, x_smem, *rest):
           *w_smems, accs = rest
@@ -234,7 +264,12 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
           plgpu.wgmma_wait(0)
           return accs
 
-        pipeline(step, compute_context)(x_gmem.at[pl.ds(mi * tm, tm), :],
+        state = None
+        if chained:  # START on a program's first tile, STOP on its last (which also drains the barriers)
+          phase = plgpu.PipelinePipeline
+          state = jnp.where(info.local_index == 0, int(phase.START),
+                            jnp.where(info.local_index == info.num_local_steps - 1, int(phase.STOP), int(phase.STEADY)))
+        pipeline(step, compute_context, state)(x_gmem.at[pl.ds(row0, tm), :],
                                         *(w.at[:, pl.ds(ni * cta_n, cta_n)] for w in w_gmems),
                                         allocations=allocations)
 
@@ -243,6 +278,7 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
   args = (x_mk, w_kn) + (() if up_kn is None else (up_kn,)) + (() if bias_n is None else (bias_n,))
   kernel = plgpu.kernel(body, out_type=jax.ShapeDtypeStruct((m, n), dtype), grid=(num_programs,),
                         grid_names=("sm",), num_threads=3, thread_name="wg",
-                        compiler_params=plgpu.CompilerParams(lowering_semantics=plgpu.LoweringSemantics.Warpgroup),
+                        compiler_params=plgpu.CompilerParams(lowering_semantics=plgpu.LoweringSemantics.Warpgroup,
+                                                             approx_math=True),
                         interpret=interpret)
   return kernel(*args)

@@ -38,10 +38,17 @@ class ModelConfig:
   attention: str = "xla"                  # xla | cudnn (fused flash attention on NVIDIA GPUs, bf16 only)
   decode_kernels: str = "auto"            # auto | xla | pallas | pallas_attention: batch-1 decode step
                                           # (decode_kernels.py; auto = pallas_attention on a GPU for bf16/fp16)
+  prefill_kernels: str = "xla"            # xla | mosaic: batched prefill's MLP GEMM + activation as one Mosaic GPU
+                                          # kernel on Hopper (prefill_kernels.py; 2B batch 64 +3-5%, bf16 only)
   # tiny preset only: where the random-initialised tiny checkpoint (weights + tokenizer) is built and cached
   tiny_seed: int = 0
   tiny_layers: int = 2                    # tiny preset only: decoder layers
   max_pixels: Optional[int] = None        # override of the image processor's max_pixels (None = checkpoint's)
+
+
+def kernel_options(model: ModelConfig) -> dict:
+  """The `Qwen2VLConfig` fields a run's `model:` section sets on a loaded checkpoint (hf_io.load_pretrained)."""
+  return dict(attention=model.attention, decode_kernels=model.decode_kernels, prefill_kernels=model.prefill_kernels)
 
 
 @dataclasses.dataclass
