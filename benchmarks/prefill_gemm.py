@@ -14,7 +14,8 @@ first step, per GEMM of the prefill at the sampler's shapes (2B, 400x400 frame, 
              calls it), plain (against jax's GEMM at the same tiles) and, where
              the model applies an activation, with bias and activation in its epilogue (own_fused, against XLA's
              whole form; SwiGLU reads gate and up as two weights, split from [gate | up] outside the timing), with
-             its tiles chained into one pipeline a program (the default; never with a bias) or "unchained"
+             its tiles chained into one pipeline a program (the default; not with a bias staged in SMEM, the
+             default, but with "gmem-bias": read from GMEM in the epilogue) or "unchained"
 
 The table: the best Mosaic GEMM against XLA's GEMM kernel, what a Mosaic GEMM with the activation fused would take
 at best (its GEMM time; the output it writes is narrower for swiglu) against the whole XLA form, then
@@ -159,6 +160,7 @@ def time_gemm(g: Gemm, frames: int, sweep: str, iterations: int, keys) -> dict:
 
 
 OWN_TILES = [dict(tile_m=128, tile_n=128, tile_k=64, stages=4),
+             dict(tile_m=128, tile_n=128, tile_k=64, stages=4, bias_via_smem=False),
              dict(tile_m=128, tile_n=128, tile_k=64, stages=4, chain_tiles=False),
              dict(tile_m=128, tile_n=128, tile_k=64, stages=3, chain_tiles=False)]
 
@@ -183,7 +185,7 @@ def time_own(g: Gemm, x, w, b, m: int, iterations: int) -> dict:
                                                                       epilogue=g.act, tiles=t), (xp, w, b))
     for form, (f, args) in forms.items():
       label = (f"{form} tm{tiles.tile_m} tn{tiles.tile_n} tk{tiles.tile_k} s{tiles.stages}"
-               f"{'' if tiles.chain_tiles else ' unchained'}")
+               f"{'' if tiles.chain_tiles else ' unchained'}{'' if tiles.bias_via_smem else ' gmem-bias'}")
       try:
         fn = jax.jit(f)
         out = np.asarray(fn(*args)[:m], np.float32)

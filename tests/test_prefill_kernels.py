@@ -45,9 +45,12 @@ def test_plain_gemm_over_many_tiles(operands, grid_minor, chain_tiles):
   assert_close(out, f32(x) @ f32(w))
 
 
-def test_bias_and_quick_gelu(operands):
+@pytest.mark.parametrize("bias_via_smem", [True, False])
+def test_bias_and_quick_gelu(operands, bias_via_smem):
+  """The bias by TMA into SMEM (tiles one pipeline each) or read from GMEM in the epilogue (tiles chained)."""
   x, w, b = operands
-  out = PK.fused_matmul(x, w, b, epilogue="quick_gelu", tiles=TILES, num_programs=3, interpret=PK.interpret_params())
+  tiles = PK.GemmTiles(**{**TILES.__dict__, "bias_via_smem": bias_via_smem})
+  out = PK.fused_matmul(x, w, b, epilogue="quick_gelu", tiles=tiles, num_programs=3, interpret=PK.interpret_params())
   y = f32(x) @ f32(w) + f32(b)
   assert_close(out, y / (1 + np.exp(-1.702 * y)))
 

@@ -62,7 +62,10 @@ class GemmTiles:
   grid_minor: str = "m"      # the tile walk's fast index ("m" or "n"), in bands of grid_tile_width tiles
   grid_tile_width: int = 8
   chain_tiles: bool = True   # one program's output tiles as one pipeline (no refill bubble), where the K steps
-                             # divide by `stages`, there is no bias, and every program has two tiles or more
+                             # divide by `stages`, the bias (if any) is not staged in SMEM, and every program has
+                             # two tiles or more
+  bias_via_smem: bool = True  # the bias by TMA into SMEM (timed) or read straight from GMEM in the epilogue (no
+                              # barrier, so it chains; untimed, not yet compiled for a GPU: session 44)
 
 
 # Rows from which `applies` hands a GEMM to `fused_linear` (the model's VisionMlp with prefill_kernels="mosaic").
@@ -192,9 +195,11 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
     num_programs = dev.core_count if dev.platform == "gpu" else 2
   # Chained tiles: the memory warpgroup loads a program's next tile while its compute warpgroups finish the current
   # one (and run its epilogue), instead of refilling the pipeline from empty at every tile. jax's pipeline chains
-  # only when the K steps divide by the steps in flight, and a program needs a first and a last tile. Not with a
-  # bias: its per-tile TMA from the compute warpgroups deadlocks against a chained pipeline in interpret mode.
-  chained = tiles.chain_tiles and k_iters % tiles.stages == 0 and m_iters * n_iters >= 2 and bias_n is None
+  # only when the K steps divide by the steps in flight, and a program needs a first and a last tile. Not with the
+  # bias staged in SMEM: with that scope's extra barrier a chained pipeline deadlocks in interpret mode (the TMA
+  # itself is not the cause: a bias read from GMEM with the barrier still allocated hangs too).
+  smem_bias = bias_n is not None and tiles.bias_via_smem
+  chained = tiles.chain_tiles and k_iters % tiles.stages == 0 and m_iters * n_iters >= 2 and not smem_bias
   num_programs = min(num_programs, m_iters * n_iters // 2 if chained else m_iters * n_iters)
   n_weights = 2 if swiglu else 1
 
@@ -218,8 +223,8 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
 
     @functools.partial(pl.run_scoped, allocations=pipeline(unused, unused).get_allocations(x_gmem, *w_gmems),
                        out_smem=plgpu.SMEM((2, epi_m, wg_n), dtype, transforms=smem_transforms(wg_n)),
-                       bias_smem=None if bias_gmem is None else plgpu.SMEM((2, wg_n), bias_gmem.dtype),
-                       bias_arrived=None if bias_gmem is None else plgpu.Barrier(num_barriers=2),
+                       bias_smem=plgpu.SMEM((2, wg_n), bias_gmem.dtype) if smem_bias else None,
+                       bias_arrived=plgpu.Barrier(num_barriers=2) if smem_bias else None,
                        collective_axes="wg")
     def scope(allocations, out_smem, bias_smem, bias_arrived):
       wg = lax.axis_index("wg")
@@ -237,13 +242,15 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
         def compute_context(run):
           @functools.partial(pl.run_scoped, accs=[plgpu.ACC((tm, wg_n), jnp.float32) for _ in range(n_weights)])
           def accumulate(accs):
-            if bias_gmem is not None:  # fetched while the main loop runs
+            if smem_bias:  # fetched while the main loop runs
               plgpu.copy_gmem_to_smem(bias_gmem.at[cols], bias_smem.at[wg], bias_arrived.at[wg])
             run(accs)
             y = accs[0][...]
             if bias_gmem is not None:
-              plgpu.barrier_wait(bias_arrived.at[wg])
-              y = y + lax.broadcast_in_dim(bias_smem[wg].astype(jnp.float32), (tm, wg_n), [1])
+              if smem_bias:
+                plgpu.barrier_wait(bias_arrived.at[wg])
+              bias = bias_smem[wg] if smem_bias else bias_gmem[cols]
+              y = y + lax.broadcast_in_dim(bias.astype(jnp.float32), (tm, wg_n), [1])
             if epilogue == "quick_gelu":  # y sigmoid(1.702 y) = y/2 + y/2 tanh(0.851 y)
               half = 0.5 * y
               y = half + half * jnp.tanh(0.851 * y)
