@@ -71,7 +71,7 @@ class Variant:
   pad: int = 1                # prompts left-padded to a multiple of this many tokens (Policy: 64)
   prefill: str = "auto"       # "masked": the mask goes to the device first, so the sampler cannot see that the
                               # prompt has no padding and prefills over the cache with the mask (not causal-only)
-  prefill_kernels: str = "xla"  # Qwen2VLConfig.prefill_kernels: the ViT's fc1 + quick_gelu as one Mosaic kernel
+  prefill_kernels: str = "xla"  # Qwen2VLConfig.prefill_kernels: each MLP's first GEMM + activation as one kernel
 
   def __str__(self) -> str:
     packed = "" if self.pack_weights == "auto" else f"/packed-{self.pack_weights}"
@@ -332,8 +332,9 @@ def main(argv: list[str] | None = None) -> None:
                   help="comma list: auto (the sampler's choice: causal-only attention for a prompt without padding) "
                        "or masked (the mask over the cache, as for padded prompts)")
   ap.add_argument("--prefill-kernels", default=model_config.Qwen2VLConfig.prefill_kernels,
-                  help="comma list of Qwen2VLConfig.prefill_kernels: xla, mosaic (the ViT MLP's fc1 + quick_gelu of "
-                       "many rows as one Mosaic GPU kernel, endovla_jax/model/prefill_kernels.py)")
+                  help="comma list of Qwen2VLConfig.prefill_kernels: xla, mosaic (the ViT's fc1 + quick_gelu and the "
+                       "decoder's gate/up + SwiGLU of many rows as one Mosaic GPU kernel each, "
+                       "endovla_jax/model/prefill_kernels.py)")
   ap.add_argument("--phases", action="store_true", help="also time the vision tower and the prefill alone")
   ap.add_argument("--tiny", action="store_true", help="tiny fp32 model on CPU (smoke test)")
   ap.add_argument("--repeats", type=int, default=5)

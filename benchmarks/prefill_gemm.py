@@ -174,7 +174,7 @@ def time_own(g: Gemm, x, w, b, m: int, iterations: int) -> dict:
   found = {}
   for kw in OWN_TILES:
     tiles = PK.GemmTiles(**kw)
-    xp = x if m % 8 == 0 and m >= tiles.tile_m else jnp.pad(x, ((0, max(tiles.tile_m, m + -m % 8) - m), (0, 0)))
+    xp = jnp.pad(x, ((0, PK.row_padding(m, tiles.tile_m)), (0, 0)))
     forms = {"own": (lambda xp, w, b, t=tiles: PK.fused_matmul(xp, w, tiles=t), (xp, w, b))}
     if g.act == "swiglu":  # w is [gate | up]: the two halves as their own arrays, split outside the timing
       halves = (w[:, :g.n // 2], w[:, g.n // 2:])

@@ -180,8 +180,7 @@ def main(argv: list[str] | None = None) -> None:
   print(f"{jax.devices()[0].device_kind}: {args.size if not args.tiny else 'tiny'} B={args.batch} "
         f"N={args.new_tokens} attention={args.attention} exit check {args.exit_check_interval} single-row "
         f"{args.single_row_matmul} decode kernels {args.decode_kernels} prefill kernels {args.prefill_kernels}; "
-        f"prompt {len(ids_t)} "
-        f"tokens ({source}); XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
+        f"prompt {len(ids_t)} tokens ({source}); XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
   os.makedirs(args.out, exist_ok=True)
   marks = collections.defaultdict(list)
   with jax.profiler.trace(args.out, create_perfetto_trace=True):

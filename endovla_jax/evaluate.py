@@ -85,8 +85,7 @@ def load_run_policy(run_dir: Path, plan: ShardingPlan | None = None):
   for phase in ("rft", "sft"):
     full, adapters = run_dir / "model" / phase, run_dir / "adapters" / phase
     if (full / "config.json").exists():
-      return Policy.from_pretrained(str(full), dtype=tcfg.model.dtype, param_dtype=tcfg.model.param_dtype,
-                                    **C.kernel_options(tcfg.model), plan=plan), tcfg
+      return Policy.from_pretrained(str(full), **C.load_options(tcfg.model), plan=plan), tcfg
     if (adapters / "adapter_model.safetensors").exists():
       base_dir = pipeline.resolve_model_dir(tcfg)
       if phase == "rft" and (run_dir / "model" / "sft" / "config.json").exists():
@@ -94,8 +93,7 @@ def load_run_policy(run_dir: Path, plan: ShardingPlan | None = None):
       elif phase == "rft" and tcfg.init_from and (Path(tcfg.init_from) / "model" / "sft" / "config.json").exists():
         base_dir = Path(tcfg.init_from) / "model" / "sft"
       from endovla_jax.model.hf_io import load_pretrained
-      model, _ = load_pretrained(str(base_dir), dtype=tcfg.model.dtype, param_dtype=tcfg.model.param_dtype,
-                                 **C.kernel_options(tcfg.model))
+      model, _ = load_pretrained(str(base_dir), **C.load_options(tcfg.model))
       L.load_peft(model, str(adapters), rngs=nnx.Rngs(0))
       return Policy(model, Processor.from_dir(base_dir, max_pixels=tcfg.model.max_pixels), plan=plan), tcfg
   raise FileNotFoundError(f"{run_dir}: no model/<phase>/config.json or adapters/<phase>/ (not a finished run?)")

@@ -124,10 +124,10 @@ def test_in_memory_names_and_bf16_params(saved, tmp_path):
     assert f.get_tensor("model.norm.weight").dtype == jnp.bfloat16
   again, _ = load_pretrained(str(tmp_path / "bf16"), dtype="bfloat16", param_dtype="bfloat16")
   np.testing.assert_array_equal(_ours(again, ids, mask, pixels), _ours(loaded, ids, mask, pixels))
-  # The run config's kernel choices reach the loaded model (train.config.kernel_options -> load_pretrained).
-  from endovla_jax.train.config import ModelConfig, kernel_options
-  fused, fused_cfg = load_pretrained(str(tmp_path / "bf16"), dtype="bfloat16", param_dtype="bfloat16",
-                                     **kernel_options(ModelConfig(prefill_kernels="mosaic", decode_kernels="xla")))
+  # The run config's kernel choices reach the loaded model (train.config.load_options -> load_pretrained).
+  from endovla_jax.train.config import ModelConfig, load_options
+  fused, fused_cfg = load_pretrained(str(tmp_path / "bf16"), **load_options(ModelConfig(
+      dtype="bfloat16", param_dtype="bfloat16", prefill_kernels="mosaic", decode_kernels="xla")))
   assert (fused_cfg.prefill_kernels, fused_cfg.decode_kernels) == ("mosaic", "xla")
   assert fused.language_model.layers[0].mlp.kernels == fused.visual.blocks[0].mlp.kernels == "mosaic"
 

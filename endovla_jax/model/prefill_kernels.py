@@ -130,10 +130,15 @@ def reference(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = None,
   return y.astype(x_mk.dtype)
 
 
+def row_padding(m: int, tile_m: int) -> int:
+  """Zero rows to append to an (m, K) input for `fused_matmul` (M a multiple of 8 and at least tile_m)."""
+  return max(tile_m, m + -m % 8) - m
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(4,))
 def _fused_linear(x_mk, w_kn, bias_n, up_kn, epilogue):
   m = x_mk.shape[0]
-  pad = max(MODEL_TILES.tile_m, m + -m % 8) - m
+  pad = row_padding(m, MODEL_TILES.tile_m)
   out = fused_matmul(jnp.pad(x_mk, ((0, pad), (0, 0))) if pad else x_mk, w_kn, bias_n, up_kn=up_kn,
                      epilogue=epilogue, tiles=MODEL_TILES, interpret=INTERPRET)
   return out[:m] if pad else out

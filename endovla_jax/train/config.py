@@ -46,9 +46,10 @@ class ModelConfig:
   max_pixels: Optional[int] = None        # override of the image processor's max_pixels (None = checkpoint's)
 
 
-def kernel_options(model: ModelConfig) -> dict:
-  """The `Qwen2VLConfig` fields a run's `model:` section sets on a loaded checkpoint (hf_io.load_pretrained)."""
-  return dict(attention=model.attention, decode_kernels=model.decode_kernels, prefill_kernels=model.prefill_kernels)
+def load_options(model: ModelConfig) -> dict:
+  """What a run's `model:` section sets on a loaded checkpoint: `hf_io.load_pretrained`'s keyword arguments."""
+  return dict(dtype=model.dtype, param_dtype=model.param_dtype, attention=model.attention,
+              decode_kernels=model.decode_kernels, prefill_kernels=model.prefill_kernels)
 
 
 @dataclasses.dataclass

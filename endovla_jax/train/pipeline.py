@@ -44,7 +44,7 @@ from endovla_jax.sim.render import RENDER_VERSION
 from endovla_jax.train import grounding as G
 from endovla_jax.train import steps as S
 from endovla_jax.train.checkpoint import Checkpointer, key_from_json, key_to_json
-from endovla_jax.train.config import OptimConfig, TrainConfig, kernel_options
+from endovla_jax.train.config import OptimConfig, TrainConfig, load_options
 from endovla_jax.train.data import (Batcher, EpochIterator, IteratorState, PixelCache, TrainExample, make_examples,
                                     prefetch, prompt_types)
 from endovla_jax.train.run_dir import MetricsWriter, write_provenance
@@ -137,8 +137,7 @@ def _bad(field: str, value: Any, allowed) -> Any:
 
 
 def load_model(ctx: Context):
-  model, _ = load_pretrained(str(ctx.model_dir), dtype=ctx.cfg.model.dtype, param_dtype=ctx.cfg.model.param_dtype,
-                             **kernel_options(ctx.cfg.model))
+  model, _ = load_pretrained(str(ctx.model_dir), **load_options(ctx.cfg.model))
   return model
 
 
@@ -642,8 +641,7 @@ def init_rft_model(ctx: Context):
   src = Path(src).expanduser()
   full = src / "model" / "sft"
   if (full / "config.json").exists():  # a full fine-tune: its weights become the base (and the reference)
-    model, _ = load_pretrained(str(full), dtype=ctx.cfg.model.dtype, param_dtype=ctx.cfg.model.param_dtype,
-                               **kernel_options(ctx.cfg.model))
+    model, _ = load_pretrained(str(full), **load_options(ctx.cfg.model))
     return model
   adapters = src / "adapters" / "sft"
   if (adapters / "adapter_model.safetensors").exists():
