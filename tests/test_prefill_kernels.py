@@ -4,6 +4,8 @@ Several output tiles per program (3 programs, 16 tiles; chained into one pipelin
 pipeline steps than are in flight, both tile walks, and each epilogue: none, bias + quick_gelu (vision.quick_gelu), SwiGLU of separate gate and up weights.
 """
 
+import re
+
 import numpy as np
 import pytest
 
@@ -206,3 +208,31 @@ def test_model_config_reaches_both_towers_mlps():
     model = nnx.eval_shape(lambda: Qwen2VL(base.replace(prefill_kernels=kernels), rngs=nnx.Rngs(0)))
     assert {b.mlp.kernels for b in model.visual.blocks} == {kernels}
     assert {layer.mlp.kernels for layer in model.language_model.layers} == {kernels}
+
+
+def test_every_layer_shares_one_lowered_kernel_per_shape(monkeypatch):
+  """On a GPU the model's MLPs call one jitted `fused_matmul` per shape, so a stack of layers lowers (here for
+  CUDA, from this CPU) to one Mosaic GPU kernel in the module, not one a layer (the 2B: 60; their tracing and
+  lowering cost ~20 s of the first call)."""
+  from flax import nnx
+
+  from endovla_jax.model import vision
+  from endovla_jax.model.config import VisionConfig
+
+  monkeypatch.setattr(PK, "MODEL_TILES", TILES)
+  monkeypatch.setattr(PK, "MIN_ROWS", 100)
+  monkeypatch.setattr(PK, "on_hopper", lambda: True)  # INTERPRET stays None: the GPU path
+  cfg = VisionConfig(depth=1, embed_dim=64, num_heads=4, mlp_ratio=4)
+  mlps = [vision.VisionMlp(cfg, dtype=jnp.bfloat16, param_dtype=jnp.float32, rngs=nnx.Rngs(i), kernels="mosaic")
+          for i in range(3)]
+  graphdef, states = nnx.split(nnx.List(mlps))
+
+  def stack(states, x):
+    for mlp in nnx.merge(graphdef, states):
+      x = mlp(x)
+    return x
+
+  x = jax.ShapeDtypeStruct((2, 80, 64), jnp.bfloat16)
+  text = jax.jit(stack).trace(states, x).lower(lowering_platforms=("cuda",)).as_text()
+  assert text.count("custom_call @mosaic_gpu") == 1
+  assert len(re.findall(r"call @\w*fused_matmul\w*\(", text)) == 3

@@ -139,8 +139,11 @@ def row_padding(m: int, tile_m: int) -> int:
 def _fused_linear(x_mk, w_kn, bias_n, up_kn, epilogue):
   m = x_mk.shape[0]
   pad = row_padding(m, MODEL_TILES.tile_m)
-  out = fused_matmul(jnp.pad(x_mk, ((0, pad), (0, 0))) if pad else x_mk, w_kn, bias_n, up_kn=up_kn,
-                     epilogue=epilogue, tiles=MODEL_TILES, interpret=INTERPRET)
+  # Interpret mode (tests) calls it unwrapped: its kernel's io_callbacks, run from inside another executable, can
+  # deadlock the CPU client (2 hangs in 10 runs of tests/test_prefill_kernels.py on 2 cores; 0 in 8 unwrapped).
+  matmul = fused_matmul if INTERPRET is not None else _fused_matmul_jit
+  out = matmul(jnp.pad(x_mk, ((0, pad), (0, 0))) if pad else x_mk, w_kn, bias_n, up_kn=up_kn,
+               epilogue=epilogue, tiles=MODEL_TILES, interpret=INTERPRET)
   return out[:m] if pad else out
 
 
@@ -294,3 +297,10 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
                                                              approx_math=True),
                         interpret=interpret)
   return kernel(*args)
+
+
+# The model calls one kernel per layer (the 2B: 32 ViT + 28 decoder MLPs) at a few shapes. As one jitted function
+# each shape is traced and lowered once (a shared private function in the module) instead of once a layer: on a
+# CPU the 2B's batch-64 prefill traced + lowered in 23.3 s with 60 inlined kernels, 2.0 s this way (session 45).
+# XLA compiles a Mosaic kernel once per kernel hash either way.
+_fused_matmul_jit = jax.jit(fused_matmul, static_argnames=("epilogue", "tiles", "num_programs", "interpret"))
