@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|19  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|20  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -29,6 +29,9 @@
 #               activation in the epilogue), then 2B batch 64 with the ViT's fc1 + quick_gelu fused
 #           18: fused_matmul after session 44 (tanh.approx epilogue, no row pad) alone, then 2B and 7B batch 64
 #           19: fused_matmul with fc1's bias read from GMEM (its tiles chained) against the SMEM-staged bias
+#           20: 2B batch 64 and 16 end to end with prefill_kernels=mosaic: fc1's bias from GMEM or SMEM, the decoder
+#               at batch 16 through the kernel (MIN_ROWS 4096), and the first call after session 45's one lowering
+#               per kernel shape
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -247,7 +250,17 @@ pallas_attention+block,pallas_attention+block+rows1 --out /tmp/rows_trace
     # Needs no .whl (~200 s). Session 44's untimed GemmTiles(bias_via_smem=False): fc1's bias read from GMEM in the
     # epilogue, so its tiles chain (does it lower on a GPU, and beat the SMEM-staged bias, 905-950 us unchained?).
     run prefill_gemm_gmem_bias 190 python benchmarks/prefill_gemm.py --frames 64 --sweep none --gemms vit_fc1 ;;
-  *) echo "part must be 1 to 19"; exit 2 ;;
+  20)
+    # Needs no .whl (~370 s). Session 45's untimed questions, end to end (the first-call column: session 44 paid
+    # +32-49 s for mosaic, ~20 s of it tracing and lowering 60 kernels, now 2). xla first: if the GMEM bias does
+    # not lower, the baseline is still there.
+    lat=(python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn --exit-check-interval 0 --repeats 3
+         --tokenizer "$tok")
+    run latency_gmem_bias 190 "${lat[@]}" --cases 64x20,16x20 --prefill-kernels xla,mosaic --prefill-bias gmem
+    run latency_smem_bias 90 "${lat[@]}" --cases 64x20 --prefill-kernels mosaic --prefill-bias smem
+    run latency_min_rows_4096 90 "${lat[@]}" --cases 16x20 --prefill-kernels mosaic --prefill-bias gmem \
+      --prefill-min-rows 4096 ;;
+  *) echo "part must be 1 to 20"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14
