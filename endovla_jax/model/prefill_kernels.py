@@ -26,8 +26,9 @@ the registers of one) and writes silu(gate) * up, so the (rows, 2 x hidden) prod
 Runs in Mosaic GPU's interpret mode on a CPU (`interpret=interpret_params()`, tests/test_prefill_kernels.py).
 With `Qwen2VLConfig.prefill_kernels="mosaic"` the model runs the ViT's fc1 + quick_gelu and the decoder's gate/up +
 SwiGLU through it (H100, session 44: alone 0.76 and 0.83 of XLA's GEMM + pass at batch 64; end to end 2B 64 x 20
-+3-5% frames/s, 7B 64 x 20 none, first call +32-49 s of compiles). Off by default for that compile time and the
-7B's null result: `latency.py --prefill-kernels xla,mosaic`.
++3-5% frames/s, 7B 64 x 20 none, first call +32-49 s; ~20 s of that was tracing and lowering the kernel once a layer,
+once a shape since session 45, untimed on a GPU). Off by default for that compile time and the 7B's null result:
+`latency.py --prefill-kernels xla,mosaic`.
 """
 
 from __future__ import annotations
