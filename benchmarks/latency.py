@@ -211,12 +211,14 @@ def phase_fns(model, batch_np: dict) -> tuple[dict, object]:
   vision = jax.jit(lambda st: sampling.encode_images(nnx.merge(graphdef, st), b, n_images))
   embeds = vision(state)
 
-  def prefill(st):
-    m = nnx.merge(graphdef, st)
-    return m.decode(m.embed(b["input_ids_bt"], embeds), b["attention_mask_bt"], b["position_ids_3bt"],
-                    unpadded=unpadded)[0][:, -1]
+  prefill = jax.jit(lambda st: decoder_prefill(nnx.merge(graphdef, st), b, embeds, unpadded))
+  return {"vision": vision, "prefill": prefill}, state
 
-  return {"vision": vision, "prefill": jax.jit(prefill)}, state
+
+def decoder_prefill(model, arrays: dict, embeds, unpadded: bool):
+  """The decoder over the whole prompt with the visual tokens `embeds` in place (no cache): the last hidden state."""
+  return model.decode(model.embed(arrays["input_ids_bt"], embeds), arrays["attention_mask_bt"],
+                      arrays["position_ids_3bt"], unpadded=unpadded)[0][:, -1]
 
 
 def time_phases(model, batch_np: dict, repeats: int) -> dict[str, float]:

@@ -35,12 +35,11 @@ def lowering_cost(cfg: model_config.Qwen2VLConfig, batch: int) -> dict[str, floa
   ids_t, _ = latency.prompt_ids(cfg, None, grid)
   batch_np = latency.build_batch(cfg, ids_t, grid, batch)
   inputs = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in batch_np.items()}
+  n_images, unpadded = sampling.uniform_image_count(batch_np), sampling.is_unpadded(batch_np)
 
   def prefill(state, b):
     m = nnx.merge(graphdef, state)
-    embeds = sampling.encode_images(m, b, batch)
-    return m.decode(m.embed(b["input_ids_bt"], embeds), b["attention_mask_bt"], b["position_ids_3bt"],
-                    unpadded=True)[0][:, -1]
+    return latency.decoder_prefill(m, b, sampling.encode_images(m, b, n_images), unpadded)
 
   t0 = time.perf_counter()
   traced = jax.jit(prefill).trace(abstract, inputs)
