@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|20  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|21  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -32,6 +32,7 @@
 #           20: 2B batch 64 and 16 end to end with prefill_kernels=mosaic: fc1's bias from GMEM or SMEM, the decoder
 #               at batch 16 through the kernel (MIN_ROWS 4096), and the first call after session 45's one lowering
 #               per kernel shape
+#           21: where the 2B batch-64 call goes with prefill_kernels=mosaic (profile: the call, the ViT, the prefill)
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -260,7 +261,13 @@ pallas_attention+block,pallas_attention+block+rows1 --out /tmp/rows_trace
     run latency_smem_bias 90 "${lat[@]}" --cases 64x20 --prefill-kernels mosaic --prefill-bias smem
     run latency_min_rows_4096 90 "${lat[@]}" --cases 16x20 --prefill-kernels mosaic --prefill-bias gmem \
       --prefill-min-rows 4096 ;;
-  *) echo "part must be 1 to 20"; exit 2 ;;
+  21)
+    # Needs no .whl (~250 s). The 2B batch-64 call's kernels by device time, the ViT and the decoder prefill apart:
+    # what is left above the floor (423.6 frames/s on an H100) after the fused fc1 and gate/up epilogues.
+    run profile_2b_b64_mosaic 300 python benchmarks/profile_sampler.py --size 2b --batch 64 --new-tokens 20 \
+      --attention cudnn --prefill-kernels mosaic --phases --calls 2 --top 40 --tokenizer "$tok" \
+      --out /tmp/trace_2b_b64 ;;
+  *) echo "part must be 1 to 21"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14
