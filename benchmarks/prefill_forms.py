@@ -14,6 +14,10 @@ Background (RESULTS.md, session 7 profile, H100, 2B batch 64 x 20, 306 ms of ker
   siblings   silu(x @ gate) * (x @ up) over N rows as `layers.sibling_inputs` hands x to the two projections:
              xla (XLA's dot merger may run them as one GEMM over the concatenated weights) or separate (two GEMMs);
              `--sibling-rows` picks N (batch-1 prefill: 327 rows, batch 64: 20928, batched decode: the batch).
+  vit_attention  the ViT's attention sublayer at the sampler's stacked shape, x + proj(attention(rotary(qkv(x)))):
+             model (one qkv GEMM; the rotary's fp32 pass writes q and k and v is copied out of qkv for cuDNN),
+             v_apart (q|k and v as two GEMMs: v needs no copy), no_rotary (the model's form less the rotary:
+             what a rotary fused into the GEMM's epilogue could save at most; not the same values).
 Each form is timed as a chain of `--layers` calls per jitted call (output fed back), and compared with the first
 form of its part (max abs difference, bf16).
 
@@ -24,6 +28,7 @@ form of its part (max abs difference, bf16).
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 
@@ -35,6 +40,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from decode_step import median_seconds  # noqa: E402
 from endovla_jax.model.layers import dot_product_attention, sibling_inputs  # noqa: E402
+from endovla_jax.model.rope import apply_rotary, vision_cos_sin  # noqa: E402
 from endovla_jax.model.vision import quick_gelu  # noqa: E402
 
 
@@ -75,6 +81,26 @@ def gate_up(x_nd, wg, wu, form: str):
 def gate_up_chainable(x_nd, wg, wu, form: str):
   """x plus the row means of `gate_up` (x's shape, so calls chain; every output column is still computed)."""
   return x_nd + jnp.mean(gate_up(x_nd, wg, wu, form), axis=-1, keepdims=True).astype(x_nd.dtype)
+
+
+def vit_attention(x_ipd, w_qkv, b_qkv, w_o, b_o, cos_pk, sin_pk, form: str, impl: str = "cudnn"):
+  """x + the ViT's attention sublayer on (I, P, D) frames (no norm), q/k/v as `form` makes them."""
+  i, p, d = x_ipd.shape
+  hd = cos_pk.shape[-1]
+  if form == "v_apart":
+    x_qk, x_v = sibling_inputs(x_ipd, 2, "separate")
+    q, k = jnp.split((x_qk @ w_qkv[:, :2 * d] + b_qkv[:2 * d]).reshape(i, p, 2, d // hd, hd), 2, axis=2)
+    q, k = q[:, :, 0], k[:, :, 0]
+    v = (x_v @ w_qkv[:, 2 * d:] + b_qkv[2 * d:]).reshape(i, p, d // hd, hd)
+  elif form in ("model", "no_rotary"):
+    qkv = (x_ipd @ w_qkv + b_qkv).reshape(i, p, 3, d // hd, hd)
+    q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+  else:
+    raise ValueError(f"unknown vit_attention form {form!r}")
+  if form != "no_rotary":  # as vision.VisionAttention: fp32 rotary, back to the compute dtype
+    q, k = (apply_rotary(t.astype(jnp.float32), cos_pk, sin_pk).astype(x_ipd.dtype) for t in (q, k))
+  out = dot_product_attention(q, k, v, None, impl=impl).reshape(i, p, d)
+  return x_ipd + (out @ w_o + b_o)
 
 
 def _over_rows(block, x_nd, form: str):
@@ -138,6 +164,8 @@ def main(argv=None) -> None:
   p.add_argument("--sibling-rows", default="64,327,654,1308,2616,5232,20928",
                  help="rows of the siblings part (independent of --images)")
   p.add_argument("--sibling-forms", default="xla,separate")
+  p.add_argument("--vit-attention-forms", default="model,v_apart,no_rotary")
+  p.add_argument("--vit-attention-impl", default="cudnn", help="xla: a CPU smoke test")
   p.add_argument("--layers", type=int, default=8, help="calls chained per timed call")
   p.add_argument("--repeats", type=int, default=10)
   args = p.parse_args(argv)
@@ -154,6 +182,18 @@ def main(argv=None) -> None:
       rows += time_forms("attention", f"{images} x {args.patches} x {args.heads} x {args.head_dim}", attention,
                          (q, k, v), args.attention_forms.split(","),
                          4 * images * args.heads * args.patches ** 2 * args.head_dim, args.layers, args.repeats)
+    if "vit_attention" in parts:
+      x = jax.random.normal(next(keys), (images, args.patches, d), jnp.bfloat16)
+      w_qkv, w_o = ((jax.random.normal(next(keys), (d, c)) * d ** -0.5).astype(jnp.bfloat16) for c in (3 * d, d))
+      b_qkv, b_o = jnp.zeros((3 * d,), jnp.bfloat16), jnp.zeros((d,), jnp.bfloat16)
+      side = int(round(args.patches ** 0.5))
+      pos = jnp.stack(jnp.meshgrid(jnp.arange(side), jnp.arange(side), indexing="ij"), -1).reshape(-1, 2)
+      cos, sin = vision_cos_sin(pos, args.head_dim, 10000.0)
+      flops = 2 * images * args.patches * d * 4 * d + 4 * images * args.heads * args.patches ** 2 * args.head_dim
+      rows += time_forms("vit_attention", f"{images} x {args.patches} x {d}",
+                         functools.partial(vit_attention, impl=args.vit_attention_impl),
+                         (x, w_qkv, b_qkv, w_o, b_o, cos, sin), args.vit_attention_forms.split(","), flops,
+                         args.layers, args.repeats)
     if "mlp" in parts:
       hidden = d * args.mlp_ratio
       x = jax.random.normal(next(keys), (n, d), jnp.bfloat16)
