@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|22  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|23  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -35,6 +35,7 @@
 #           21: where the 2B batch-64 call goes with prefill_kernels=mosaic (profile: the call, the ViT, the prefill)
 #           22: the ViT's attention sublayer alone: one qkv GEMM (v copied out for cuDNN) or q|k and v apart, and
 #               without the rotary (what fusing it into the GEMM could save at most)
+#           23: a Mosaic GPU GEMV prototype (weight tile as wgmma's transposed A) against XLA's batch-1 MLP GEMVs
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -272,7 +273,11 @@ pallas_attention+block,pallas_attention+block+rows1 --out /tmp/rows_trace
   22)
     # Needs no .whl (~60 s).
     run vit_attention_forms 120 python benchmarks/prefill_forms.py --parts vit_attention --images 64,16,1 ;;
-  *) echo "part must be 1 to 22"; exit 2 ;;
+  23)
+    # Needs no .whl (~150 s). Session 46's prototype: its first GPU run checks its values (max abs diff column)
+    # as well as its speed; the interpreter cannot run it.
+    run gemv_mosaic 240 python benchmarks/gemv_mosaic.py ;;
+  *) echo "part must be 1 to 23"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14
