@@ -29,6 +29,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
 
@@ -61,8 +62,8 @@ def mosaic_gemv(x_rk: jax.Array, w_kn: jax.Array, up_kn: jax.Array | None = None
 
   def body(xt_gmem, *refs):
     w_gmems, out_gmem = refs[:-1], refs[-1]
-    n0 = pl.program_id(0) * tile_n
-    split = pl.program_id(1)
+    n0 = lax.axis_index("n") * tile_n
+    split = lax.axis_index("split")
 
     @functools.partial(pl.run_scoped, accs=[plgpu.ACC((tile_n, X_COLS), jnp.float32) for _ in weights],
                        out_smem=plgpu.SMEM((tile_n, X_COLS), out_dtype, transforms=_swizzled(X_COLS, out_dtype)))
