@@ -34,15 +34,12 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 from decode_step import median_seconds  # noqa: E402
+from endovla_jax.model.prefill_kernels import swiglu_tanh, swizzled  # noqa: E402
 
 X_COLS = 64  # x^T's columns in SMEM: 128-byte rows (narrower B operands fail Mosaic's layout inference here)
 HBM_TB_S = {"H100": 3.35, "H200": 4.8}
-
-
-def _swizzled(columns: int, dtype) -> tuple:
-  swizzle = plgpu.find_swizzle(columns * jnp.dtype(dtype).itemsize * 8)
-  return plgpu.TilingTransform((8, swizzle // jnp.dtype(dtype).itemsize)), plgpu.SwizzleTransform(swizzle)
 
 
 def mosaic_gemv(x_rk: jax.Array, w_kn: jax.Array, up_kn: jax.Array | None = None, *, tile_n: int = 128,
@@ -66,24 +63,23 @@ def mosaic_gemv(x_rk: jax.Array, w_kn: jax.Array, up_kn: jax.Array | None = None
     split = lax.axis_index("split")
 
     @functools.partial(pl.run_scoped, accs=[plgpu.ACC((tile_n, X_COLS), jnp.float32) for _ in weights],
-                       out_smem=plgpu.SMEM((tile_n, X_COLS), out_dtype, transforms=_swizzled(X_COLS, out_dtype)))
+                       out_smem=plgpu.SMEM((tile_n, X_COLS), out_dtype, transforms=swizzled(X_COLS, out_dtype)))
     def scope(accs, out_smem):
       def step(_, xt_smem, *w_smems):
         for acc, w_smem in zip(accs, w_smems):
           plgpu.wgmma(acc, plgpu.transpose_ref(w_smem, (1, 0)), xt_smem)
         plgpu.wgmma_wait(0)
 
-      w_spec = plgpu.BlockSpec((tile_k, tile_n), lambda kk: (kk, 0), transforms=_swizzled(tile_n, dtype))
+      w_spec = plgpu.BlockSpec((tile_k, tile_n), lambda kk: (kk, 0), transforms=swizzled(tile_n, dtype))
       rows_k = pl.ds(split * k_steps * tile_k, k_steps * tile_k)
       plgpu.emit_pipeline(
           step, grid=(k_steps,), max_concurrent_steps=stages,
-          in_specs=[plgpu.BlockSpec((tile_k, X_COLS), lambda kk: (kk, 0), transforms=_swizzled(X_COLS, dtype))]
+          in_specs=[plgpu.BlockSpec((tile_k, X_COLS), lambda kk: (kk, 0), transforms=swizzled(X_COLS, dtype))]
           + [w_spec] * len(weights),
       )(xt_gmem.at[rows_k], *(w.at[rows_k, pl.ds(n0, tile_n)] for w in w_gmems))
       y = accs[0][...]
-      if len(accs) == 2:  # silu(g) u = (g u / 2) (1 + tanh(g / 2))
-        half = 0.5 * y * accs[1][...]
-        y = half + half * jnp.tanh(0.5 * y)
+      if len(accs) == 2:
+        y = swiglu_tanh(y, accs[1][...])
       out_smem[...] = y.astype(out_dtype)
       plgpu.commit_smem()
       plgpu.copy_smem_to_gmem(out_smem, out_gmem.at[split, pl.ds(n0, tile_n)])

@@ -39,6 +39,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from decode_step import median_seconds  # noqa: E402
+from endovla_jax.model.config import VisionConfig  # noqa: E402
 from endovla_jax.model.layers import dot_product_attention, sibling_inputs  # noqa: E402
 from endovla_jax.model.rope import apply_rotary, vision_cos_sin  # noqa: E402
 from endovla_jax.model.vision import quick_gelu  # noqa: E402
@@ -89,8 +90,8 @@ def vit_attention(x_ipd, w_qkv, b_qkv, w_o, b_o, cos_pk, sin_pk, form: str, impl
   hd = cos_pk.shape[-1]
   if form == "v_apart":
     x_qk, x_v = sibling_inputs(x_ipd, 2, "separate")
-    q, k = jnp.split((x_qk @ w_qkv[:, :2 * d] + b_qkv[:2 * d]).reshape(i, p, 2, d // hd, hd), 2, axis=2)
-    q, k = q[:, :, 0], k[:, :, 0]
+    qk = (x_qk @ w_qkv[:, :2 * d] + b_qkv[:2 * d]).reshape(i, p, 2, d // hd, hd)
+    q, k = qk[:, :, 0], qk[:, :, 1]
     v = (x_v @ w_qkv[:, 2 * d:] + b_qkv[2 * d:]).reshape(i, p, d // hd, hd)
   elif form in ("model", "no_rotary"):
     qkv = (x_ipd @ w_qkv + b_qkv).reshape(i, p, 3, d // hd, hd)
@@ -188,7 +189,7 @@ def main(argv=None) -> None:
       b_qkv, b_o = jnp.zeros((3 * d,), jnp.bfloat16), jnp.zeros((d,), jnp.bfloat16)
       side = int(round(args.patches ** 0.5))
       pos = jnp.stack(jnp.meshgrid(jnp.arange(side), jnp.arange(side), indexing="ij"), -1).reshape(-1, 2)
-      cos, sin = vision_cos_sin(pos, args.head_dim, 10000.0)
+      cos, sin = vision_cos_sin(pos, args.head_dim, VisionConfig().rope_theta)
       flops = 2 * images * args.patches * d * 4 * d + 4 * images * args.heads * args.patches ** 2 * args.head_dim
       rows += time_forms("vit_attention", f"{images} x {args.patches} x {d}",
                          functools.partial(vit_attention, impl=args.vit_attention_impl),

@@ -168,6 +168,18 @@ def _silu(y: jax.Array) -> jax.Array:
   return y / (1.0 + jnp.exp(-y))
 
 
+def swizzled(columns: int, dtype) -> tuple:
+  """SMEM transforms for a tile with `columns` minor columns: 8-row tiling and the widest swizzle that fits a row."""
+  swizzle = plgpu.find_swizzle(columns * jnp.dtype(dtype).itemsize * 8)
+  return plgpu.TilingTransform((8, swizzle // jnp.dtype(dtype).itemsize)), plgpu.SwizzleTransform(swizzle)
+
+
+def swiglu_tanh(gate: jax.Array, up: jax.Array) -> jax.Array:
+  """silu(gate) * up as a kernel epilogue computes it: (g u / 2) (1 + tanh(g / 2)), one tanh.approx per element."""
+  half = 0.5 * gate * up
+  return half + half * jnp.tanh(0.5 * gate)
+
+
 def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = None, *,
                  up_kn: jax.Array | None = None, epilogue: str = "none", tiles: GemmTiles = GemmTiles(),
                  num_programs: int | None = None, interpret: Any = None) -> jax.Array:
@@ -212,17 +224,13 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
   num_programs = min(num_programs, m_iters * n_iters // 2 if chained else m_iters * n_iters)
   n_weights = 2 if swiglu else 1
 
-  def smem_transforms(columns: int):
-    swizzle = plgpu.find_swizzle(columns * jnp.dtype(dtype).itemsize * 8)
-    return plgpu.TilingTransform((8, swizzle // jnp.dtype(dtype).itemsize)), plgpu.SwizzleTransform(swizzle)
-
   def pipeline(step, compute_context, state=None):
-    weight_spec = plgpu.BlockSpec((tk, cta_n), lambda kk: (kk, 0), transforms=smem_transforms(tk),
+    weight_spec = plgpu.BlockSpec((tk, cta_n), lambda kk: (kk, 0), transforms=swizzled(tk, dtype),
                                   memory_space=plgpu.SMEM)
     return plgpu.emit_pipeline_warp_specialized(
         step, grid=(k_iters,), memory_registers=40, wg_axis="wg", num_compute_wgs=2,
         max_concurrent_steps=tiles.stages, compute_context=compute_context, pipeline_state=state,
-        in_specs=[plgpu.BlockSpec((tm, tk), lambda kk: (0, kk), transforms=smem_transforms(tk),
+        in_specs=[plgpu.BlockSpec((tm, tk), lambda kk: (0, kk), transforms=swizzled(tk, dtype),
                                   memory_space=plgpu.SMEM)] + [weight_spec] * n_weights)
 
   def body(x_gmem, *refs):
@@ -231,7 +239,7 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
     unused = lambda *_, **__: None  # noqa: E731 - the allocations do not depend on the bodies
 
     @functools.partial(pl.run_scoped, allocations=pipeline(unused, unused).get_allocations(x_gmem, *w_gmems),
-                       out_smem=plgpu.SMEM((2, epi_m, wg_n), dtype, transforms=smem_transforms(wg_n)),
+                       out_smem=plgpu.SMEM((2, epi_m, wg_n), dtype, transforms=swizzled(wg_n, dtype)),
                        bias_smem=plgpu.SMEM((2, wg_n), bias_gmem.dtype) if smem_bias else None,
                        bias_arrived=plgpu.Barrier(num_barriers=2) if smem_bias else None,
                        collective_axes="wg")
@@ -263,9 +271,8 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
             if epilogue == "quick_gelu":  # y sigmoid(1.702 y) = y/2 + y/2 tanh(0.851 y)
               half = 0.5 * y
               y = half + half * jnp.tanh(0.851 * y)
-            elif swiglu:  # silu(g) u = (g u / 2) (1 + tanh(g / 2))
-              half = 0.5 * y * accs[1][...]
-              y = half + half * jnp.tanh(0.5 * y)
+            elif swiglu:
+              y = swiglu_tanh(y, accs[1][...])
             y = y.astype(dtype)
             for e in range(tm // epi_m):
               plgpu.wait_smem_to_gmem(0, wait_read_only=True)  # this warpgroup's store slot is free again
