@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|23  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|24  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -277,7 +277,13 @@ pallas_attention+block,pallas_attention+block+rows1 --out /tmp/rows_trace
     # Needs no .whl (~150 s). Session 46's prototype: its first GPU run checks its values (max abs diff column)
     # as well as its speed; the interpreter cannot run it.
     run gemv_mosaic 240 python benchmarks/gemv_mosaic.py ;;
-  *) echo "part must be 1 to 23"; exit 2 ;;
+  24)
+    # Needs no .whl (~250 s). Session 47's vision_qkv="v_apart" (the ViT's q|k and v as two GEMMs, no copy of v for
+    # cuDNN) end to end against one_gemm, at batch 64 (the ViT is ~1/3 of that call) and batch 1.
+    run latency_vision_qkv 280 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 3 --cases 64x20,1x6 --prefill-kernels mosaic --vision-qkv one_gemm,v_apart \
+      --tokenizer "$tok" ;;
+  *) echo "part must be 1 to 24"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

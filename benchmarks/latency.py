@@ -73,6 +73,7 @@ class Variant:
   prefill: str = "auto"       # "masked": the mask goes to the device first, so the sampler cannot see that the
                               # prompt has no padding and prefills over the cache with the mask (not causal-only)
   prefill_kernels: str = "xla"  # Qwen2VLConfig.prefill_kernels: each MLP's first GEMM + activation as one kernel
+  vision_qkv: str = "one_gemm"  # Qwen2VLConfig.vision_qkv: the ViT's qkv as one GEMM, or q|k and v apart
 
   def __str__(self) -> str:
     packed = "" if self.pack_weights == "auto" else f"/packed-{self.pack_weights}"
@@ -80,6 +81,7 @@ class Variant:
     pad = "" if self.pad == 1 else f"/pad{self.pad}"
     prefill = "" if self.prefill == "auto" else f"/prefill-{self.prefill}"
     prefill += "" if self.prefill_kernels == "xla" else f"/prefill-kernels-{self.prefill_kernels}"
+    prefill += "" if self.vision_qkv == "one_gemm" else f"/vision-qkv-{self.vision_qkv}"
     return (f"{self.attention}/exit{self.interval}/{self.single_row}/{self.decode_kernels}{packed}{siblings}{pad}"
             f"{prefill}")
 
@@ -338,6 +340,9 @@ def main(argv: list[str] | None = None) -> None:
                   help="comma list of Qwen2VLConfig.prefill_kernels: xla, mosaic (the ViT's fc1 + quick_gelu and the "
                        "decoder's gate/up + SwiGLU of many rows as one Mosaic GPU kernel each, "
                        "endovla_jax/model/prefill_kernels.py)")
+  ap.add_argument("--vision-qkv", default=model_config.Qwen2VLConfig.vision_qkv,
+                  help="comma list of Qwen2VLConfig.vision_qkv: one_gemm, v_apart (the ViT's q|k and v as two GEMMs: "
+                       "cuDNN's v operand needs no copy)")
   ap.add_argument("--prefill-bias", choices=("smem", "gmem"), default=None,
                   help="with --prefill-kernels mosaic, for the whole run: the ViT fc1's bias staged in SMEM "
                        "(prefill_kernels.GemmTiles.bias_via_smem, the default) or read from GMEM (its tiles chain)")
@@ -372,11 +377,12 @@ def main(argv: list[str] | None = None) -> None:
   if "mosaic" in args.prefill_kernels:
     print(f"prefill_kernels: {prefill_kernels.MODEL_TILES}, from {prefill_kernels.MIN_ROWS} rows")
 
-  variants = [Variant(a, int(i), f, d, p, s, int(m), r, q) for a in args.attention.split(",")
+  variants = [Variant(a, int(i), f, d, p, s, int(m), r, q, v) for a in args.attention.split(",")
               for i in args.exit_check_interval.split(",") for f in args.single_row_matmul.split(",")
               for d in args.decode_kernels.split(",") for p in args.pack_weights.split(",")
               for s in args.sibling_projections.split(",") for m in args.pad_to_multiple.split(",")
-              for r in args.prefill.split(",") for q in args.prefill_kernels.split(",")]
+              for r in args.prefill.split(",") for q in args.prefill_kernels.split(",")
+              for v in args.vision_qkv.split(",")]
   if any(v.prefill not in ("auto", "masked") for v in variants):
     ap.error(f"--prefill {args.prefill!r}: expected a comma list of auto, masked")
   rows = []
@@ -398,7 +404,8 @@ def main(argv: list[str] | None = None) -> None:
       kernels, *switches = variant.decode_kernels.split("+")  # e.g. auto+block (decode_kernels.SWITCHES)
       vmodel = (graph_def(cfg.replace(attention=variant.attention, single_row_matmul=variant.single_row,
                                       decode_kernels=kernels, sibling_projections=variant.siblings,
-                                      prefill_kernels=variant.prefill_kernels)), model[1])
+                                      prefill_kernels=variant.prefill_kernels, vision_qkv=variant.vision_qkv)),
+                model[1])
       for case in cases:
         try:
           with decode_kernels.switched(*switches):  # read as the sampler is traced (its first call)
@@ -449,16 +456,16 @@ def main(argv: list[str] | None = None) -> None:
   print(f"\n### Policy latency on {name} (random weights, bf16 unless --tiny, greedy, exactly N new tokens"
         f"{'; XLA_FLAGS=' + flags if flags else ''})\n")
   print("| model | attention | exit check | single-row matmul | decode kernels | packed weights | sibling projections "
-        "| prompt pad to | prefill | prefill kernels | batch | new tokens | JAX frames/s | JAX ms | floor frames/s "
+        "| prompt pad to | prefill | prefill kernels | vision qkv | batch | new tokens | JAX frames/s | JAX ms | floor frames/s "
         "| JAX / floor | torch frames/s | JAX / torch |")
-  print("|---|---|---:|---|---|---|---|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+  print("|---|---|---:|---|---|---|---|---:|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
   for size, case, variant, r in sorted(rows, key=lambda x: (x[0], x[1].batch, -x[1].new_tokens)):
     fps = case.batch / r["jax"]
     floor_fps = case.batch / r["floor"]
     tfps = case.batch / r["torch"] if "torch" in r else None
     print(f"| {size} | {variant.attention} | {variant.interval} | {variant.single_row} | {variant.decode_kernels} | "
           f"{variant.pack_weights} | {variant.siblings} | {variant.pad} | {variant.prefill} | "
-          f"{variant.prefill_kernels} | {case.batch} | {case.new_tokens} | {fps:.1f} | "
+          f"{variant.prefill_kernels} | {variant.vision_qkv} | {case.batch} | {case.new_tokens} | {fps:.1f} | "
           f"{r['jax'] * 1e3:.1f} | {floor_fps:.1f} | {fps / floor_fps:.2f} | "
           f"{'-' if tfps is None else f'{tfps:.2f}'} | {'-' if tfps is None else f'{fps / tfps:.1f}x'} |")
 

@@ -11,7 +11,8 @@ from transformers import Qwen2VLForConditionalGeneration
 
 from endovla_jax.model import rope
 from endovla_jax.model.hf_io import load_pretrained
-from endovla_jax.model.qwen2vl import image_inputs
+from endovla_jax.model.layers import LoRA
+from endovla_jax.model.qwen2vl import graph_def, image_inputs
 from endovla_jax.model.text import init_cache
 
 VOCAB, IMG, VID, VS, VE, PAD = 320, 310, 311, 312, 313, 0
@@ -108,6 +109,37 @@ def test_vision_tower(models):
   _assert_close(features, ref.last_hidden_state.numpy())
   merged = model.encode_images(jnp.asarray(pixels), inputs["image_pos_hw_n2"], inputs["image_segment_n"])
   _assert_close(merged, ref.pooler_output.numpy())
+
+
+def test_vision_qkv_v_apart_matches_transformers_and_keeps_lora(models):
+  """`vision_qkv="v_apart"` (q|k and v as two GEMMs) gives transformers' features, packed and stacked; with a
+  LoRA adapter on qkv it keeps the one-GEMM form, adapter included."""
+  hf, model, cfg = models
+  apart = nnx.merge(graph_def(cfg.replace(vision_qkv="v_apart")), nnx.state(model))
+  assert {b.attn.qkv_form for b in apart.visual.blocks} == {"v_apart"}
+  _, _, pixels = _batch("left")
+  with torch.no_grad():
+    ref = hf.model.visual(torch.tensor(pixels), grid_thw=torch.tensor(GRIDS))
+  inputs = image_inputs(GRIDS)
+  features = apart.visual.features(jnp.asarray(pixels), inputs["image_pos_hw_n2"], inputs["image_segment_n"])
+  _assert_close(features, ref.last_hidden_state.numpy())
+  grids = np.array([[1, 4, 6], [1, 4, 6]])
+  stacked_pixels = np.random.RandomState(5).randn(2, 24, 1176).astype(np.float32)
+  stacked = apart.encode_images(jnp.asarray(stacked_pixels), *image_inputs(grids, stacked=True).values())
+  packed = model.encode_images(jnp.asarray(stacked_pixels.reshape(48, 1176)), *image_inputs(grids).values())
+  np.testing.assert_allclose(np.asarray(stacked), np.asarray(packed), atol=1e-5)
+
+  qkv = apart.visual.blocks[0].attn.qkv
+  qkv.lora = LoRA(qkv.in_features, qkv.out_features, rank=2, alpha=4.0, rngs=nnx.Rngs(3))
+  qkv.lora.lora_b.set_value(0.1 * jax.random.normal(jax.random.key(4), qkv.lora.lora_b.shape))
+  with_lora = apart.encode_images(jnp.asarray(pixels), *inputs.values())
+  for block in apart.visual.blocks:
+    block.attn.qkv_form = "one_gemm"
+  np.testing.assert_allclose(np.asarray(with_lora), np.asarray(apart.encode_images(jnp.asarray(pixels),
+                                                                                   *inputs.values())), atol=1e-6)
+  assert np.abs(np.asarray(with_lora) - ref.pooler_output.numpy()).max() > 1e-3  # the adapter acted
+  with pytest.raises(ValueError, match="vision_qkv='two'"):
+    cfg.replace(vision_qkv="two")
 
 
 def test_stacked_layout_equals_packed(models):

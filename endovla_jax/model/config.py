@@ -20,6 +20,7 @@ DECODE_KERNELS = ("auto", "xla", "pallas", "pallas_attention")
 SINGLE_ROW_MATMULS = ("plain", "rows2", "rows2_opaque")  # how Linear multiplies one row: layers.single_row_matmul
 PREFILL_KERNELS = ("xla", "mosaic")  # the MLPs' first GEMM + activation of many rows: XLA or prefill_kernels
 SIBLING_PROJECTIONS = ("auto", "xla", "separate")  # q/k/v and gate/up on one multi-row input: layers.sibling_inputs
+VISION_QKV = ("one_gemm", "v_apart")  # the ViT attention's qkv projection: vision.VisionAttention
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
 
@@ -117,6 +118,11 @@ class Qwen2VLConfig:
   # frames/s, 7B batch 64 none, first call +32-49 s (session 44; ~20 s of it per-layer lowering, once per shape
   # since session 45, untimed on a GPU: benchmarks/RESULTS.md).
   prefill_kernels: str = "xla"
+  # The ViT attention's qkv projection: "one_gemm" (one (E, 3E) GEMM; cuDNN's dense v operand is then a copy out
+  # of its product) or "v_apart" (q|k and v as two GEMMs on distinct inputs, layers.sibling_inputs' "separate":
+  # v needs no copy; same values). A LoRA-adapted qkv keeps one GEMM. Measured in benchmarks/prefill_forms.py
+  # --parts vit_attention and latency.py --vision-qkv.
+  vision_qkv: str = "one_gemm"
 
   def __post_init__(self):
     as_jnp_dtype(self.dtype)
@@ -131,6 +137,8 @@ class Qwen2VLConfig:
       raise ValueError(f"prefill_kernels={self.prefill_kernels!r}; expected one of {PREFILL_KERNELS}")
     if self.prefill_kernels == "mosaic" and self.dtype == "float32":
       raise ValueError("prefill_kernels='mosaic' needs a bfloat16 or float16 compute dtype (wgmma); got 'float32'")
+    if self.vision_qkv not in VISION_QKV:
+      raise ValueError(f"vision_qkv={self.vision_qkv!r}; expected one of {VISION_QKV}")
     if self.decode_kernels not in DECODE_KERNELS:
       raise ValueError(f"decode_kernels={self.decode_kernels!r}; expected one of {DECODE_KERNELS}")
     if self.attention == "cudnn" and self.dtype == "float32":

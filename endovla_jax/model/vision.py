@@ -17,7 +17,7 @@ from flax import nnx
 
 from endovla_jax.model import prefill_kernels
 from endovla_jax.model.config import VisionConfig
-from endovla_jax.model.layers import LayerNorm, Linear, dot_product_attention
+from endovla_jax.model.layers import LayerNorm, Linear, dot_product_attention, sibling_inputs
 from endovla_jax.model.rope import apply_rotary, vision_cos_sin
 from endovla_jax.sharding import constrain
 
@@ -30,9 +30,11 @@ def quick_gelu(x: Array) -> Array:
 
 class VisionAttention(nnx.Module):
 
-  def __init__(self, cfg: VisionConfig, *, dtype, param_dtype, rngs: nnx.Rngs, attention: str = "xla"):
+  def __init__(self, cfg: VisionConfig, *, dtype, param_dtype, rngs: nnx.Rngs, attention: str = "xla",
+               qkv_form: str = "one_gemm"):
     d = cfg.embed_dim
     self.attention = attention
+    self.qkv_form = qkv_form  # Qwen2VLConfig.vision_qkv
     self.num_heads = cfg.num_heads
     self.qkv = Linear(d, 3 * d, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
     self.proj = Linear(d, d, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
@@ -40,8 +42,7 @@ class VisionAttention(nnx.Module):
   def __call__(self, x_nd: Array, cos_nk: Array, sin_nk: Array, allowed_nn: Array) -> Array:
     """Leading axes of x (none, or images) are batch axes; allowed_nn masks keys per query."""
     *lead, n, d = x_nd.shape
-    qkv = self.qkv(x_nd).reshape(*lead, n, 3, self.num_heads, d // self.num_heads)
-    q_nhk, k_nhk, v_nhk = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]
+    q_nhk, k_nhk, v_nhk = self._qkv(x_nd)
     # Rotary in fp32 as transformers' apply_rotary_pos_emb_vision, then back to the compute dtype.
     q_nhk = apply_rotary(q_nhk.astype(jnp.float32), cos_nk, sin_nk).astype(x_nd.dtype)
     k_nhk = apply_rotary(k_nhk.astype(jnp.float32), cos_nk, sin_nk).astype(x_nd.dtype)
@@ -56,6 +57,21 @@ class VisionAttention(nnx.Module):
       probs = jax.nn.softmax(scores, axis=-1).astype(x_nd.dtype)
       out_nhk = jnp.einsum("...hnm,...mhk->...nhk", probs, v_nhk)
     return self.proj(out_nhk.reshape(*lead, n, d))
+
+  def _qkv(self, x_nd: Array) -> tuple[Array, Array, Array]:
+    *lead, n, d = x_nd.shape
+    heads = (self.num_heads, d // self.num_heads)
+    lora = self.qkv.lora is not None and self.qkv.lora.enabled
+    if self.qkv_form == "one_gemm" or lora:  # an adapter's dropout acts on the one input: keep one GEMM
+      qkv = self.qkv(x_nd).reshape(*lead, n, 3, *heads)
+      return qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]
+    # v_apart: v as its own GEMM's output is already the dense operand cuDNN takes (no copy out of a (N, 3E)
+    # product); distinct inputs keep XLA from merging the two GEMMs back into one.
+    x_qk, x_v = sibling_inputs(x_nd.astype(self.qkv.dtype), 2, "separate")
+    w, b = self.qkv.kernel[...].astype(self.qkv.dtype), self.qkv.bias[...].astype(self.qkv.dtype)
+    qk = (x_qk @ w[:, :2 * d] + b[:2 * d]).reshape(*lead, n, 2, *heads)
+    v = (x_v @ w[:, 2 * d:] + b[2 * d:]).reshape(*lead, n, *heads)
+    return qk[..., 0, :, :], qk[..., 1, :, :], v
 
 
 class VisionMlp(nnx.Module):
@@ -75,10 +91,11 @@ class VisionMlp(nnx.Module):
 class VisionBlock(nnx.Module):
 
   def __init__(self, cfg: VisionConfig, *, dtype, param_dtype, rngs: nnx.Rngs, attention: str = "xla",
-               mlp_kernels: str = "xla"):
+               mlp_kernels: str = "xla", qkv_form: str = "one_gemm"):
     self.norm1 = LayerNorm(cfg.embed_dim, eps=cfg.layer_norm_eps, param_dtype=param_dtype)
     self.norm2 = LayerNorm(cfg.embed_dim, eps=cfg.layer_norm_eps, param_dtype=param_dtype)
-    self.attn = VisionAttention(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=attention)
+    self.attn = VisionAttention(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=attention,
+                                qkv_form=qkv_form)
     self.mlp = VisionMlp(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, kernels=mlp_kernels)
 
   def __call__(self, x_nd: Array, cos_nk: Array, sin_nk: Array, allowed_nn: Array) -> Array:
@@ -106,14 +123,14 @@ class VisionTower(nnx.Module):
   """pixel patches, packed (N, 1176) or stacked (I, P, 1176) -> merged visual tokens (N / 4, out_hidden_size)."""
 
   def __init__(self, cfg: VisionConfig, *, dtype=jnp.float32, param_dtype=jnp.float32, rngs: nnx.Rngs,
-               attention: str = "xla", mlp_kernels: str = "xla"):
+               attention: str = "xla", mlp_kernels: str = "xla", qkv_form: str = "one_gemm"):
     self.cfg = cfg
     self.dtype = dtype
     # Conv3d with stride == kernel over one patch is a matmul with the (embed, C*T*P*P) reshaped weight.
     self.patch_embed = Linear(cfg.patch_dim, cfg.embed_dim, use_bias=False, dtype=dtype, param_dtype=param_dtype,
                               rngs=rngs)
     self.blocks = nnx.List([VisionBlock(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=attention,
-                                        mlp_kernels=mlp_kernels) for _ in range(cfg.depth)])
+                                        mlp_kernels=mlp_kernels, qkv_form=qkv_form) for _ in range(cfg.depth)])
     self.merger = PatchMerger(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
 
   def features(self, pixel_values_np: Array, pos_hw_n2: Array, segment_n: Array) -> Array:
