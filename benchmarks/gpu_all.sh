@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|24  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|25  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -283,7 +283,13 @@ pallas_attention+block,pallas_attention+block+rows1 --out /tmp/rows_trace
     run latency_vision_qkv 280 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 3 --cases 64x20,1x6 --prefill-kernels mosaic --vision-qkv one_gemm,v_apart \
       --tokenizer "$tok" ;;
-  *) echo "part must be 1 to 24"; exit 2 ;;
+  25)
+    # Needs no .whl (~200 s). Session 47's Sampler(vision_call="ahead"): the vision tower as its own call with its
+    # own weights, so the decoder's call (the other ~60% of the arrays) is dispatched while the tower runs; the
+    # device idled ~2.2-3.5 ms a batch-1 call before its first kernel (session 38). Batch 1 (ViT rows < MIN_ROWS).
+    run latency_vision_call 260 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 5 --cases 1x20,1x6 --vision-call joint,ahead --tokenizer "$tok" ;;
+  *) echo "part must be 1 to 25"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

@@ -182,6 +182,35 @@ def test_packed_weights_sample_the_same(model, processor):
     sampling.Sampler(model, config, pack_weights="some")
 
 
+def test_vision_call_ahead_samples_the_same(model, processor):
+  """`Sampler(vision_call="ahead")` runs the vision tower as a call of its own with the tower's weights only (the
+  decoder's call gets the rest): same tokens and log-probs as the one call, for images of different sizes
+  (packed), of one size (stacked), and text alone; `state=` still runs the one call."""
+  config = sampling.SamplingConfig(max_new_tokens=5, temperature=1.0, exit_check_interval=0)
+  rs = np.random.RandomState(2)
+  same_size = processor.collate([processor.encode([rs.randint(0, 256, (56, 84, 3), dtype=np.uint8)], text)
+                                 for text in INSTRUCTIONS[:2]], padding_side="left")
+  batches = [model_batch(c, model.cfg) for c in (_image_prompts(processor), same_size)]
+  batches.append(model_batch(_text_prompts(processor, INSTRUCTIONS[:2]), model.cfg))
+  assert batches[0]["pixel_values_np"].ndim == 2 and batches[1]["pixel_values_np"].ndim == 3  # packed, stacked
+  n_vision = len(jax.tree.leaves(nnx.state(model.visual)))
+  n_leaves = len(jax.tree.leaves(nnx.state(model)))
+  for pack in ("none", "vectors"):
+    joint = sampling.Sampler(model, config, pack_weights=pack)
+    ahead = sampling.Sampler(model, config, pack_weights=pack, vision_call="ahead")
+    if pack == "none":  # each call gets its own part of the weights
+      assert len(ahead._vision[1]) == n_vision and len(ahead._bound[1]) == n_leaves - n_vision
+    for batch in batches:
+      want, got = jax.device_get(joint(batch, jax.random.key(5))), jax.device_get(ahead(batch, jax.random.key(5)))
+      np.testing.assert_array_equal(got.tokens_bn, want.tokens_bn)
+      np.testing.assert_allclose(got.logprobs_bn, want.logprobs_bn, atol=1e-6)
+  state = jax.tree.map(lambda x: x * 0.5 if jnp.issubdtype(x.dtype, jnp.floating) else x, nnx.state(model))
+  np.testing.assert_array_equal(np.asarray(ahead(batches[0], jax.random.key(5), state=state).logprobs_bn),
+                                np.asarray(joint(batches[0], jax.random.key(5), state=state).logprobs_bn))
+  with pytest.raises(ValueError, match="vision_call='later'"):
+    sampling.Sampler(model, config, vision_call="later")
+
+
 def test_single_row_matmul_forms_agree():
   rng = np.random.default_rng(0)
   w = jnp.asarray(rng.standard_normal((48, 24)), jnp.float32)

@@ -306,10 +306,14 @@ class Sampler:
   plan: on an H200, 2B batch 1 went from 25.9 to 27.3 frames/s at 20 tokens and from 54.4 to 58.6 at 6 (host
   dispatch 4.9 -> 2.4-3.5 ms), batch 64 unchanged (219 / 217); `"all"` runs the prefill ~2 ms slower
   (benchmarks/RESULTS.md, session 38).
+
+  `vision_call` (one device): `"joint"` runs the vision tower inside the one call; `"ahead"` runs it as a jitted
+  call of its own, dispatched first with the tower's weights only, so the host dispatches the decoder's call (the
+  other weights) while the device runs the tower: the device starts on a frame sooner (same values).
   """
 
   def __init__(self, model: nnx.Module | tuple[nnx.GraphDef, nnx.State], config: SamplingConfig,
-               plan: sharding.ShardingPlan | None = None, *, pack_weights: str = "auto"):
+               plan: sharding.ShardingPlan | None = None, *, pack_weights: str = "auto", vision_call: str = "joint"):
     graphdef, state = model if isinstance(model, tuple) else nnx.split(model)
     self.graphdef, self.config, self.plan = graphdef, config, plan
     if plan is not None:
@@ -318,17 +322,37 @@ class Sampler:
     switches = decode_kernels.switch_state()  # the fused kernels' trace-time switches: one jit per setting
     self._fn = _generate_fn(graphdef, self._treedef, config, plan, None, switches)
     self._bound = (self._fn, leaves)  # what a call without `state=` runs: the function and its weights
+    self._vision = None  # with vision_call="ahead": the tower's function and weights
     if pack_weights not in PACK_WEIGHTS:
       raise ValueError(f"Sampler: pack_weights={pack_weights!r}, expected one of {PACK_WEIGHTS}")
+    if vision_call not in VISION_CALLS:
+      raise ValueError(f"Sampler: vision_call={vision_call!r}, expected one of {VISION_CALLS}")
     if pack_weights == "auto":
       pack_weights = "vectors" if plan is None else "none"
-    self.pack_weights = pack_weights  # the form in use ("auto" resolved)
-    if pack_weights != "none":
-      if plan is not None:
-        raise ValueError("Sampler: pack_weights is for one device (the stacks would need their own shardings)")
-      stacks, packing = pack_leaves(leaves, max_ndim=1 if pack_weights == "vectors" else None)
+    self.pack_weights, self.vision_call = pack_weights, vision_call  # the forms in use ("auto" resolved)
+    if plan is not None and (pack_weights != "none" or vision_call != "joint"):
+      raise ValueError("Sampler: pack_weights and vision_call='ahead' are for one device (the stacks and the "
+                       "split calls would need their own shardings)")
+    if pack_weights == "none" and vision_call == "joint":
+      return
+    max_ndim = 1 if pack_weights == "vectors" else None
+    pack = lambda leaves: pack_leaves(leaves, max_ndim) if pack_weights != "none" else (leaves, None)  # noqa: E731
+    if vision_call == "joint":
+      stacks, packing = pack(leaves)
       # The sampler holds the stacks only (the caller's model keeps its own copy of the weights).
       self._bound = (_generate_fn(graphdef, self._treedef, config, None, packing, switches), stacks)
+      return
+    (vision_leaves, vision_treedef), (rest_leaves, rest_treedef) = (
+        jax.tree.flatten(part) for part in nnx.split_state(state, nnx.PathContains("visual"), ...))
+    # Each call's model: its own part of the state as arrays, the other part as shapes only.
+    def abstract(treedef, leaves):
+      return treedef, tuple(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves)
+
+    stacks, packing = pack(vision_leaves)
+    self._vision = (_vision_fn(graphdef, vision_treedef, packing, abstract(rest_treedef, rest_leaves)), stacks)
+    stacks, packing = pack(rest_leaves)
+    self._bound = (_generate_fn(graphdef, rest_treedef, config, None, packing, switches,
+                                abstract(vision_treedef, vision_leaves)), stacks)
 
   @property
   def jitted(self):
@@ -345,12 +369,16 @@ class Sampler:
     optionally the host `image_grid_thw`; other keys are ignored. Host (numpy) masks are checked for left padding.
     """
     fn, leaves = self._bound
-    if state is not None:  # new weights run unpacked: stacking them on every call would copy them all
+    arrays, n_images = _device_arrays(batch, self.plan), uniform_image_count(batch)
+    if state is not None:  # new weights run unpacked (and joint): stacking them on every call would copy them all
       fn, (leaves, treedef) = self._fn, jax.tree.flatten(state)
       if treedef != self._treedef:
         raise ValueError("Sampler: `state` does not have the structure of the model the sampler was built with")
-    return fn(leaves, _device_arrays(batch, self.plan), key, constraint, uniform_image_count(batch),
-              is_unpadded(batch))
+    elif self._vision is not None and "pixel_values_np" in arrays:
+      vision_fn, vision_leaves = self._vision
+      images = {k: arrays.pop(k) for k in _VISION_KEYS}
+      arrays["image_embeds_md"] = vision_fn(vision_leaves, images, n_images)  # dispatched, not awaited
+    return fn(leaves, arrays, key, constraint, n_images, is_unpadded(batch))
 
 
 def generate(model: nnx.Module | tuple[nnx.GraphDef, nnx.State], batch: dict[str, Any], key: Array,
@@ -442,6 +470,8 @@ def model_logprobs(model, hidden_bnd: Array, tokens_bn: Array, steps_used: Array
 
 
 PACK_WEIGHTS = ("auto", "none", "vectors", "all")  # Sampler(pack_weights=...)
+VISION_CALLS = ("joint", "ahead")  # Sampler(vision_call=...)
+_VISION_KEYS = ("pixel_values_np", "image_pos_hw_n2", "image_segment_n")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -473,18 +503,42 @@ def unpack_leaves(stacks: Sequence[Array], packing: Packing) -> list[Array]:
   return [stacks[s] if r < 0 else stacks[s][r] for s, r in zip(packing.stack_i, packing.row_i)]
 
 
+def _merged(graphdef: nnx.GraphDef, treedef: Any, leaves: Sequence[Array], packing: Packing | None,
+            absent: tuple | None) -> nnx.Module:
+  """The model inside a jit from its (packed) weight leaves; `absent` = (treedef, abstract leaves) of the part of
+  the state this call does not get (`Sampler(vision_call="ahead")`): shapes only, never read."""
+  if packing is not None:
+    leaves = unpack_leaves(leaves, packing)
+  states = [jax.tree.unflatten(treedef, leaves)]
+  if absent is not None:
+    states.append(jax.tree.unflatten(absent[0], absent[1]))
+  model = nnx.merge(graphdef, *states)
+  model.eval()  # LoRA dropout off: sampling is inference (the merged copy is local to this trace)
+  return model
+
+
+@functools.cache
+def _vision_fn(graphdef: nnx.GraphDef, treedef: Any, packing: Packing | None, absent: tuple):
+  """The jitted vision tower (`Sampler(vision_call="ahead")`): its weights and the batch's patches -> (M, D)."""
+
+  def run(leaves, images, n_images):
+    return encode_images(_merged(graphdef, treedef, leaves, packing, absent), images, n_images)
+
+  return jax.jit(run, static_argnums=2)
+
+
 @functools.cache
 def _generate_fn(graphdef: nnx.GraphDef, treedef: Any, config: SamplingConfig,
-                 plan: sharding.ShardingPlan | None = None, packing: Packing | None = None, switches: tuple = ()):
+                 plan: sharding.ShardingPlan | None = None, packing: Packing | None = None, switches: tuple = (),
+                 absent: tuple | None = None):
   """The jitted prefill + decode for one model graph and sampling config (jit specialises on shapes). With a
-  `Packing` the weights come as `pack_leaves`' stacks. `switches` (`decode_kernels.switch_state()` when the
-  Sampler was made) only keys the cache: a step traced under other switches is another function."""
+  `Packing` the weights come as `pack_leaves`' stacks; with `absent` (the vision tower's abstract state) they
+  lack the tower's, whose output then comes as `arrays["image_embeds_md"]`. `switches`
+  (`decode_kernels.switch_state()` when the Sampler was made) only keys the cache: a step traced under other
+  switches is another function."""
 
   def run(leaves, arrays, key, constraint, n_images, unpadded):
-    if packing is not None:
-      leaves = unpack_leaves(leaves, packing)
-    model = nnx.merge(graphdef, jax.tree.unflatten(treedef, leaves))
-    model.eval()  # LoRA dropout off: sampling is inference (the merged copy is local to this trace)
+    model = _merged(graphdef, treedef, leaves, packing, absent)
     cfg = model.cfg
     ids_bt, mask_bt = arrays["input_ids_bt"].astype(jnp.int32), arrays["attention_mask_bt"].astype(jnp.int32)
     b, t = ids_bt.shape
@@ -496,7 +550,9 @@ def _generate_fn(graphdef: nnx.GraphDef, treedef: Any, config: SamplingConfig,
     if model.language_model.decode_kernels_in_use() != "xla" and b == 1:
       slots = decode_kernels.cache_length(slots)  # whole attention chunks; the extra slots stay invalid
     cache = init_cache(cfg.text, b, slots, dtype=cfg.compute_dtype, rope_delta_b=delta_b)
-    image_embeds_md = encode_images(model, arrays, n_images) if "pixel_values_np" in arrays else None
+    image_embeds_md = arrays.get("image_embeds_md")
+    if "pixel_values_np" in arrays:
+      image_embeds_md = encode_images(model, arrays, n_images)
     x_btd = model.embed(ids_bt, image_embeds_md)
     hidden_btd, cache = model.decode(x_btd, mask_bt, pos_3bt, kv_cache=cache, cache_index=0, unpadded=unpadded)
     ones_b1 = jnp.ones((b, 1), jnp.int32)
