@@ -48,17 +48,19 @@ class Policy:
 
   def __init__(self, model: Qwen2VL, processor: proc.Processor, *, sampling: SamplingConfig = DEFAULT_SAMPLING,
                constrained: bool = True, pad_to_multiple: int = 64, seed: int = 0,
-               plan: ShardingPlan | None = None):
+               plan: ShardingPlan | None = None, vision_call: str = "joint"):
     """`pad_to_multiple`: prompts are left-padded to a multiple of this many tokens, so the three prompt
     types (and target names) share compiled samplers; 1 = no padding, so the prefill takes the sampler's
     causal-only form (one compile per prompt; +2-3% frames/s at batch 64 on an H100, nothing measurable at batch 1:
     benchmarks/RESULTS.md, session 43). `plan`: a device mesh over which the
-    frames' rows are split (`endovla_jax.sharding`; the weights are placed by its rules)."""
+    frames' rows are split (`endovla_jax.sharding`; the weights are placed by its rules). `vision_call` (one
+    device): `Sampler(vision_call=...)`, "ahead" = the vision tower dispatched as a call of its own, so the
+    decoder's call is dispatched while it runs (same actions)."""
     self.cfg = model.cfg
     self.model = model
     self.pad_to_multiple = pad_to_multiple
     self.processor = processor
-    self.sampler = Sampler(model, sampling, plan=plan)
+    self.sampler = Sampler(model, sampling, plan=plan, vision_call=vision_call)
     self.grammar = (grammar.build_grammar(processor.tokenizer, vocab_size=self.cfg.text.vocab_size,
                                           stop_ids=self.cfg.eos_token_ids) if constrained else None)
     self._key = jax.random.key(seed)

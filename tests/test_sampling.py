@@ -494,6 +494,11 @@ def test_policy_act(checkpoint):
       assert tuple(res.action[r]) == parsed.action
       if res.bbox is not None:
         assert tuple(res.bbox[r]) == parsed.bbox
+  ahead = Policy.from_pretrained(checkpoint[0], pad_to_multiple=256, vision_call="ahead")
+  assert ahead.sampler.vision_call == "ahead"
+  want, got = policy.act(frames, "ib", "sphere polyp"), ahead.act(frames, "ib", "sphere polyp")  # grammar on
+  assert got.text == want.text and (got.action == want.action).all()
+  np.testing.assert_allclose(got.confidence, want.confidence, rtol=1e-5)
   with pytest.raises(ValueError, match="prompt type"):
     policy.act(frames, "ix", "sphere polyp")
   with pytest.raises(TypeError, match="uint8"):
