@@ -335,19 +335,20 @@ class Sampler:
                        "split calls would need their own shardings)")
     if pack_weights == "none" and vision_call == "joint":
       return
-    max_ndim = 1 if pack_weights == "vectors" else None
-    pack = lambda leaves: pack_leaves(leaves, max_ndim) if pack_weights != "none" else (leaves, None)  # noqa: E731
+
+    def pack(leaves):  # the sampler holds the stacks only (the caller's model keeps its own copy of the weights)
+      return (leaves, None) if pack_weights == "none" else pack_leaves(leaves, 1 if pack_weights == "vectors" else None)
+
     if vision_call == "joint":
       stacks, packing = pack(leaves)
-      # The sampler holds the stacks only (the caller's model keeps its own copy of the weights).
       self._bound = (_generate_fn(graphdef, self._treedef, config, None, packing, switches), stacks)
       return
-    (vision_leaves, vision_treedef), (rest_leaves, rest_treedef) = (
-        jax.tree.flatten(part) for part in nnx.split_state(state, nnx.PathContains("visual"), ...))
-    # Each call's model: its own part of the state as arrays, the other part as shapes only.
-    def abstract(treedef, leaves):
+
+    def abstract(treedef, leaves):  # each call's model: its own part of the state as arrays, the other as shapes
       return treedef, tuple(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves)
 
+    (vision_leaves, vision_treedef), (rest_leaves, rest_treedef) = (
+        jax.tree.flatten(part) for part in nnx.split_state(state, nnx.PathContains("visual"), ...))
     stacks, packing = pack(vision_leaves)
     self._vision = (_vision_fn(graphdef, vision_treedef, packing, abstract(rest_treedef, rest_leaves)), stacks)
     stacks, packing = pack(rest_leaves)
