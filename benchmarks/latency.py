@@ -462,8 +462,8 @@ def main(argv: list[str] | None = None) -> None:
   print(f"\n### Policy latency on {name} (random weights, bf16 unless --tiny, greedy, exactly N new tokens"
         f"{'; XLA_FLAGS=' + flags if flags else ''})\n")
   print("| model | attention | exit check | single-row matmul | decode kernels | packed weights | sibling projections "
-        "| prompt pad to | prefill | prefill kernels | vision qkv | vision call | batch | new tokens | JAX frames/s | JAX ms | floor frames/s "
-        "| JAX / floor | torch frames/s | JAX / torch |")
+        "| prompt pad to | prefill | prefill kernels | vision qkv | vision call | batch | new tokens | JAX frames/s "
+        "| JAX ms | floor frames/s | JAX / floor | torch frames/s | JAX / torch |")
   print("|---|---|---:|---|---|---|---|---:|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
   for size, case, variant, r in sorted(rows, key=lambda x: (x[0], x[1].batch, -x[1].new_tokens)):
     fps = case.batch / r["jax"]
@@ -471,7 +471,8 @@ def main(argv: list[str] | None = None) -> None:
     tfps = case.batch / r["torch"] if "torch" in r else None
     print(f"| {size} | {variant.attention} | {variant.interval} | {variant.single_row} | {variant.decode_kernels} | "
           f"{variant.pack_weights} | {variant.siblings} | {variant.pad} | {variant.prefill} | "
-          f"{variant.prefill_kernels} | {variant.vision_qkv} | {variant.vision_call} | {case.batch} | {case.new_tokens} | {fps:.1f} | "
+          f"{variant.prefill_kernels} | {variant.vision_qkv} | {variant.vision_call} | {case.batch} | "
+          f"{case.new_tokens} | {fps:.1f} | "
           f"{r['jax'] * 1e3:.1f} | {floor_fps:.1f} | {fps / floor_fps:.2f} | "
           f"{'-' if tfps is None else f'{tfps:.2f}'} | {'-' if tfps is None else f'{fps / tfps:.1f}x'} |")
 

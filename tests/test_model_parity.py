@@ -99,28 +99,32 @@ def _assert_close(ours, ref, where=None):
   assert diff.max() <= 1e-4 * scale
 
 
-def test_vision_tower(models):
-  hf, model, _ = models
+@pytest.fixture(scope="module")
+def vision_reference(models):
+  """The packed patches of `_batch`, their position inputs, and transformers' vision tower output on them."""
+  hf = models[0]
   _, _, pixels = _batch("left")
   with torch.no_grad():
     ref = hf.model.visual(torch.tensor(pixels), grid_thw=torch.tensor(GRIDS))
-  inputs = image_inputs(GRIDS)
+  return pixels, image_inputs(GRIDS), ref
+
+
+def test_vision_tower(models, vision_reference):
+  _, model, _ = models
+  pixels, inputs, ref = vision_reference
   features = model.visual.features(jnp.asarray(pixels), inputs["image_pos_hw_n2"], inputs["image_segment_n"])
   _assert_close(features, ref.last_hidden_state.numpy())
   merged = model.encode_images(jnp.asarray(pixels), inputs["image_pos_hw_n2"], inputs["image_segment_n"])
   _assert_close(merged, ref.pooler_output.numpy())
 
 
-def test_vision_qkv_v_apart_matches_transformers_and_keeps_lora(models):
+def test_vision_qkv_v_apart_matches_transformers_and_keeps_lora(models, vision_reference):
   """`vision_qkv="v_apart"` (q|k and v as two GEMMs) gives transformers' features, packed and stacked; with a
   LoRA adapter on qkv it keeps the one-GEMM form, adapter included."""
-  hf, model, cfg = models
+  _, model, cfg = models
   apart = nnx.merge(graph_def(cfg.replace(vision_qkv="v_apart")), nnx.state(model))
   assert {b.attn.qkv_form for b in apart.visual.blocks} == {"v_apart"}
-  _, _, pixels = _batch("left")
-  with torch.no_grad():
-    ref = hf.model.visual(torch.tensor(pixels), grid_thw=torch.tensor(GRIDS))
-  inputs = image_inputs(GRIDS)
+  pixels, inputs, ref = vision_reference
   features = apart.visual.features(jnp.asarray(pixels), inputs["image_pos_hw_n2"], inputs["image_segment_n"])
   _assert_close(features, ref.last_hidden_state.numpy())
   grids = np.array([[1, 4, 6], [1, 4, 6]])
