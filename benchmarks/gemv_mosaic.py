@@ -9,7 +9,9 @@ columns are its M), and x^T, zero-padded to 64 columns (the narrowest B that Mos
 Each program owns tile_n output columns and pipelines its K steps (`plgpu.emit_pipeline`, `stages` in flight);
 "swiglu" reads gate and up tiles into two accumulators and writes silu(gate) * up.
 
-Each form is timed over `--layers` distinct weights per call (more than the 50 MB L2 holds, as in the step), in
+Each form is timed over `--layers` distinct weights per call (more than the 50 MB L2 holds, as in the step), run
+`--passes` times in the call (one pass, session 48's first run, timed XLA at ~70 us a GEMV, ~17% of the HBM peak
+against ~69% in the decode step: too few GEMVs to hide a call's fixed cost), in
 us per GEMV and share of the HBM peak, and compared with XLA's `x @ W` (max abs difference). Mosaic GPU's
 interpreter cannot run a transposed wgmma operand (jax 0.10), so off a GPU `--lower-only` only checks that every
 config lowers for CUDA.
@@ -98,10 +100,10 @@ def xla_form(x_rk, w_kn, up_kn=None):
   return (jax.nn.silu((x_rk @ w_kn).astype(jnp.float32)) * (x_rk @ up_kn).astype(jnp.float32)).astype(x_rk.dtype)
 
 
-def over_layers(fn, x_rk, layers):
-  """fn over each layer's weights in turn (separate arrays: a slice of one stacked array would be copied out for
-  the custom call); the output's row means feed the next input, so no call is skipped."""
-  for ws in layers:
+def over_layers(fn, passes, x_rk, layers):
+  """fn over each layer's weights in turn, `passes` times (separate arrays: a slice of one stacked array would be
+  copied out for the custom call); the output's row means feed the next input, so no call is skipped."""
+  for ws in layers * passes:
     y = fn(x_rk, *ws)
     x_rk = x_rk + jnp.mean(y.astype(jnp.float32), axis=-1, keepdims=True).astype(x_rk.dtype)
   return x_rk
@@ -118,6 +120,7 @@ def main(argv=None) -> None:
   p.add_argument("--down-splits", default="1,7,14",
                  help="K splits for down (dividing its 140 steps of 64: 1536 columns are few programs unsplit)")
   p.add_argument("--layers", type=int, default=8, help="distinct weights per timed call (> L2 in all)")
+  p.add_argument("--passes", type=int, default=8, help="passes over the layers per timed call")
   p.add_argument("--repeats", type=int, default=10)
   p.add_argument("--lower-only", action="store_true", help="only lower every config for CUDA (any machine)")
   args = p.parse_args(argv)
@@ -146,7 +149,7 @@ def main(argv=None) -> None:
   peak = next((v for key, v in HBM_TB_S.items() if key in kind), None)
   print(f"device: {kind}")
   rows = []
-  keys = iter(jax.random.split(jax.random.key(0), 16))
+  keys = iter(jax.random.split(jax.random.key(0), 2 * (1 + args.layers)))
   for name, (k, n, swiglu) in parts.items():
     x = jax.random.normal(next(keys), (args.rows, k), bf16)
     layers = [tuple((jax.random.normal(key, (k, n), jnp.float32) * k ** -0.5).astype(bf16)
@@ -159,8 +162,8 @@ def main(argv=None) -> None:
     for label, fn in forms:
       try:
         out = np.asarray(jax.jit(fn)(x, *layers[0]), np.float32)
-        timed = jax.jit(functools.partial(over_layers, fn))
-        sec = median_seconds(lambda: timed(x, layers), args.repeats) / args.layers
+        timed = jax.jit(functools.partial(over_layers, fn, args.passes))
+        sec = median_seconds(lambda: timed(x, layers), args.repeats) / (args.layers * args.passes)
       except Exception as e:  # noqa: BLE001
         rows.append((name, label, None, None, f"{type(e).__name__}: {str(e)[:60]}"))
         continue

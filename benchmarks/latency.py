@@ -74,7 +74,7 @@ class Variant:
                               # prompt has no padding and prefills over the cache with the mask (not causal-only)
   prefill_kernels: str = "xla"  # Qwen2VLConfig.prefill_kernels: each MLP's first GEMM + activation as one kernel
   vision_qkv: str = "one_gemm"  # Qwen2VLConfig.vision_qkv: the ViT's qkv as one GEMM, or q|k and v apart
-  vision_call: str = "joint"  # Sampler(vision_call=...): the vision tower in the one call, or dispatched ahead
+  vision_call: str = "auto"  # Sampler(vision_call=...): the vision tower in the one call, or dispatched ahead
 
   def __str__(self) -> str:
     packed = "" if self.pack_weights == "auto" else f"/packed-{self.pack_weights}"
@@ -83,7 +83,7 @@ class Variant:
     prefill = "" if self.prefill == "auto" else f"/prefill-{self.prefill}"
     prefill += "" if self.prefill_kernels == "xla" else f"/prefill-kernels-{self.prefill_kernels}"
     prefill += "" if self.vision_qkv == "one_gemm" else f"/vision-qkv-{self.vision_qkv}"
-    prefill += "" if self.vision_call == "joint" else f"/vision-{self.vision_call}"
+    prefill += "" if self.vision_call == "auto" else f"/vision-{self.vision_call}"
     return (f"{self.attention}/exit{self.interval}/{self.single_row}/{self.decode_kernels}{packed}{siblings}{pad}"
             f"{prefill}")
 
@@ -183,7 +183,7 @@ def device_batch(batch_np: dict, masked_prefill: bool = False) -> dict:
 
 
 def time_jax(model, cfg, batch_np: dict, case: Case, repeats: int,
-             interval: int, pack_weights: str = "auto", prefill: str = "auto", vision_call: str = "joint"
+             interval: int, pack_weights: str = "auto", prefill: str = "auto", vision_call: str = "auto"
              ) -> tuple[float, float, float, np.ndarray]:
   """(median seconds per generate call, first-call seconds incl. compile, host seconds until the call returns,
   the log-probs of the first generated tokens (B,), to compare variants)."""
@@ -345,7 +345,7 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--vision-qkv", default=model_config.Qwen2VLConfig.vision_qkv,
                   help="comma list of Qwen2VLConfig.vision_qkv: one_gemm, v_apart (the ViT's q|k and v as two GEMMs: "
                        "cuDNN's v operand needs no copy)")
-  ap.add_argument("--vision-call", default="joint",
+  ap.add_argument("--vision-call", default="auto",
                   help=f"comma list of Sampler(vision_call=...): {', '.join(sampling.VISION_CALLS)} (the vision tower "
                        "as a call of its own, dispatched ahead of the decoder's)")
   ap.add_argument("--prefill-bias", choices=("smem", "gmem"), default=None,

@@ -48,14 +48,14 @@ class Policy:
 
   def __init__(self, model: Qwen2VL, processor: proc.Processor, *, sampling: SamplingConfig = DEFAULT_SAMPLING,
                constrained: bool = True, pad_to_multiple: int = 64, seed: int = 0,
-               plan: ShardingPlan | None = None, vision_call: str = "joint"):
+               plan: ShardingPlan | None = None, vision_call: str = "auto"):
     """`pad_to_multiple`: prompts are left-padded to a multiple of this many tokens, so the three prompt
     types (and target names) share compiled samplers; 1 = no padding, so the prefill takes the sampler's
     causal-only form (one compile per prompt; +2-3% frames/s at batch 64 on an H100, nothing measurable at batch 1:
     benchmarks/RESULTS.md, session 43). `plan`: a device mesh over which the
-    frames' rows are split (`endovla_jax.sharding`; the weights are placed by its rules). `vision_call` (one
-    device): `Sampler(vision_call=...)`, "ahead" = the vision tower dispatched as a call of its own, so the
-    decoder's call is dispatched while it runs (same actions)."""
+    frames' rows are split (`endovla_jax.sharding`; the weights are placed by its rules). `vision_call`:
+    `Sampler(vision_call=...)`; its default "auto" is "ahead" on one device: the vision tower dispatched as a call
+    of its own, so the decoder's call is dispatched while it runs (same actions)."""
     self.cfg = model.cfg
     self.model = model
     self.pad_to_multiple = pad_to_multiple

@@ -162,7 +162,7 @@ def test_packed_weights_sample_the_same(model, processor):
   stacks: same tokens and log-probs as unpacked, new `state=` still taken (unpacked)."""
   config = sampling.SamplingConfig(max_new_tokens=6, temperature=1.0, exit_check_interval=0)
   batch = model_batch(_image_prompts(processor), model.cfg)
-  plain, packed, default = (sampling.Sampler(model, config, **kw)
+  plain, packed, default = (sampling.Sampler(model, config, vision_call="joint", **kw)  # one call: all weights
                             for kw in (dict(pack_weights="none"), dict(pack_weights="all"), {}))
   n_leaves = len(jax.tree.leaves(nnx.state(model)))
   assert len(plain._bound[1]) == n_leaves and plain.pack_weights == "none"
@@ -196,8 +196,10 @@ def test_vision_call_ahead_samples_the_same(model, processor):
   n_vision = len(jax.tree.leaves(nnx.state(model.visual)))
   n_leaves = len(jax.tree.leaves(nnx.state(model)))
   for pack in ("none", "vectors"):
-    joint = sampling.Sampler(model, config, pack_weights=pack)
-    ahead = sampling.Sampler(model, config, pack_weights=pack, vision_call="ahead")
+    joint = sampling.Sampler(model, config, pack_weights=pack, vision_call="joint")
+    ahead = (sampling.Sampler(model, config, pack_weights=pack, vision_call="ahead") if pack == "none"
+             else sampling.Sampler(model, config))  # the default: "auto" = "vectors" and "ahead" on one device
+    assert ahead.vision_call == "ahead" and ahead.pack_weights == pack
     if pack == "none":  # each call gets its own part of the weights
       assert len(ahead._vision[1]) == n_vision and len(ahead._bound[1]) == n_leaves - n_vision
     for batch in batches:
@@ -494,9 +496,9 @@ def test_policy_act(checkpoint):
       assert tuple(res.action[r]) == parsed.action
       if res.bbox is not None:
         assert tuple(res.bbox[r]) == parsed.bbox
-  ahead = Policy.from_pretrained(checkpoint[0], pad_to_multiple=256, vision_call="ahead")
-  assert ahead.sampler.vision_call == "ahead"
-  want, got = policy.act(frames, "ib", "sphere polyp"), ahead.act(frames, "ib", "sphere polyp")  # grammar on
+  assert policy.sampler.vision_call == "ahead"  # the default on one device
+  joint = Policy.from_pretrained(checkpoint[0], pad_to_multiple=256, vision_call="joint")
+  want, got = joint.act(frames, "ib", "sphere polyp"), policy.act(frames, "ib", "sphere polyp")  # grammar on
   assert got.text == want.text and (got.action == want.action).all()
   np.testing.assert_allclose(got.confidence, want.confidence, rtol=1e-5)
   with pytest.raises(ValueError, match="prompt type"):

@@ -307,13 +307,15 @@ class Sampler:
   dispatch 4.9 -> 2.4-3.5 ms), batch 64 unchanged (219 / 217); `"all"` runs the prefill ~2 ms slower
   (benchmarks/RESULTS.md, session 38).
 
-  `vision_call` (one device): `"joint"` runs the vision tower inside the one call; `"ahead"` runs it as a jitted
+  `vision_call`: `"joint"` runs the vision tower inside the one call; `"ahead"` (one device) runs it as a jitted
   call of its own, dispatched first with the tower's weights only, so the host dispatches the decoder's call (the
-  other weights) while the device runs the tower: the device starts on a frame sooner (same values).
+  other weights) while the device runs the tower: the device starts on a frame sooner (same values). The default
+  `"auto"` is `"ahead"` on one device and `"joint"` with a plan: on an H200, 2B batch 1 went from 27.0 to 28.3
+  frames/s at 20 tokens and from 59.4 to 64.7 at 6 (benchmarks/RESULTS.md, session 48).
   """
 
   def __init__(self, model: nnx.Module | tuple[nnx.GraphDef, nnx.State], config: SamplingConfig,
-               plan: sharding.ShardingPlan | None = None, *, pack_weights: str = "auto", vision_call: str = "joint"):
+               plan: sharding.ShardingPlan | None = None, *, pack_weights: str = "auto", vision_call: str = "auto"):
     graphdef, state = model if isinstance(model, tuple) else nnx.split(model)
     self.graphdef, self.config, self.plan = graphdef, config, plan
     if plan is not None:
@@ -329,6 +331,8 @@ class Sampler:
       raise ValueError(f"Sampler: vision_call={vision_call!r}, expected one of {VISION_CALLS}")
     if pack_weights == "auto":
       pack_weights = "vectors" if plan is None else "none"
+    if vision_call == "auto":
+      vision_call = "ahead" if plan is None else "joint"
     self.pack_weights, self.vision_call = pack_weights, vision_call  # the forms in use ("auto" resolved)
     if plan is not None and (pack_weights != "none" or vision_call != "joint"):
       raise ValueError("Sampler: pack_weights and vision_call='ahead' are for one device (the stacks and the "
@@ -471,7 +475,7 @@ def model_logprobs(model, hidden_bnd: Array, tokens_bn: Array, steps_used: Array
 
 
 PACK_WEIGHTS = ("auto", "none", "vectors", "all")  # Sampler(pack_weights=...)
-VISION_CALLS = ("joint", "ahead")  # Sampler(vision_call=...)
+VISION_CALLS = ("auto", "joint", "ahead")  # Sampler(vision_call=...)
 _VISION_KEYS = ("pixel_values_np", "image_pos_hw_n2", "image_segment_n")
 
 
