@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|25  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|26  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -36,6 +36,8 @@
 #           22: the ViT's attention sublayer alone: one qkv GEMM (v copied out for cuDNN) or q|k and v apart, and
 #               without the rotary (what fusing it into the GEMM could save at most)
 #           23: a Mosaic GPU GEMV prototype (weight tile as wgmma's transposed A) against XLA's batch-1 MLP GEMVs
+#           24: Qwen2VLConfig.vision_qkv end to end      25: Sampler(vision_call=...) at batch 1
+#           26: XLA's command buffers per sampler call: recorded, re-recorded, evicted (its VLOG), jit compiles
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -289,7 +291,12 @@ pallas_attention+block,pallas_attention+block+rows1 --out /tmp/rows_trace
     # device idled ~2.2-3.5 ms a batch-1 call before its first kernel (session 38). Batch 1 (ViT rows < MIN_ROWS).
     run latency_vision_call 260 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 5 --cases 1x20,1x6 --vision-call joint,ahead --tokenizer "$tok" ;;
-  *) echo "part must be 1 to 25"; exit 2 ;;
+  26)
+    # Needs no .whl (~200 s). Session 48's profile of 2B batch 64 had the host in command_buffer::initialize for
+    # 22.7 ms of a call with the device idle: recorded afresh (evicted?) every call, and at batch 1 too?
+    run command_buffers 400 python benchmarks/command_buffers.py --cases 1x6,64x20 --prefill-kernels mosaic \
+      --tokenizer "$tok" --timeout 190 ;;
+  *) echo "part must be 1 to 26"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14
