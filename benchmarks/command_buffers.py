@@ -6,8 +6,9 @@ idle 8.6 / 25.2 ms after the first kernels of a call while the host was in `Thun
 (created, or evicted: building any new GPU executable evicts every other executable's command buffers) and
 re-records at execute when an allocation it captured moved (`command_buffer_thunk.cc`). `XLA_FLAGS` changing the
 update mode or the captured kinds moved nothing end to end (RESULTS.md, session 48), so this counts, per call, what
-XLA logs at `TF_CPP_VMODULE=command_buffer_thunk=3`: command buffers recorded at initialize and their host time,
-re-recorded at execute, evictions; and the jit compiles (`jax.monitoring`) in the same window, one of which
+XLA logs at `TF_CPP_VMODULE=command_buffer_thunk=3`: command buffers launched (a call whose kernels are not in
+graphs launches each kernel itself: session 48's `vision_call="ahead"` held the host 12.3 ms of a 15.4 ms batch-1
+call against 3.4 of 16.8 joint), recorded at initialize and their host time, re-recorded at execute, evictions; and the jit compiles (`jax.monitoring`) in the same window, one of which
 would explain an eviction.
 
 Each case runs in a child process (the logging is set before jax starts), the sampler warmed up by one call, then
@@ -30,6 +31,7 @@ import time
 MARK = "@@command_buffers"
 # XLA's VLOG lines (command_buffer_thunk.cc) -> this table's column, and the "in N us" they carry.
 PATTERNS = {
+    "launched": re.compile(r"Execute command buffer on device"),  # graph launches (a loop body's: one a step)
     "recorded at initialize": re.compile(r"Initialized command buffer on device"),
     "re-recorded at execute": re.compile(r"Updated command buffer in"),
     "evictions": re.compile(r"Evicted \d+ command buffer"),
@@ -82,7 +84,7 @@ def parse(log: str) -> list[dict]:
         if pattern.search(line):
           row[name] += 1
           micros = MICROS.search(line)
-          if micros and name != "evictions":
+          if micros and name in ("recorded at initialize", "re-recorded at execute"):
             row["initialize us" if name == "recorded at initialize" else "execute us"] += int(micros.group(1))
   return rows
 

@@ -13,7 +13,8 @@ Rows: placing the batch (`sampling._device_arrays`) with latency.py's mix of dev
 numpy, with all on the device; a trivial jitted function of the weight leaves alone (dispatch cost of N
 arguments); the sampler's jitted call given placed arrays, given numpy straight (jit transfers them itself); the
 whole `Sampler.__call__` until it returns (the device runs on), and until its result is ready; the same with
-`pack_weights="vectors"` / `"all"` (1-D / all weights stacked by shape, sliced apart inside the jit).
+`pack_weights="vectors"` / `"all"` (1-D / all weights stacked by shape, sliced apart inside the jit), and the
+default sampler (`"vectors"`, the vision tower as a call of its own ahead of the decoder's).
 """
 
 from __future__ import annotations
@@ -62,7 +63,8 @@ def main(argv: list[str] | None = None) -> None:
   on_device = {k: jax.device_put(v) for k, v in batch_np.items() if k != "image_grid_thw"}
   on_device["image_grid_thw"] = batch_np["image_grid_thw"]  # host metadata, as the processor gives it
   model = random_model(cfg, seed=0)
-  samplers = {how: sampling.Sampler(model, latency.exact_tokens_config(args.new_tokens, 0), pack_weights=how)
+  config = latency.exact_tokens_config(args.new_tokens, 0)
+  samplers = {how: sampling.Sampler(model, config, pack_weights=how, vision_call="joint")  # one call, all weights
               for how in sampling.PACK_WEIGHTS if how != "auto"}
   sampler = samplers["none"]
   key = jax.random.key(0)
@@ -110,6 +112,13 @@ def main(argv: list[str] | None = None) -> None:
               returns_ms(run)),
              (f"Sampler(pack_weights={how!r}).__call__ until the result is ready",
               median_ms(lambda: jax.block_until_ready(run()), args.repeats))]
+
+  ahead = sampling.Sampler(model, config)  # the default: "vectors" packing, the vision tower as a call ahead
+  run = functools.partial(ahead, mixed, key)
+  jax.block_until_ready(run())
+  rows += [("Sampler() (vision_call='ahead').__call__ until it returns", returns_ms(run)),
+           ("Sampler() (vision_call='ahead').__call__ until the result is ready",
+            median_ms(lambda: jax.block_until_ready(run()), args.repeats))]
 
   print("\n| host step | median ms |\n|---|---:|")
   for name, ms in rows:
