@@ -276,9 +276,11 @@ pallas_attention+block,pallas_attention+block+rows1 --out /tmp/rows_trace
     # Needs no .whl (~60 s).
     run vit_attention_forms 120 python benchmarks/prefill_forms.py --parts vit_attention --images 64,16,1 ;;
   23)
-    # Needs no .whl (~200 s). Session 46's prototype, its values (max abs diff column) and speed; the interpreter
+    # Needs no .whl (~400 s). Session 46's prototype, its values (max abs diff column) and speed; the interpreter
     # cannot run it. Session 48 (H100, 8 passes: cut at 240 s) had it slower than XLA: gate/up 36.1 vs 33.8 us.
-    run gemv_mosaic 240 python benchmarks/gemv_mosaic.py --passes 4 --stages 3,4 --down-splits 1,7 ;;
+    run gemv_mosaic 200 python benchmarks/gemv_mosaic.py --passes 4 --stages 3,4 --down-splits 1,7
+    # 64 rows: the batch-64 decode step's MLP (XLA: a Triton gate/up fusion at 24.8 us, ~46% of an H200's HBM peak)
+    run gemv_mosaic_64_rows 200 python benchmarks/gemv_mosaic.py --rows 64 --passes 4 --stages 3,4 --down-splits 1,7 ;;
   24)
     # Needs no .whl (~250 s). Session 47's vision_qkv="v_apart" (the ViT's q|k and v as two GEMMs, no copy of v for
     # cuDNN) end to end against one_gemm, at batch 64 (the ViT is ~1/3 of that call) and batch 1.
