@@ -10,8 +10,8 @@ Each program owns tile_n output columns and pipelines its K steps (`plgpu.emit_p
 "swiglu" reads gate and up tiles into two accumulators and writes silu(gate) * up.
 
 Each form is timed over `--layers` distinct weights per call (more than the 50 MB L2 holds, as in the step), run
-`--passes` times in the call (one pass, session 48's first run, timed XLA at ~70 us a GEMV, ~17% of the HBM peak
-against ~69% in the decode step: too few GEMVs to hide a call's fixed cost), in
+`--passes` times in the call (session 48: with one pass XLA's gate/up took ~70 us, 17% of an H200's HBM peak,
+a call's fixed cost over too few GEMVs; with 8 passes 49% of an H100's, against ~71% inside the decode step), in
 us per GEMV and share of the HBM peak, and compared with XLA's `x @ W` (max abs difference). Mosaic GPU's
 interpreter cannot run a transposed wgmma operand (jax 0.10), so off a GPU `--lower-only` only checks that every
 config lowers for CUDA.
