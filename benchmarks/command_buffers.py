@@ -12,20 +12,24 @@ call against 3.4 of 16.8 joint), recorded at initialize and their host time, re-
 would explain an eviction.
 
 Each case runs in a child process (the logging is set before jax starts), the sampler warmed up by one call, then
-`--calls` timed calls:
+`--calls` timed calls. With `--hlo-census` the child also dumps the sampler's optimised HLO, and for each decode
+loop (a `while` body) this prints its instructions by opcode and fusion kind and lists its copies and in-place
+updates: the same profile put 1318 `MemcpyD2D` in each 2B batch-64 call, two per layer and step.
 
   python benchmarks/command_buffers.py --cases 1x6,64x20 --prefill-kernels mosaic --tokenizer .bench_tok  # GPU
-  python benchmarks/command_buffers.py --tiny --cases 1x6      # CPU smoke test (no command buffers: zeros)
+  python benchmarks/command_buffers.py --tiny --cases 1x6 --hlo-census   # CPU smoke test (no command buffers)
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import glob
 import os
 import re
 import subprocess
 import sys
+import tempfile
 import time
 
 MARK = "@@command_buffers"
@@ -89,6 +93,79 @@ def parse(log: str) -> list[dict]:
   return rows
 
 
+HLO_COMPUTATION = re.compile(r"^(?:ENTRY )?%?([\w.\-]+) .*\{\s*$")
+HLO_NAME = re.compile(r"^\s+(?:ROOT )?%?([\w.\-]+) = ")
+HLO_WHILE_BODY = re.compile(r"\bwhile\(.*\bbody=%?([\w.\-]+)")
+HLO_FUSION_KIND = re.compile(r"\bkind=(k\w+)")
+LISTED = ("copy", "copy-start", "dynamic-update-slice")  # what can become a memcpy, listed one by one
+
+
+def hlo_opcode(line: str) -> str | None:
+  """The opcode of one HLO instruction line: the identifier before '(' after the result type (a tuple type is
+  skipped by its balanced parentheses)."""
+  match = HLO_NAME.match(line)
+  if not match:
+    return None
+  rest = line[match.end():]
+  if rest.startswith("("):
+    depth = 0
+    for i, ch in enumerate(rest):
+      depth += {"(": 1, ")": -1}.get(ch, 0)
+      if depth == 0:
+        rest = rest[i + 1:]
+        break
+  else:
+    rest = rest.split(" ", 1)[1] if " " in rest else ""
+  opcode = re.match(r"\s*([\w\-]+)\(", rest)
+  return opcode.group(1) if opcode else None
+
+
+def hlo_census(text: str) -> list[tuple[str, collections.Counter, list[str]]]:
+  """For each while body of an optimised HLO module: (its name, instructions by opcode, fusions also by kind,
+  the copy / in-place update lines). Fused computations are not entered: a body's instructions are its thunks."""
+  computations, current = {}, None
+  for line in text.splitlines():
+    header = HLO_COMPUTATION.match(line)
+    if header:
+      current = header.group(1)
+      computations[current] = []
+    elif current is not None and line.strip() == "}":
+      current = None
+    elif current is not None:
+      computations[current].append(line)
+  bodies = [m.group(1) for lines in computations.values() for line in lines if (m := HLO_WHILE_BODY.search(line))]
+  out = []
+  for body in dict.fromkeys(bodies):
+    counts, listed = collections.Counter(), []
+    for line in computations.get(body, []):
+      opcode = hlo_opcode(line)
+      if opcode is None:
+        continue
+      kind = HLO_FUSION_KIND.search(line) if opcode == "fusion" else None
+      counts[f"fusion {kind.group(1)}" if kind else opcode] += 1
+      name = line.split(" = ")[0].replace("_", "-")
+      if opcode in LISTED or (opcode == "fusion" and "dynamic-update-slice" in name):
+        listed.append(line.strip()[:220])
+    out.append((body, counts, listed))
+  return out
+
+
+def print_census(case: str, dump_dir: str) -> None:
+  files = sorted(glob.glob(os.path.join(dump_dir, "*after_optimizations.txt")), key=os.path.getsize, reverse=True)
+  if not files:
+    print(f"{case}: no optimised HLO was dumped in {dump_dir}")
+  for path in files:
+    for body, counts, listed in hlo_census(open(path).read()):
+      print(f"\n{case}: {os.path.basename(path)}, while body {body}: {sum(counts.values())} instructions")
+      print("| opcode (fusion kind) | count |\n|---|---:|")
+      for opcode, n in counts.most_common():
+        print(f"| {opcode} | {n} |")
+      for line in listed[:24]:
+        print(f"    {line}")
+      if len(listed) > 24:
+        print(f"    ... {len(listed) - 24} more")
+
+
 def main(argv=None) -> None:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--size", default="2b", choices=("2b", "7b"))
@@ -100,6 +177,7 @@ def main(argv=None) -> None:
   p.add_argument("--calls", type=int, default=4)
   p.add_argument("--tokenizer", default=None)
   p.add_argument("--timeout", type=int, default=240, help="seconds per case")
+  p.add_argument("--hlo-census", action="store_true", help="also dump the optimised HLO and census the decode loops")
   p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
   p.add_argument("--case", default=None, help=argparse.SUPPRESS)
   args = p.parse_args(argv)
@@ -115,8 +193,11 @@ def main(argv=None) -> None:
            "--vision-call", args.vision_call, "--calls", str(args.calls)]
     cmd += ["--tiny"] if args.tiny else []
     cmd += ["--tokenizer", args.tokenizer] if args.tokenizer else []
+    dump_dir = tempfile.mkdtemp(prefix=f"hlo_{case}_") if args.hlo_census else None
+    case_env = env if dump_dir is None else dict(env, XLA_FLAGS=(
+        f"{env.get('XLA_FLAGS', '')} --xla_dump_to={dump_dir} --xla_dump_hlo_as_text --xla_dump_hlo_module_re=run"))
     try:
-      proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.timeout)
+      proc = subprocess.run(cmd, env=case_env, capture_output=True, text=True, timeout=args.timeout)
     except subprocess.TimeoutExpired as e:
       print(f"{case}: timed out after {args.timeout} s", flush=True)
       log = e.stderr.decode() if isinstance(e.stderr, bytes) else (e.stderr or "")
@@ -127,6 +208,8 @@ def main(argv=None) -> None:
     n_vlog = sum("command_buffer_thunk" in line for line in log.splitlines())
     print(f"{case}: {n_vlog} command_buffer_thunk log lines", flush=True)
     results += [(case, row) for row in parse(log)]
+    if dump_dir is not None:
+      print_census(case, dump_dir)
   print(f"\n| case | call | ms | compiles | {' | '.join(PATTERNS)} | initialize us | execute us |")
   print("|---|---:|---:|---:|" + "---:|" * (len(PATTERNS) + 2))
   for case, row in results:

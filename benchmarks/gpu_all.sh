@@ -37,7 +37,8 @@
 #               without the rotary (what fusing it into the GEMM could save at most)
 #           23: a Mosaic GPU GEMV prototype (weight tile as wgmma's transposed A) against XLA's batch-1 MLP GEMVs
 #           24: Qwen2VLConfig.vision_qkv end to end      25: Sampler(vision_call=...) at batch 1
-#           26: XLA's command buffers per sampler call: recorded, re-recorded, evicted (its VLOG), jit compiles
+#           26: XLA's command buffers per sampler call: recorded, re-recorded, evicted (its VLOG), jit compiles;
+#               the decode loops' optimised HLO by opcode, their copies
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -295,9 +296,10 @@ pallas_attention+block,pallas_attention+block+rows1 --out /tmp/rows_trace
       --exit-check-interval 0 --repeats 5 --cases 1x20,1x6 --vision-call joint,ahead --tokenizer "$tok" ;;
   26)
     # Needs no .whl (~200 s). Session 48's profile of 2B batch 64 had the host in command_buffer::initialize for
-    # 22.7 ms of a call with the device idle: recorded afresh (evicted?) every call, and at batch 1 too?
+    # 22.7 ms of a call with the device idle: recorded afresh (evicted?) every call, and at batch 1 too? And the
+    # decode loops' copies and in-place updates (1318 MemcpyD2D a batch-64 call).
     run command_buffers 400 python benchmarks/command_buffers.py --cases 1x6,64x20 --prefill-kernels mosaic \
-      --tokenizer "$tok" --timeout 190 ;;
+      --tokenizer "$tok" --timeout 190 --hlo-census ;;
   *) echo "part must be 1 to 26"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
