@@ -8,8 +8,8 @@ re-records at execute when an allocation it captured moved (`command_buffer_thun
 update mode or the captured kinds moved nothing end to end (RESULTS.md, session 48), so this counts, per call, what
 XLA logs at `TF_CPP_VMODULE=command_buffer_thunk=3`: command buffers launched (a call whose kernels are not in
 graphs launches each kernel itself: session 48's `vision_call="ahead"` held the host 12.3 ms of a 15.4 ms batch-1
-call against 3.4 of 16.8 joint), recorded at initialize and their host time, re-recorded at execute, evictions; and the jit compiles (`jax.monitoring`) in the same window, one of which
-would explain an eviction.
+call against 3.4 of 16.8 joint), recorded at initialize and their host time, re-recorded at execute, evictions;
+and the jit compiles (`jax.monitoring`) in the same window, one of which would explain an eviction.
 
 Each case runs in a child process (the logging is set before jax starts), the sampler warmed up by one call, then
 `--calls` timed calls. With `--hlo-census` the child also dumps the sampler's optimised HLO, and for each decode
