@@ -61,7 +61,8 @@ def child(args) -> None:
   grid = (1, 8, 8) if args.tiny else proc.image_grid_thw(L.FRAME, L.FRAME, proc.ImageProcessorConfig())
   ids_t, _ = L.prompt_ids(cfg, L.find_tokenizer(args.tokenizer), grid)
   batch = L.device_batch(L.build_batch(cfg, ids_t, grid, batch_size))
-  sampler = sampling.Sampler(L.jax_model(cfg), L.exact_tokens_config(new_tokens, 0), vision_call=args.vision_call)
+  sampler = sampling.Sampler(L.jax_model(cfg), L.exact_tokens_config(new_tokens, 0, args.cache_layout),
+                             vision_call=args.vision_call)
   key = jax.random.key(0)
   jax.block_until_ready(sampler(batch, key))  # compile + first recording
   for i in range(args.calls):
@@ -174,6 +175,7 @@ def main(argv=None) -> None:
   p.add_argument("--attention", default="cudnn")
   p.add_argument("--prefill-kernels", default="xla")
   p.add_argument("--vision-call", default="auto")
+  p.add_argument("--cache-layout", default="stacked", help="SamplingConfig.cache_layout: stacked, per_layer")
   p.add_argument("--calls", type=int, default=4)
   p.add_argument("--tokenizer", default=None)
   p.add_argument("--timeout", type=int, default=240, help="seconds per case")
@@ -190,7 +192,7 @@ def main(argv=None) -> None:
   for case in args.cases.split(","):
     cmd = [sys.executable, os.path.abspath(__file__), "--child", "--case", case, "--size", args.size,
            "--attention", args.attention, "--prefill-kernels", args.prefill_kernels,
-           "--vision-call", args.vision_call, "--calls", str(args.calls)]
+           "--vision-call", args.vision_call, "--cache-layout", args.cache_layout, "--calls", str(args.calls)]
     cmd += ["--tiny"] if args.tiny else []
     cmd += ["--tokenizer", args.tokenizer] if args.tokenizer else []
     dump_dir = tempfile.mkdtemp(prefix=f"hlo_{case}_") if args.hlo_census else None

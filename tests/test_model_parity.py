@@ -201,7 +201,8 @@ def test_text_only_logits(models):
   _assert_close(model(jnp.asarray(ids), jnp.asarray(mask)), ref, mask.astype(bool))
 
 
-def test_kv_cache_prefill_then_decode_matches_full_forward(models, jit_forward):
+@pytest.mark.parametrize("per_layer", [False, True])  # the cache stacked (L, B, S, m, k) or one array per layer
+def test_kv_cache_prefill_then_decode_matches_full_forward(models, jit_forward, per_layer):
   _, model, cfg = models
   ids, mask, pixels = _batch("left")
   n_new = 3
@@ -211,7 +212,7 @@ def test_kv_cache_prefill_then_decode_matches_full_forward(models, jit_forward):
                                 inputs["image_pos_hw_n2"], inputs["image_segment_n"], jnp.asarray(pos)))
   t0 = ids.shape[1] - n_new
   prompt_pos, prompt_delta = rope.get_rope_index(ids[:, :t0], GRIDS, image_token_id=IMG, attention_mask_bt=mask[:, :t0])
-  cache = init_cache(cfg.text, 2, ids.shape[1] + 2, rope_delta_b=prompt_delta)
+  cache = init_cache(cfg.text, 2, ids.shape[1] + 2, rope_delta_b=prompt_delta, per_layer=per_layer)
   logits, cache = model(jnp.asarray(ids[:, :t0]), jnp.asarray(mask[:, :t0]), jnp.asarray(pixels),
                         inputs["image_pos_hw_n2"], inputs["image_segment_n"], jnp.asarray(prompt_pos),
                         kv_cache=cache, cache_index=0)
@@ -227,6 +228,8 @@ def test_kv_cache_prefill_then_decode_matches_full_forward(models, jit_forward):
     steps.append(np.asarray(logits))
   incremental = np.concatenate(steps, axis=1)
   _assert_close(incremental, full, mask.astype(bool))
+  assert cache.per_layer == per_layer and cache.stacked().k_lbsnh.shape == (cfg.text.num_layers, 2) + (
+      ids.shape[1] + 2, cfg.text.num_kv_heads, cfg.text.head_dim)
 
 
 def test_bf16_compute_with_fp32_params(models, tmp_path_factory):

@@ -1,6 +1,8 @@
 """The jitted KV-cache sampler and the Policy, against transformers' PyTorch `generate` / forward and its logits
 warpers, the regex answer parser, and a scripted decoder (tiny random models, CPU)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -211,6 +213,29 @@ def test_vision_call_ahead_samples_the_same(model, processor):
                                 np.asarray(joint(batches[0], jax.random.key(5), state=state).logprobs_bn))
   with pytest.raises(ValueError, match="vision_call='later'"):
     sampling.Sampler(model, config, vision_call="later")
+
+
+def test_per_layer_cache_samples_the_same(model, processor):
+  """`SamplingConfig(cache_layout="per_layer")` carries the KV cache as one array per layer through prefill and
+  decode loop: the same tokens and log-probs as the stacked cache, for images of different sizes and text alone."""
+  batches = [model_batch(_image_prompts(processor), model.cfg),
+             model_batch(_text_prompts(processor, INSTRUCTIONS[:2]), model.cfg)]
+  config = sampling.SamplingConfig(max_new_tokens=6, temperature=1.0, exit_check_interval=0)
+  stacked = sampling.Sampler(model, config)
+  per_layer = sampling.Sampler(model, dataclasses.replace(config, cache_layout="per_layer"))
+  for batch in batches:
+    want = jax.device_get(stacked(batch, jax.random.key(4)))
+    got = jax.device_get(per_layer(batch, jax.random.key(4)))
+    np.testing.assert_array_equal(got.tokens_bn, want.tokens_bn)
+    np.testing.assert_allclose(got.logprobs_bn, want.logprobs_bn, atol=1e-6)
+  assert len(np.unique(want.tokens_bn)) > 2
+  with pytest.raises(ValueError, match="cache_layout"):
+    sampling.SamplingConfig(cache_layout="ragged")
+  with pytest.raises(ValueError, match="stacked cache"):  # the fused batch-1 step updates the stack in place
+    pallas = nnx.merge(graph_def(model.cfg.replace(decode_kernels="pallas")), nnx.state(model))
+    cache = init_cache(model.cfg.text, 1, 8, per_layer=True)
+    pallas.language_model(jnp.zeros((1, 1, model.cfg.text.hidden_size)), jnp.zeros((3, 1, 1), jnp.int32),
+                          jnp.ones((1, 1)), cache, 2)
 
 
 def test_single_row_matmul_forms_agree():

@@ -60,6 +60,11 @@ class SamplingConfig:
 
   temperature 0 means greedy (argmax). top_k 0 and top_p 1.0 switch those filters off. Filters apply in
   transformers' order: grammar mask, EOS ban before `min_new_tokens`, temperature, top-k, top-p.
+
+  `cache_layout`: the KV cache as one (L, B, S, n_kv, head_dim) array per keys/values ("stacked") or one array
+  per layer ("per_layer": a layer's attention reads its own array, never a slice of the stack, which XLA may copy
+  out for the GEMM: two copies a layer and decode step at batch 64 would fit session 48's profile); calls whose
+  decode runs the fused batch-1 Pallas step keep "stacked". Same values.
   """
   max_new_tokens: int = 20
   min_new_tokens: int = 0
@@ -67,6 +72,7 @@ class SamplingConfig:
   temperature: float = 1.0
   top_k: int = 0
   top_p: float = 1.0
+  cache_layout: str = "stacked"
 
   def __post_init__(self):
     if self.max_new_tokens < 1:
@@ -82,6 +88,8 @@ class SamplingConfig:
       raise ValueError(f"SamplingConfig.top_k must be >= 0 (0 = off), got {self.top_k}")
     if not 0.0 < self.top_p <= 1.0:
       raise ValueError(f"SamplingConfig.top_p must be in (0, 1], got {self.top_p}")
+    if self.cache_layout not in CACHE_LAYOUTS:
+      raise ValueError(f"SamplingConfig.cache_layout must be one of {CACHE_LAYOUTS}, got {self.cache_layout!r}")
 
   @property
   def greedy(self) -> bool:
@@ -475,6 +483,7 @@ def model_logprobs(model, hidden_bnd: Array, tokens_bn: Array, steps_used: Array
 
 
 PACK_WEIGHTS = ("auto", "none", "vectors", "all")  # Sampler(pack_weights=...)
+CACHE_LAYOUTS = ("stacked", "per_layer")  # SamplingConfig.cache_layout
 VISION_CALLS = ("auto", "joint", "ahead")  # Sampler(vision_call=...)
 _VISION_KEYS = ("pixel_values_np", "image_pos_hw_n2", "image_segment_n")
 
@@ -552,9 +561,12 @@ def _generate_fn(graphdef: nnx.GraphDef, treedef: Any, config: SamplingConfig,
     # Later tokens continue after the prompt's largest position: pos = n_valid + delta + j (transformers).
     delta_b = jnp.max(pos_3bt, axis=(0, 2)) + 1 - jnp.sum(mask_bt, axis=1)
     slots = t + decode_steps(config)
-    if model.language_model.decode_kernels_in_use() != "xla" and b == 1:
+    text_model = model.language_model
+    if text_model.decode_kernels_in_use() != "xla" and b == 1:
       slots = decode_kernels.cache_length(slots)  # whole attention chunks; the extra slots stay invalid
-    cache = init_cache(cfg.text, b, slots, dtype=cfg.compute_dtype, rope_delta_b=delta_b)
+    pallas_step = text_model.decode_kernels_in_use() != "xla" and decode_kernels.supports(text_model, b, 1)
+    cache = init_cache(cfg.text, b, slots, dtype=cfg.compute_dtype, rope_delta_b=delta_b,
+                       per_layer=config.cache_layout == "per_layer" and not pallas_step)
     image_embeds_md = arrays.get("image_embeds_md")
     if "pixel_values_np" in arrays:
       image_embeds_md = encode_images(model, arrays, n_images)

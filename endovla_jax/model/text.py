@@ -1,7 +1,9 @@
 """Qwen2 decoder of Qwen2-VL: GQA attention with q/k/v bias and M-RoPE, RMSNorm, SwiGLU; functional KV cache.
 
-The cache (`KVCache`) is a pytree of preallocated arrays: keys/values (L, B, S_max, n_kv, head_dim), which slots
-hold real tokens (B, S_max), and each row's M-RoPE delta (B,). A call with `T` new tokens writes them at slots
+The cache (`KVCache`) is a pytree of preallocated arrays: keys/values (L, B, S_max, n_kv, head_dim), or one
+(B, S_max, n_kv, head_dim) array per layer (`init_cache(per_layer=True)`: a layer's attention then reads its own
+array, not a slice of the stack that XLA may copy out first), which slots hold real tokens (B, S_max), and each
+row's M-RoPE delta (B,). A call with `T` new tokens writes them at slots
 [cache_index, cache_index + T) with `lax.dynamic_update_slice`; a query at slot p attends to slots s <= p that
 are valid, so left padding, right padding and prefill/decode all use the same code. A prefill the caller knows
 has no padding (`unpadded=True`) skips that mask: its tokens attend causally to each other alone, the same values.
@@ -26,23 +28,38 @@ Array = jax.Array
 
 
 class KVCache(NamedTuple):
-  k_lbsnh: Array
-  v_lbsnh: Array
+  k_lbsnh: Array | tuple[Array, ...]  # (L, B, S, n_kv, head_dim), or per layer: L arrays (B, S, n_kv, head_dim)
+  v_lbsnh: Array | tuple[Array, ...]
   valid_bs: Array       # bool: slot holds a real (unpadded) token
   rope_delta_b: Array   # int32: M-RoPE position of a later token = (number of valid tokens before it) + delta
 
   @property
+  def per_layer(self) -> bool:
+    return isinstance(self.k_lbsnh, tuple)
+
+  @property
   def max_len(self) -> int:
-    return self.k_lbsnh.shape[2]
+    return self.valid_bs.shape[1]
+
+  def stacked(self) -> KVCache:
+    """The same cache with keys/values as (L, B, S, n_kv, head_dim) arrays."""
+    if not self.per_layer:
+      return self
+    return self._replace(k_lbsnh=jnp.stack(self.k_lbsnh), v_lbsnh=jnp.stack(self.v_lbsnh))
 
 
 def init_cache(cfg: TextConfig, batch: int, max_len: int, *, dtype=jnp.float32,
-               rope_delta_b: Array | None = None) -> KVCache:
-  """An empty cache for `batch` rows of up to `max_len` tokens (prompt + generated)."""
-  shape = (cfg.num_layers, batch, max_len, cfg.num_kv_heads, cfg.head_dim)
+               rope_delta_b: Array | None = None, per_layer: bool = False) -> KVCache:
+  """An empty cache for `batch` rows of up to `max_len` tokens (prompt + generated); `per_layer`: keys/values as
+  one array per layer (the fused batch-1 Pallas decode step takes the stacked form only)."""
+  shape = (batch, max_len, cfg.num_kv_heads, cfg.head_dim)
   delta = jnp.zeros((batch,), jnp.int32) if rope_delta_b is None else jnp.asarray(rope_delta_b, jnp.int32)
   # Under a sharding plan the cache lives split by rows (and KV heads), like the activations that fill it.
-  kv = lambda: constrain(jnp.zeros(shape, dtype), (None, "batch", None, "kv_heads", None))
+  axes = ("batch", None, "kv_heads", None)
+  if per_layer:
+    kv = lambda: tuple(constrain(jnp.zeros(shape, dtype), axes) for _ in range(cfg.num_layers))  # noqa: E731
+  else:
+    kv = lambda: constrain(jnp.zeros((cfg.num_layers,) + shape, dtype), (None,) + axes)  # noqa: E731
   return KVCache(kv(), kv(), jnp.zeros((batch, max_len), bool), delta)
 
 
@@ -157,10 +174,14 @@ class TextModel(nnx.Module):
       cache_index = jnp.asarray(cache_index, jnp.int32)
       valid_bs = jax.lax.dynamic_update_slice(kv_cache.valid_bs, mask_bt, (0, cache_index))
       if self.decode_kernels_in_use() != "xla" and pallas_decode.supports(self, b, t):
+        if kv_cache.per_layer:
+          raise ValueError("TextModel: the fused Pallas decode step updates the stacked cache in place; build it "
+                           "with init_cache(per_layer=False), as Sampler does for such calls")
         return self._pallas_step(x_btd, cos, sin, valid_bs, kv_cache, cache_index)
     cos, sin = cos.astype(self.dtype), sin.astype(self.dtype)  # as transformers: rotary in the compute dtype
     if kv_cache is not None:
       new_k, new_v = kv_cache.k_lbsnh, kv_cache.v_lbsnh
+      cache_dtype = (new_k[0] if kv_cache.per_layer else new_k).dtype
     if unpadded:
       allowed_bts = None  # causal among this call's tokens (`attend(causal=True)`)
     elif kv_cache is None:
@@ -175,10 +196,16 @@ class TextModel(nnx.Module):
       q, k, v = layer.self_attn.project_qkv(h, cos, sin)
       if kv_cache is not None:
         zero = jnp.zeros((), jnp.int32)
-        new_k = jax.lax.dynamic_update_slice(new_k, k.astype(new_k.dtype)[None], (i, zero, cache_index, zero, zero))
-        new_v = jax.lax.dynamic_update_slice(new_v, v.astype(new_v.dtype)[None], (i, zero, cache_index, zero, zero))
+        k, v = k.astype(cache_dtype), v.astype(cache_dtype)
+        if kv_cache.per_layer:  # layer i's own arrays, updated in place and read whole
+          at = (zero, cache_index, zero, zero)
+          new_k = new_k[:i] + (jax.lax.dynamic_update_slice(new_k[i], k, at),) + new_k[i + 1:]
+          new_v = new_v[:i] + (jax.lax.dynamic_update_slice(new_v[i], v, at),) + new_v[i + 1:]
+        else:
+          new_k = jax.lax.dynamic_update_slice(new_k, k[None], (i, zero, cache_index, zero, zero))
+          new_v = jax.lax.dynamic_update_slice(new_v, v[None], (i, zero, cache_index, zero, zero))
         if unpadded:  # the slots just written, as the cache holds them
-          k, v = k.astype(new_k.dtype).astype(self.dtype), v.astype(new_v.dtype).astype(self.dtype)
+          k, v = k.astype(self.dtype), v.astype(self.dtype)
         else:
           k, v = new_k[i].astype(self.dtype), new_v[i].astype(self.dtype)
       x_btd = x_btd + layer.self_attn(q, k, v, allowed_bts, causal=unpadded)
