@@ -3,10 +3,10 @@
 The cache (`KVCache`) is a pytree of preallocated arrays: keys/values (L, B, S_max, n_kv, head_dim), or one
 (B, S_max, n_kv, head_dim) array per layer (`init_cache(per_layer=True)`: a layer's attention then reads its own
 array, not a slice of the stack that XLA may copy out first), which slots hold real tokens (B, S_max), and each
-row's M-RoPE delta (B,). A call with `T` new tokens writes them at slots
-[cache_index, cache_index + T) with `lax.dynamic_update_slice`; a query at slot p attends to slots s <= p that
-are valid, so left padding, right padding and prefill/decode all use the same code. A prefill the caller knows
-has no padding (`unpadded=True`) skips that mask: its tokens attend causally to each other alone, the same values.
+row's M-RoPE delta (B,). A call with `T` new tokens writes them at slots [cache_index, cache_index + T) with
+`lax.dynamic_update_slice`; a query at slot p attends to slots s <= p that are valid, so left padding, right
+padding and prefill/decode all use the same code. A prefill the caller knows has no padding (`unpadded=True`)
+skips that mask: its tokens attend causally to each other alone, the same values.
 """
 
 from __future__ import annotations
@@ -57,9 +57,9 @@ def init_cache(cfg: TextConfig, batch: int, max_len: int, *, dtype=jnp.float32,
   # Under a sharding plan the cache lives split by rows (and KV heads), like the activations that fill it.
   axes = ("batch", None, "kv_heads", None)
   if per_layer:
-    kv = lambda: tuple(constrain(jnp.zeros(shape, dtype), axes) for _ in range(cfg.num_layers))  # noqa: E731
+    kv = lambda: tuple(constrain(jnp.zeros(shape, dtype), axes) for _ in range(cfg.num_layers))
   else:
-    kv = lambda: constrain(jnp.zeros((cfg.num_layers,) + shape, dtype), (None,) + axes)  # noqa: E731
+    kv = lambda: constrain(jnp.zeros((cfg.num_layers,) + shape, dtype), (None,) + axes)
   return KVCache(kv(), kv(), jnp.zeros((batch, max_len), bool), delta)
 
 
