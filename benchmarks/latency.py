@@ -478,8 +478,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"| {size} | {variant.attention} | {variant.interval} | {variant.single_row} | {variant.decode_kernels} | "
           f"{variant.pack_weights} | {variant.siblings} | {variant.pad} | {variant.prefill} | "
           f"{variant.prefill_kernels} | {variant.vision_qkv} | {variant.vision_call} | {variant.cache_layout} | "
-          f"{case.batch} | "
-          f"{case.new_tokens} | {fps:.1f} | "
+          f"{case.batch} | {case.new_tokens} | {fps:.1f} | "
           f"{r['jax'] * 1e3:.1f} | {floor_fps:.1f} | {fps / floor_fps:.2f} | "
           f"{'-' if tfps is None else f'{tfps:.2f}'} | {'-' if tfps is None else f'{fps / tfps:.1f}x'} |")
 

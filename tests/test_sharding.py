@@ -179,7 +179,7 @@ def worker(out_dir: str) -> None:
                     "logprob_max_diff": float(np.max(np.abs(np.asarray(out1.logprobs_bn) -
                                                             np.asarray(out8.logprobs_bn)))),
                     "tokens_spec": _spec(out8.tokens_bn)}
-  # The KV cache as one array per layer, each split by rows like the stacked one.
+  # The KV cache as one array per layer, under the plan: the one-device completions.
   layered = Sampler(merged, SamplingConfig(max_new_tokens=4, temperature=0.0, cache_layout="per_layer"),
                     plan=plan222)(prompt, jax.random.key(0))
   res["sampler"]["per_layer_tokens_equal"] = bool(np.array_equal(np.asarray(out1.tokens_bn),

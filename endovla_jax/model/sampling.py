@@ -564,9 +564,8 @@ def _generate_fn(graphdef: nnx.GraphDef, treedef: Any, config: SamplingConfig,
     text_model = model.language_model
     if text_model.decode_kernels_in_use() != "xla" and b == 1:
       slots = decode_kernels.cache_length(slots)  # whole attention chunks; the extra slots stay invalid
-    pallas_step = text_model.decode_kernels_in_use() != "xla" and decode_kernels.supports(text_model, b, 1)
     cache = init_cache(cfg.text, b, slots, dtype=cfg.compute_dtype, rope_delta_b=delta_b,
-                       per_layer=config.cache_layout == "per_layer" and not pallas_step)
+                       per_layer=config.cache_layout == "per_layer" and not text_model.pallas_step_runs(b, 1))
     image_embeds_md = arrays.get("image_embeds_md")
     if "pixel_values_np" in arrays:
       image_embeds_md = encode_images(model, arrays, n_images)

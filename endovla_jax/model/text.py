@@ -173,7 +173,7 @@ class TextModel(nnx.Module):
     if kv_cache is not None:
       cache_index = jnp.asarray(cache_index, jnp.int32)
       valid_bs = jax.lax.dynamic_update_slice(kv_cache.valid_bs, mask_bt, (0, cache_index))
-      if self.decode_kernels_in_use() != "xla" and pallas_decode.supports(self, b, t):
+      if self.pallas_step_runs(b, t):
         if kv_cache.per_layer:
           raise ValueError("TextModel: the fused Pallas decode step updates the stacked cache in place; build it "
                            "with init_cache(per_layer=False), as Sampler does for such calls")
@@ -217,6 +217,11 @@ class TextModel(nnx.Module):
   def decode_kernels_in_use(self) -> str:
     """The decode form this model's one-row steps take on the current backend ("auto" resolved)."""
     return pallas_decode.resolve(self.decode_kernels, self.dtype)
+
+  def pallas_step_runs(self, batch: int, tokens: int) -> bool:
+    """Whether a cached call of `batch` rows x `tokens` tokens runs the fused Pallas decode step (which takes the
+    stacked cache) rather than XLA's ops."""
+    return self.decode_kernels_in_use() != "xla" and pallas_decode.supports(self, batch, tokens)
 
   def _pallas_step(self, x_btd: Array, cos_btk: Array, sin_btk: Array, valid_bs: Array, kv_cache: KVCache,
                    index: Array) -> tuple[Array, KVCache]:
