@@ -175,7 +175,7 @@ def main(argv=None) -> None:
   p.add_argument("--attention", default="cudnn")
   p.add_argument("--prefill-kernels", default="xla")
   p.add_argument("--vision-call", default="auto")
-  p.add_argument("--cache-layout", default="stacked", help="SamplingConfig.cache_layout: stacked, per_layer")
+  p.add_argument("--cache-layout", default="per_layer", help="SamplingConfig.cache_layout: per_layer, stacked")
   p.add_argument("--calls", type=int, default=4)
   p.add_argument("--tokenizer", default=None)
   p.add_argument("--timeout", type=int, default=240, help="seconds per case")

@@ -300,8 +300,8 @@ def main(argv: list[str] | None = None) -> None:
       errors = (float("nan"),) * 3 + (True,)
       if variant != "xla" and "xla" in results:
         cx, lx = results["xla"][:2]
-        errors = (rel(logits, lx), rel(c1.k_lbsnh[:, :, PROMPT], cx.k_lbsnh[:, :, PROMPT]),
-                  rel(c1.v_lbsnh[:, :, PROMPT], cx.v_lbsnh[:, :, PROMPT]), bool(jnp.argmax(logits) == jnp.argmax(lx)))
+        errors = (rel(logits, lx), rel(c1.keys[:, :, PROMPT], cx.keys[:, :, PROMPT]),
+                  rel(c1.values[:, :, PROMPT], cx.values[:, :, PROMPT]), bool(jnp.argmax(logits) == jnp.argmax(lx)))
         print(f"[{size}] {variant} vs xla, one step: logits rel err {errors[0]:.3g}, new k row {errors[1]:.3g}, "
               f"v row {errors[2]:.3g}, same greedy token {errors[3]}")
       results[variant] = (c1, logits, per_step)

@@ -75,7 +75,8 @@ class Variant:
   prefill_kernels: str = "xla"  # Qwen2VLConfig.prefill_kernels: each MLP's first GEMM + activation as one kernel
   vision_qkv: str = "one_gemm"  # Qwen2VLConfig.vision_qkv: the ViT's qkv as one GEMM, or q|k and v apart
   vision_call: str = "auto"  # Sampler(vision_call=...): the vision tower in the one call, or dispatched ahead
-  cache_layout: str = "stacked"  # SamplingConfig.cache_layout: the KV cache stacked by layer or one array a layer
+  cache_layout: str = "per_layer"  # SamplingConfig.cache_layout: the KV cache one array a layer or stacked
+  rows_attention: str = "xla"  # Qwen2VLConfig.batched_decode_attention: XLA's ops or decode_kernels.attend_rows
 
   def __str__(self) -> str:
     packed = "" if self.pack_weights == "auto" else f"/packed-{self.pack_weights}"
@@ -85,7 +86,8 @@ class Variant:
     prefill += "" if self.prefill_kernels == "xla" else f"/prefill-kernels-{self.prefill_kernels}"
     prefill += "" if self.vision_qkv == "one_gemm" else f"/vision-qkv-{self.vision_qkv}"
     prefill += "" if self.vision_call == "auto" else f"/vision-{self.vision_call}"
-    prefill += "" if self.cache_layout == "stacked" else f"/cache-{self.cache_layout}"
+    prefill += "" if self.cache_layout == "per_layer" else f"/cache-{self.cache_layout}"
+    prefill += "" if self.rows_attention == "xla" else f"/rows-attention-{self.rows_attention}"
     return (f"{self.attention}/exit{self.interval}/{self.single_row}/{self.decode_kernels}{packed}{siblings}{pad}"
             f"{prefill}")
 
@@ -171,7 +173,7 @@ def jax_model(cfg: model_config.Qwen2VLConfig):
   return nnx.split(random_model(cfg))
 
 
-def exact_tokens_config(new_tokens: int, interval: int, cache_layout: str = "stacked") -> sampling.SamplingConfig:
+def exact_tokens_config(new_tokens: int, interval: int, cache_layout: str = "per_layer") -> sampling.SamplingConfig:
   """Greedy, exactly `new_tokens` per row (EOS banned before), as every timed case runs."""
   return sampling.SamplingConfig(max_new_tokens=new_tokens, min_new_tokens=new_tokens, temperature=0.0,
                                  exit_check_interval=interval, cache_layout=cache_layout)
@@ -186,7 +188,7 @@ def device_batch(batch_np: dict, masked_prefill: bool = False) -> dict:
 
 def time_jax(model, cfg, batch_np: dict, case: Case, repeats: int,
              interval: int, pack_weights: str = "auto", prefill: str = "auto", vision_call: str = "auto",
-             cache_layout: str = "stacked") -> tuple[float, float, float, np.ndarray]:
+             cache_layout: str = "per_layer") -> tuple[float, float, float, np.ndarray]:
   """(median seconds per generate call, first-call seconds incl. compile, host seconds until the call returns,
   the log-probs of the first generated tokens (B,), to compare variants)."""
   sc = exact_tokens_config(case.new_tokens, interval, cache_layout)
@@ -350,9 +352,13 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--vision-call", default="auto",
                   help=f"comma list of Sampler(vision_call=...): {', '.join(sampling.VISION_CALLS)} (the vision tower "
                        "as a call of its own, dispatched ahead of the decoder's)")
-  ap.add_argument("--cache-layout", default="stacked",
+  ap.add_argument("--cache-layout", default="per_layer",
                   help=f"comma list of SamplingConfig.cache_layout: {', '.join(sampling.CACHE_LAYOUTS)} (the KV "
-                       "cache as one array per layer where the decode step is XLA's: no slice of the stack)")
+                       "cache as one array per layer, or stacked: XLA copies a layer's slice out; the batch-1 "
+                       "Pallas step always takes the stacked one)")
+  ap.add_argument("--batched-decode-attention", default=model_config.Qwen2VLConfig.batched_decode_attention,
+                  help="comma list of Qwen2VLConfig.batched_decode_attention: xla, pallas (the decode steps of "
+                       "batch > 1 attend over the cache with one Triton kernel a layer, decode_kernels.attend_rows)")
   ap.add_argument("--prefill-bias", choices=("smem", "gmem"), default=None,
                   help="with --prefill-kernels mosaic, for the whole run: the ViT fc1's bias staged in SMEM "
                        "(prefill_kernels.GemmTiles.bias_via_smem, the default) or read from GMEM (its tiles chain)")
@@ -387,13 +393,13 @@ def main(argv: list[str] | None = None) -> None:
   if "mosaic" in args.prefill_kernels:
     print(f"prefill_kernels: {prefill_kernels.MODEL_TILES}, from {prefill_kernels.MIN_ROWS} rows")
 
-  variants = [Variant(a, int(i), f, d, p, s, int(m), r, q, v, c, k) for a in args.attention.split(",")
+  variants = [Variant(a, int(i), f, d, p, s, int(m), r, q, v, c, k, w) for a in args.attention.split(",")
               for i in args.exit_check_interval.split(",") for f in args.single_row_matmul.split(",")
               for d in args.decode_kernels.split(",") for p in args.pack_weights.split(",")
               for s in args.sibling_projections.split(",") for m in args.pad_to_multiple.split(",")
               for r in args.prefill.split(",") for q in args.prefill_kernels.split(",")
               for v in args.vision_qkv.split(",") for c in args.vision_call.split(",")
-              for k in args.cache_layout.split(",")]
+              for k in args.cache_layout.split(",") for w in args.batched_decode_attention.split(",")]
   if any(v.prefill not in ("auto", "masked") for v in variants):
     ap.error(f"--prefill {args.prefill!r}: expected a comma list of auto, masked")
   rows = []
@@ -415,7 +421,8 @@ def main(argv: list[str] | None = None) -> None:
       kernels, *switches = variant.decode_kernels.split("+")  # e.g. auto+block (decode_kernels.SWITCHES)
       vmodel = (graph_def(cfg.replace(attention=variant.attention, single_row_matmul=variant.single_row,
                                       decode_kernels=kernels, sibling_projections=variant.siblings,
-                                      prefill_kernels=variant.prefill_kernels, vision_qkv=variant.vision_qkv)),
+                                      prefill_kernels=variant.prefill_kernels, vision_qkv=variant.vision_qkv,
+                                      batched_decode_attention=variant.rows_attention)),
                 model[1])
       for case in cases:
         try:
@@ -468,9 +475,10 @@ def main(argv: list[str] | None = None) -> None:
   print(f"\n### Policy latency on {name} (random weights, bf16 unless --tiny, greedy, exactly N new tokens"
         f"{'; XLA_FLAGS=' + flags if flags else ''})\n")
   print("| model | attention | exit check | single-row matmul | decode kernels | packed weights | sibling projections "
-        "| prompt pad to | prefill | prefill kernels | vision qkv | vision call | KV cache | batch | new tokens "
+        "| prompt pad to | prefill | prefill kernels | vision qkv | vision call | KV cache | rows attention | batch "
+        "| new tokens "
         "| JAX frames/s | JAX ms | floor frames/s | JAX / floor | torch frames/s | JAX / torch |")
-  print("|---|---|---:|---|---|---|---|---:|---|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+  print("|---|---|---:|---|---|---|---|---:|---|---|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
   for size, case, variant, r in sorted(rows, key=lambda x: (x[0], x[1].batch, -x[1].new_tokens)):
     fps = case.batch / r["jax"]
     floor_fps = case.batch / r["floor"]
@@ -478,6 +486,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"| {size} | {variant.attention} | {variant.interval} | {variant.single_row} | {variant.decode_kernels} | "
           f"{variant.pack_weights} | {variant.siblings} | {variant.pad} | {variant.prefill} | "
           f"{variant.prefill_kernels} | {variant.vision_qkv} | {variant.vision_call} | {variant.cache_layout} | "
+          f"{variant.rows_attention} | "
           f"{case.batch} | {case.new_tokens} | {fps:.1f} | "
           f"{r['jax'] * 1e3:.1f} | {floor_fps:.1f} | {fps / floor_fps:.2f} | "
           f"{'-' if tfps is None else f'{tfps:.2f}'} | {'-' if tfps is None else f'{fps / tfps:.1f}x'} |")

@@ -209,6 +209,67 @@ def test_attention_kernels_match_numpy_attention():
                      v_cache[:, :40], layer=0, n_heads=n)
 
 
+def test_attend_rows_matches_numpy_attention():
+  """attend_rows: each row's query group over its allowed cache slots (left padding, holes, one slot, none), as
+  numpy's softmax attention (float64); a layer of a stacked cache read in place gives the same; bf16 inputs within
+  bf16 rounding."""
+  rng = np.random.default_rng(5)
+  b, n, m, hd, slots = 4, 6, 2, 32, 2 * dk.ATTEND_CHUNK  # a group of 3 query heads (padded to 16 in the kernel)
+  q, k, v = _rand(rng, b, n, hd), _rand(rng, b, slots, m, hd), _rand(rng, b, slots, m, hd)
+  allowed = rng.random((b, slots)) < 0.7
+  allowed[0, :9] = False   # left padding
+  allowed[0, 50:] = False  # slots past the query
+  allowed[1] = False
+  allowed[1, 40] = True    # one slot, in the second chunk
+  allowed[3] = False       # none: zeros
+  want = np.zeros((b, n, hd))
+  for r in range(b):
+    for h in range(n):
+      if allowed[r].any():
+        kk, vv = _f64(k[r, allowed[r], h // (n // m)]), _f64(v[r, allowed[r], h // (n // m)])
+        scores = kk @ _f64(q[r, h]) / np.sqrt(hd)
+        p = np.exp(scores - scores.max())
+        want[r, h] = (p / p.sum()) @ vv
+  got = dk.attend_rows(q, k, v, jnp.asarray(allowed))
+  assert got.shape == (b, n, hd) and got.dtype == jnp.float32
+  np.testing.assert_allclose(_f64(got), want, rtol=1e-5, atol=1e-5)
+  np.testing.assert_array_equal(_f64(got[3]), 0)
+  stack = lambda x: jnp.stack([x * 0 + 7, x, -x])  # noqa: E731  the layer between two others
+  np.testing.assert_array_equal(_f64(dk.attend_rows(q, stack(k), stack(v), jnp.asarray(allowed), layer=1)), _f64(got))
+  bf = lambda x: x.astype(jnp.bfloat16)  # noqa: E731
+  got16 = dk.attend_rows(bf(q), bf(k), bf(v), jnp.asarray(allowed))
+  assert got16.dtype == jnp.bfloat16
+  np.testing.assert_allclose(_f64(got16), want, atol=3e-2)
+  with pytest.raises(ValueError, match="not a multiple"):
+    dk.attend_rows(q, k[:, :40], v[:, :40], jnp.asarray(allowed[:, :40]))
+  with pytest.raises(ValueError, match="allowed_bs has shape"):
+    dk.attend_rows(q, k, v, jnp.asarray(allowed[:2]))
+
+
+@pytest.mark.parametrize("size,per_layer", [("2b", True), ("2b", False), ("7b", True)])
+def test_batched_decode_attention_lowers_to_triton(monkeypatch, size, per_layer):
+  """Qwen2VLConfig(batched_decode_attention="pallas"): a batch-64 decode step, lowered for a GPU from this CPU,
+  attends with one attend_rows kernel a layer (the real head shapes, two layers; either cache layout); "xla" with
+  none."""
+  monkeypatch.setattr(dk, "INTERPRET", False)
+  make = model_config.qwen2vl_2b if size == "2b" else model_config.qwen2vl_7b
+  for rows_attention, expected in (("pallas", 2), ("xla", 0)):
+    cfg = make(dtype="bfloat16", param_dtype="bfloat16", batched_decode_attention=rows_attention)
+    cfg = cfg.replace(text=dataclasses.replace(cfg.text, num_layers=2))
+    graphdef, abstract = nnx.split(nnx.eval_shape(lambda: Qwen2VL(cfg, rngs=nnx.Rngs(0))))
+    cache = jax.eval_shape(lambda: init_cache(cfg.text, 64, dk.cache_length(346), dtype=jnp.bfloat16,
+                                              per_layer=per_layer))
+
+    def step(state, cache, tok, index):
+      m = nnx.merge(graphdef, state)
+      h, cache = m.decode(m.embed(tok), jnp.ones((64, 1), jnp.int32), kv_cache=cache, cache_index=index)
+      return m.logits(h[:, 0]), cache
+
+    text = jax.jit(step).trace(abstract, cache, jax.ShapeDtypeStruct((64, 1), jnp.int32),
+                               jax.ShapeDtypeStruct((), jnp.int32)).lower(lowering_platforms=("cuda",)).as_text()
+    assert text.count('name = "decode_attend_rows"') == expected
+
+
 @pytest.mark.parametrize("programs,two_rows", [(3, False), (16, True)])
 def test_attention_block_equals_its_kernels_one_after_another(programs, two_rows):
   """FUSE_ATTENTION_BLOCK's kernel (in the interpreter its phases run as grid rows, in order) gives bit for bit
@@ -302,7 +363,7 @@ def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, mlp_rows, 
   (hx, cx), (hp, cp) = steps("xla"), steps(kernels)
   for a, b in zip(hp, hx):
     np.testing.assert_allclose(_f64(a), _f64(b), rtol=1e-5, atol=2e-6)
-  for a, b in ((cp.k_lbsnh, cx.k_lbsnh), (cp.v_lbsnh, cx.v_lbsnh)):
+  for a, b in ((cp.keys, cx.keys), (cp.values, cx.values)):
     np.testing.assert_allclose(_f64(a), _f64(b), rtol=1e-5, atol=2e-6)
   np.testing.assert_array_equal(np.asarray(cp.valid_bs), np.asarray(cx.valid_bs))
   if mlp_rows == "two_in":

@@ -228,7 +228,7 @@ def test_kv_cache_prefill_then_decode_matches_full_forward(models, jit_forward, 
     steps.append(np.asarray(logits))
   incremental = np.concatenate(steps, axis=1)
   _assert_close(incremental, full, mask.astype(bool))
-  assert cache.per_layer == per_layer and cache.stacked().k_lbsnh.shape == (cfg.text.num_layers, 2) + (
+  assert cache.per_layer == per_layer and cache.stacked().keys.shape == (cfg.text.num_layers, 2) + (
       ids.shape[1] + 2, cfg.text.num_kv_heads, cfg.text.head_dim)
 
 

@@ -15,6 +15,7 @@ from transformers.generation.logits_process import (TemperatureLogitsWarper, Top
                                                     TopPLogitsWarper)
 
 from endovla_jax.data.prompts import PROMPT_TYPES, prompt_text
+from endovla_jax.model import decode_kernels
 from endovla_jax.model import processor as proc
 from endovla_jax.model import sampling
 from endovla_jax.model.batch import model_batch
@@ -216,13 +217,15 @@ def test_vision_call_ahead_samples_the_same(model, processor):
 
 
 def test_per_layer_cache_samples_the_same(model, processor):
-  """`SamplingConfig(cache_layout="per_layer")` carries the KV cache as one array per layer through prefill and
-  decode loop: the same tokens and log-probs as the stacked cache, for images of different sizes and text alone."""
+  """The default `SamplingConfig(cache_layout="per_layer")` carries the KV cache as one array per layer through
+  prefill and decode loop: the same tokens and log-probs as the stacked cache, for images of different sizes and
+  text alone."""
   batches = [model_batch(_image_prompts(processor), model.cfg),
              model_batch(_text_prompts(processor, INSTRUCTIONS[:2]), model.cfg)]
   config = sampling.SamplingConfig(max_new_tokens=6, temperature=1.0, exit_check_interval=0)
-  stacked = sampling.Sampler(model, config)
-  per_layer = sampling.Sampler(model, dataclasses.replace(config, cache_layout="per_layer"))
+  assert config.cache_layout == "per_layer"
+  per_layer = sampling.Sampler(model, config)
+  stacked = sampling.Sampler(model, dataclasses.replace(config, cache_layout="stacked"))
   for batch in batches:
     want = jax.device_get(stacked(batch, jax.random.key(4)))
     got = jax.device_get(per_layer(batch, jax.random.key(4)))
@@ -236,6 +239,30 @@ def test_per_layer_cache_samples_the_same(model, processor):
     cache = init_cache(model.cfg.text, 1, 8, per_layer=True)
     pallas.language_model(jnp.zeros((1, 1, model.cfg.text.hidden_size)), jnp.zeros((3, 1, 1), jnp.int32),
                           jnp.ones((1, 1)), cache, 2)
+
+
+@pytest.mark.parametrize("cache_layout", ["per_layer", "stacked"])
+def test_batched_decode_attention_kernel_samples_the_same(model, processor, monkeypatch, cache_layout):
+  """`Qwen2VLConfig(batched_decode_attention="pallas")`: every decode step attends with `decode_kernels.attend_rows`
+  (one call a layer, the cache padded to whole chunks by the sampler) and samples the tokens and log-probs of XLA's
+  attention, for a batch of images of different sizes, with either cache layout."""
+  traced = []
+  attend_rows = decode_kernels.attend_rows
+  monkeypatch.setattr(decode_kernels, "attend_rows",
+                      lambda *a, **kw: traced.append(a[1].shape) or attend_rows(*a, **kw))
+  batch = model_batch(_image_prompts(processor), model.cfg)
+  config = sampling.SamplingConfig(max_new_tokens=5, temperature=1.0, exit_check_interval=0,
+                                   cache_layout=cache_layout)
+  kernel_model = nnx.merge(graph_def(model.cfg.replace(batched_decode_attention="pallas")), nnx.state(model))
+  want = jax.device_get(sampling.Sampler(model, config)(batch, jax.random.key(6)))
+  assert not traced
+  got = jax.device_get(sampling.Sampler(kernel_model, config)(batch, jax.random.key(6)))
+  layers, rows = model.cfg.text.num_layers, batch["input_ids_bt"].shape[0]
+  assert len(traced) == layers and all(shape[-3] % decode_kernels.ATTEND_CHUNK == 0 for shape in traced)
+  assert traced[0][:-3] == ((rows,) if cache_layout == "per_layer" else (layers, rows))
+  np.testing.assert_array_equal(got.tokens_bn, want.tokens_bn)
+  np.testing.assert_allclose(got.logprobs_bn, want.logprobs_bn, atol=1e-5)
+  assert len(np.unique(want.tokens_bn)) > 2
 
 
 def test_single_row_matmul_forms_agree():

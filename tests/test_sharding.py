@@ -179,13 +179,13 @@ def worker(out_dir: str) -> None:
                     "logprob_max_diff": float(np.max(np.abs(np.asarray(out1.logprobs_bn) -
                                                             np.asarray(out8.logprobs_bn)))),
                     "tokens_spec": _spec(out8.tokens_bn)}
-  # The KV cache as one array per layer, under the plan: the one-device completions.
-  layered = Sampler(merged, SamplingConfig(max_new_tokens=4, temperature=0.0, cache_layout="per_layer"),
+  # The KV cache stacked by layer (the default is one array per layer), under the plan: the one-device completions.
+  stacked = Sampler(merged, SamplingConfig(max_new_tokens=4, temperature=0.0, cache_layout="stacked"),
                     plan=plan222)(prompt, jax.random.key(0))
-  res["sampler"]["per_layer_tokens_equal"] = bool(np.array_equal(np.asarray(out1.tokens_bn),
-                                                                 np.asarray(layered.tokens_bn)))
-  res["sampler"]["per_layer_logprob_max_diff"] = float(np.max(np.abs(np.asarray(out1.logprobs_bn) -
-                                                                     np.asarray(layered.logprobs_bn))))
+  res["sampler"]["stacked_tokens_equal"] = bool(np.array_equal(np.asarray(out1.tokens_bn),
+                                                               np.asarray(stacked.tokens_bn)))
+  res["sampler"]["stacked_logprob_max_diff"] = float(np.max(np.abs(np.asarray(out1.logprobs_bn) -
+                                                                   np.asarray(stacked.logprobs_bn))))
   # Constrained to a 4-token alphabet (the loop's logits of those rows of the sharded embedding only, the model's
   # log-probs after the loop), on one device and on the mesh, against the same constraint over the vocabulary.
   alphabet = np.asarray([3, 7, 11, EOS], np.int32)
@@ -369,7 +369,7 @@ def test_sampler_sharded_over_rows_gives_the_same_completions(mesh_results):
   assert r["pack_weights"] == ["vectors", "none"]  # "auto": the 1-D weights stacked on one device only
   assert r["tokens_equal"] and r["logprob_max_diff"] < TOL
   assert r["tokens_spec"][0] == ["data", "fsdp"]
-  assert r["per_layer_tokens_equal"] and r["per_layer_logprob_max_diff"] < TOL
+  assert r["stacked_tokens_equal"] and r["stacked_logprob_max_diff"] < TOL
   # over a grammar's alphabet, on one device and on the mesh: the vocabulary-wide constraint's tokens
   assert r["alphabet_tokens_equal"] == [True, True] and r["alphabet_logprob_max_diff"] < TOL
   assert r["alphabet_tokens_in_it"]

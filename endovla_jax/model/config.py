@@ -17,6 +17,8 @@ ATTENTION_IMPLS = ("xla", "cudnn")
 # How a one-row decode step runs: XLA's ops, model/decode_kernels.py throughout, or its attention block + norms
 # with XLA's MLP GEMMs; "auto" picks by backend and dtype when traced (decode_kernels.resolve).
 DECODE_KERNELS = ("auto", "xla", "pallas", "pallas_attention")
+# The attention over the KV cache of a decode step of several rows: XLA's ops or decode_kernels.attend_rows.
+BATCHED_DECODE_ATTENTION = ("xla", "pallas")
 SINGLE_ROW_MATMULS = ("plain", "rows2", "rows2_opaque")  # how Linear multiplies one row: layers.single_row_matmul
 PREFILL_KERNELS = ("xla", "mosaic")  # the MLPs' first GEMM + activation of many rows: XLA or prefill_kernels
 SIBLING_PROJECTIONS = ("auto", "xla", "separate")  # q/k/v and gate/up on one multi-row input: layers.sibling_inputs
@@ -111,6 +113,11 @@ class Qwen2VLConfig:
   # for the norms and the attention block, XLA's GEMMs for the MLP, or "auto" = "pallas_attention" on a GPU for a
   # bf16/fp16 model (faster there, benchmarks/RESULTS.md), else "xla". Other calls keep XLA's ops.
   decode_kernels: str = "auto"
+  # The attention over the KV cache in a one-token decode step of other batch sizes (batched rollouts): "xla"
+  # (two batched GEMMs and the softmax between them, 5-6 kernels a layer) or "pallas" (one Triton kernel a layer,
+  # `decode_kernels.attend_rows`: each row's cache read once, scores never in memory), where it applies: no
+  # sharding plan, a cache in the compute dtype that is whole ATTEND_CHUNKs long (the Sampler allocates it so).
+  batched_decode_attention: str = "xla"
   # The ViT MLP's fc1 + quick_gelu and the decoder MLP's gate/up + SwiGLU over many rows (batched prefill): "xla"
   # (cuBLAS, then the activation as its own pass) or "mosaic" (one Mosaic GPU kernel with the activation in its
   # epilogue, endovla_jax/model/prefill_kernels.py) where it applies: a Hopper GPU, bf16/fp16, one device, from
@@ -141,6 +148,9 @@ class Qwen2VLConfig:
       raise ValueError(f"vision_qkv={self.vision_qkv!r}; expected one of {VISION_QKV}")
     if self.decode_kernels not in DECODE_KERNELS:
       raise ValueError(f"decode_kernels={self.decode_kernels!r}; expected one of {DECODE_KERNELS}")
+    if self.batched_decode_attention not in BATCHED_DECODE_ATTENTION:
+      raise ValueError(f"batched_decode_attention={self.batched_decode_attention!r}; expected one of "
+                       f"{BATCHED_DECODE_ATTENTION}")
     if self.attention == "cudnn" and self.dtype == "float32":
       raise ValueError("attention='cudnn' needs a bfloat16 or float16 compute dtype (cuDNN's fused attention has "
                        "no fp32 kernel); got dtype='float32'")

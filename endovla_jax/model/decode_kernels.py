@@ -1080,6 +1080,58 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
   return h_d, k_cache, v_cache
 
 
+# --- many rows, one new token each: attention over each row's cache -------------------------------------------
+
+def _attend_rows_kernel(q_ref, k_ref, v_ref, allowed_ref, o_ref, *, scale: float, layer: int | None):
+  # One program per (row, KV head): the head's query group (padded to a Triton dot's 16 rows) against the row's
+  # cache, ATTEND_CHUNK slots a loop step, online softmax in float32. The row's keys and values are read once,
+  # from HBM straight into the two dots, with no scores or probabilities in memory (XLA's form: two batched
+  # GEMMs and 3-4 softmax kernels a layer).
+  b, g = pl.program_id(0), pl.program_id(1)
+  at = () if layer is None else (layer,)
+  q = q_ref[b, g]  # (group rows, head_dim)
+  rows, hd = q.shape
+
+  def step(c, carry):
+    acc, top, total = carry
+    slots = pl.ds(pl.multiple_of(c * ATTEND_CHUNK, ATTEND_CHUNK), ATTEND_CHUNK)
+    k, v = k_ref[at + (b, slots, g, slice(None))], v_ref[at + (b, slots, g, slice(None))]
+    allowed = allowed_ref[b, slots] != 0
+    scores = jnp.where(allowed[None], pl_triton.dot(q, k, trans_b=True) * scale, -1e30)
+    new_top = jnp.maximum(top, jnp.max(scores, axis=1))
+    p = jnp.where(allowed[None], jnp.exp(scores - new_top[:, None]), 0.0)
+    rescale = jnp.exp(top - new_top)
+    acc = acc * rescale[:, None] + pl_triton.dot(p.astype(v.dtype), v)
+    return acc, new_top, total * rescale + jnp.sum(p, axis=1)
+
+  init = (jnp.zeros((rows, hd), F32), jnp.full((rows,), -1e30, F32), jnp.zeros((rows,), F32))
+  acc, _, total = jax.lax.fori_loop(0, k_ref.shape[-3] // ATTEND_CHUNK, step, init)
+  # a query with no allowed slot (never one the sampler makes: a row's new token is valid) gets zeros
+  o_ref[b, g] = jnp.where(total[:, None] > 0, acc / jnp.maximum(total, 1e-30)[:, None], 0.0).astype(o_ref.dtype)
+
+
+def attend_rows(q_bnk: Array, k_cache: Array, v_cache: Array, allowed_bs: Array, *, layer: int | None = None
+                ) -> Array:
+  """Softmax attention of one new token per row: queries (B, n, head_dim) over the rows' caches (B, S, m,
+  head_dim), or layer `layer` of stacked ones (L, B, S, m, head_dim), read in place; `allowed_bs` (B, S) marks
+  the slots each row attends to. Returns (B, n, head_dim) in q's dtype: `layers.dot_product_attention`'s values
+  up to rounding (its scores and probabilities are rounded to the compute dtype, here they stay float32 until
+  the probabilities meet the values). S must be whole ATTEND_CHUNKs (`cache_length`)."""
+  b, n, hd = q_bnk.shape
+  s, m = k_cache.shape[-3:-1]
+  if s % ATTEND_CHUNK:
+    raise ValueError(f"attend_rows: cache length {s} is not a multiple of {ATTEND_CHUNK} (decode_kernels.cache_length)")
+  if allowed_bs.shape != (b, s):
+    raise ValueError(f"attend_rows: allowed_bs has shape {allowed_bs.shape}, expected {(b, s)}")
+  group = n // m
+  rows = max(16, pl.next_power_of_2(group))  # a Triton dot takes at least 16 rows
+  q_bmrk = jnp.pad(q_bnk.reshape(b, m, group, hd), ((0, 0), (0, 0), (0, rows - group), (0, 0)))
+  kernel = functools.partial(_attend_rows_kernel, scale=hd ** -0.5, layer=layer)
+  out = _call(kernel, jax.ShapeDtypeStruct(q_bmrk.shape, q_bnk.dtype), (b, m), n_in=4, name="decode_attend_rows")(
+      q_bmrk, k_cache, v_cache, allowed_bs.astype(jnp.int32))
+  return out[:, :, :group].reshape(b, n, hd)
+
+
 def supports(text_model, batch: int, tokens: int) -> bool:
   """Whether `decode_step` can run this call: one row, one token, no active LoRA adapter in the decoder, and no
   sharding plan (XLA cannot split a Pallas call: it would gather every weight onto each device)."""

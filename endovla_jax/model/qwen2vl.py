@@ -70,7 +70,8 @@ class Qwen2VL(nnx.Module):
     self.language_model = TextModel(cfg.text, dtype=dtype, param_dtype=param_dtype, rngs=rngs,
                                    attention=cfg.attention, single_row=cfg.single_row_matmul,
                                    decode_kernels=cfg.decode_kernels, sibling_projections=cfg.sibling_projections,
-                                   prefill_kernels=cfg.prefill_kernels)
+                                   prefill_kernels=cfg.prefill_kernels,
+                                   batched_decode_attention=cfg.batched_decode_attention)
     self.lm_head = None if cfg.tie_word_embeddings else Linear(
         cfg.text.hidden_size, cfg.text.vocab_size, use_bias=False, dtype=dtype, param_dtype=param_dtype, rngs=rngs,
         single_row=cfg.single_row_matmul)

@@ -61,10 +61,11 @@ class SamplingConfig:
   temperature 0 means greedy (argmax). top_k 0 and top_p 1.0 switch those filters off. Filters apply in
   transformers' order: grammar mask, EOS ban before `min_new_tokens`, temperature, top-k, top-p.
 
-  `cache_layout`: the KV cache as one (L, B, S, n_kv, head_dim) array per keys/values ("stacked") or one array
-  per layer ("per_layer": a layer's attention reads its own array, never a slice of the stack, which XLA may copy
-  out for the GEMM: two copies a layer and decode step at batch 64 would fit session 48's profile); calls whose
-  decode runs the fused batch-1 Pallas step keep "stacked". Same values.
+  `cache_layout`: the KV cache as one array per layer ("per_layer": a layer's attention reads its own array) or
+  one (L, B, S, n_kv, head_dim) array for keys and one for values ("stacked"; XLA copies a layer's slice of the
+  stack out for the attention's GEMM: two whole-layer copies a layer and decode step, ~5 ms of a 2B batch-64 call
+  on an H200). Calls whose decode runs the fused batch-1 Pallas step always take "stacked" (its kernels update
+  the stack in place). Same values either way.
   """
   max_new_tokens: int = 20
   min_new_tokens: int = 0
@@ -72,7 +73,7 @@ class SamplingConfig:
   temperature: float = 1.0
   top_k: int = 0
   top_p: float = 1.0
-  cache_layout: str = "stacked"
+  cache_layout: str = "per_layer"
 
   def __post_init__(self):
     if self.max_new_tokens < 1:
@@ -483,7 +484,7 @@ def model_logprobs(model, hidden_bnd: Array, tokens_bn: Array, steps_used: Array
 
 
 PACK_WEIGHTS = ("auto", "none", "vectors", "all")  # Sampler(pack_weights=...)
-CACHE_LAYOUTS = ("stacked", "per_layer")  # SamplingConfig.cache_layout
+CACHE_LAYOUTS = ("per_layer", "stacked")  # SamplingConfig.cache_layout
 VISION_CALLS = ("auto", "joint", "ahead")  # Sampler(vision_call=...)
 _VISION_KEYS = ("pixel_values_np", "image_pos_hw_n2", "image_segment_n")
 
@@ -562,7 +563,7 @@ def _generate_fn(graphdef: nnx.GraphDef, treedef: Any, config: SamplingConfig,
     delta_b = jnp.max(pos_3bt, axis=(0, 2)) + 1 - jnp.sum(mask_bt, axis=1)
     slots = t + decode_steps(config)
     text_model = model.language_model
-    if text_model.decode_kernels_in_use() != "xla" and b == 1:
+    if (text_model.decode_kernels_in_use() != "xla" and b == 1) or text_model.rows_attention_runs(b, 1):
       slots = decode_kernels.cache_length(slots)  # whole attention chunks; the extra slots stay invalid
     cache = init_cache(cfg.text, b, slots, dtype=cfg.compute_dtype, rope_delta_b=delta_b,
                        per_layer=config.cache_layout == "per_layer" and not text_model.pallas_step_runs(b, 1))

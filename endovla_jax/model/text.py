@@ -22,20 +22,20 @@ from endovla_jax.model import prefill_kernels
 from endovla_jax.model.config import TextConfig
 from endovla_jax.model.layers import Embed, Linear, RMSNorm, dot_product_attention, sibling_inputs
 from endovla_jax.model.rope import apply_rotary, mrope_cos_sin
-from endovla_jax.sharding import constrain
+from endovla_jax.sharding import active_plan, constrain
 
 Array = jax.Array
 
 
 class KVCache(NamedTuple):
-  k_lbsnh: Array | tuple[Array, ...]  # (L, B, S, n_kv, head_dim), or per layer: L arrays (B, S, n_kv, head_dim)
-  v_lbsnh: Array | tuple[Array, ...]
+  keys: Array | tuple[Array, ...]  # (L, B, S, n_kv, head_dim), or per layer: L arrays (B, S, n_kv, head_dim)
+  values: Array | tuple[Array, ...]
   valid_bs: Array       # bool: slot holds a real (unpadded) token
   rope_delta_b: Array   # int32: M-RoPE position of a later token = (number of valid tokens before it) + delta
 
   @property
   def per_layer(self) -> bool:
-    return isinstance(self.k_lbsnh, tuple)
+    return isinstance(self.keys, tuple)
 
   @property
   def max_len(self) -> int:
@@ -45,7 +45,7 @@ class KVCache(NamedTuple):
     """The same cache with keys/values as (L, B, S, n_kv, head_dim) arrays."""
     if not self.per_layer:
       return self
-    return self._replace(k_lbsnh=jnp.stack(self.k_lbsnh), v_lbsnh=jnp.stack(self.v_lbsnh))
+    return self._replace(keys=jnp.stack(self.keys), values=jnp.stack(self.values))
 
 
 def init_cache(cfg: TextConfig, batch: int, max_len: int, *, dtype=jnp.float32,
@@ -138,14 +138,16 @@ class TextModel(nnx.Module):
 
   def __init__(self, cfg: TextConfig, *, dtype=jnp.float32, param_dtype=jnp.float32, rngs: nnx.Rngs,
                attention: str = "xla", single_row: str = "plain", decode_kernels: str = "auto",
-               sibling_projections: str = "auto", prefill_kernels: str = "xla"):
+               sibling_projections: str = "auto", prefill_kernels: str = "xla", batched_decode_attention: str = "xla"):
     """`single_row`: how the projections multiply a one-row input (`Qwen2VLConfig.single_row_matmul`);
     `decode_kernels`: how a one-row decode step runs (`Qwen2VLConfig.decode_kernels`); `sibling_projections`:
     whether q/k/v and gate/up may run as one GEMM each (`Qwen2VLConfig.sibling_projections`); `prefill_kernels`:
-    whether gate/up + SwiGLU of many rows run as one Mosaic GPU kernel (`Qwen2VLConfig.prefill_kernels`)."""
+    whether gate/up + SwiGLU of many rows run as one Mosaic GPU kernel (`Qwen2VLConfig.prefill_kernels`);
+    `batched_decode_attention`: how other decode steps attend over the cache (`Qwen2VLConfig`'s field)."""
     self.cfg = cfg
     self.dtype = dtype
     self.decode_kernels = decode_kernels
+    self.batched_decode_attention = batched_decode_attention
     self.embed_tokens = Embed(cfg.vocab_size, cfg.hidden_size, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
     self.layers = nnx.List([DecoderLayer(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=attention,
                                          single_row=single_row, siblings=sibling_projections,
@@ -179,9 +181,12 @@ class TextModel(nnx.Module):
                            "with init_cache(per_layer=False), as Sampler does for such calls")
         return self._pallas_step(x_btd, cos, sin, valid_bs, kv_cache, cache_index)
     cos, sin = cos.astype(self.dtype), sin.astype(self.dtype)  # as transformers: rotary in the compute dtype
+    rows_kernel = False
     if kv_cache is not None:
-      new_k, new_v = kv_cache.k_lbsnh, kv_cache.v_lbsnh
+      new_k, new_v = kv_cache.keys, kv_cache.values
       cache_dtype = (new_k[0] if kv_cache.per_layer else new_k).dtype
+      rows_kernel = (self.rows_attention_runs(b, t) and not unpadded and cache_dtype == self.dtype
+                     and kv_cache.max_len % pallas_decode.ATTEND_CHUNK == 0)
     if unpadded:
       allowed_bts = None  # causal among this call's tokens (`attend(causal=True)`)
     elif kv_cache is None:
@@ -208,7 +213,12 @@ class TextModel(nnx.Module):
           k, v = k.astype(self.dtype), v.astype(self.dtype)
         else:
           k, v = new_k[i].astype(self.dtype), new_v[i].astype(self.dtype)
-      x_btd = x_btd + layer.self_attn(q, k, v, allowed_bts, causal=unpadded)
+      if rows_kernel:  # the layer's cache read in place, whichever layout
+        k_cache, v_cache, stack_index = (new_k[i], new_v[i], None) if kv_cache.per_layer else (new_k, new_v, i)
+        attended = pallas_decode.attend_rows(q[:, 0], k_cache, v_cache, allowed_bts[:, 0], layer=stack_index)
+        x_btd = x_btd + layer.self_attn.o_proj(attended.reshape(b, 1, -1))
+      else:
+        x_btd = x_btd + layer.self_attn(q, k, v, allowed_bts, causal=unpadded)
       x_btd = x_btd + layer.mlp(layer.post_attention_layernorm(x_btd))
       x_btd = constrain(x_btd, ("batch", "length", "act_embed"))
     out_cache = None if kv_cache is None else KVCache(new_k, new_v, valid_bs, kv_cache.rope_delta_b)
@@ -223,10 +233,17 @@ class TextModel(nnx.Module):
     stacked cache) rather than XLA's ops."""
     return self.decode_kernels_in_use() != "xla" and pallas_decode.supports(self, batch, tokens)
 
+  def rows_attention_runs(self, batch: int, tokens: int) -> bool:
+    """Whether a cached call of `batch` rows x `tokens` tokens attends over the cache with
+    `decode_kernels.attend_rows` (given a cache in the compute dtype, whole ATTEND_CHUNKs long) rather than XLA's
+    ops: one token a row, not the fused batch-1 step, no sharding plan (XLA cannot split a Pallas call)."""
+    return (self.batched_decode_attention == "pallas" and tokens == 1 and not self.pallas_step_runs(batch, tokens)
+            and active_plan() is None)
+
   def _pallas_step(self, x_btd: Array, cos_btk: Array, sin_btk: Array, valid_bs: Array, kv_cache: KVCache,
                    index: Array) -> tuple[Array, KVCache]:
     """The one-row, one-token call through `decode_kernels.decode_step` (same result as the loop above);
     `valid_bs` already marks the new token's slot."""
-    k, v = kv_cache.k_lbsnh[:, 0], kv_cache.v_lbsnh[:, 0]  # (L, S, m, head_dim): the one row
+    k, v = kv_cache.keys[:, 0], kv_cache.values[:, 0]  # (L, S, m, head_dim): the one row
     h_d, k, v = pallas_decode.decode_step(self, x_btd[0, 0], cos_btk[0, 0], sin_btk[0, 0], k, v, valid_bs[0], index)
     return h_d[None, None], KVCache(k[:, None], v[:, None], valid_bs, kv_cache.rope_delta_b)
