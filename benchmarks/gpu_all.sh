@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|27  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|28  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -40,6 +40,8 @@
 #           26: XLA's command buffers per sampler call: recorded, re-recorded, evicted (its VLOG), jit compiles;
 #               the decode loops' optimised HLO by opcode, their copies
 #           27: SamplingConfig.cache_layout (the KV cache stacked or one array per layer) at 2B batch 64 and 16
+#           28: Qwen2VLConfig.batched_decode_attention (XLA's ops or decode_kernels.attend_rows) at 2B batch 64 / 16
+#               and 7B batch 64
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -303,14 +305,24 @@ pallas_attention+block,pallas_attention+block+rows1 --out /tmp/rows_trace
       --tokenizer "$tok" --timeout 190 --hlo-census ;;
   27)
     # Needs no .whl (~300 s). Session 48's SamplingConfig.cache_layout="per_layer": the XLA decode step's KV cache
-    # as one array per layer (no slice of the stack to copy out for the attention's GEMM; were those the 2 x 532
-    # MemcpyD2D of a batch-64 call?), end to end, then the decode loop's census with it.
+    # as one array per layer (no slice of the stack to copy out for the attention's GEMM), end to end, then the
+    # decode loop's census with it. Session 49 (H200): 2B 64 x 20 233.0 vs 228.7 frames/s, the default since.
     run latency_cache_layout 240 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 3 --cases 64x20,16x20 --prefill-kernels mosaic \
       --cache-layout stacked,per_layer --tokenizer "$tok"
     run command_buffers_per_layer 150 python benchmarks/command_buffers.py --cases 64x20 --prefill-kernels mosaic \
       --cache-layout per_layer --calls 2 --tokenizer "$tok" --timeout 140 --hlo-census ;;
-  *) echo "part must be 1 to 27"; exit 2 ;;
+  28)
+    # Needs no .whl (~400 s). Session 49's batched_decode_attention="pallas": one Triton kernel a layer for the
+    # batched decode step's attention over the cache (XLA: two batched GEMMs and 3-4 softmax kernels, ~16 us of
+    # the 76 us a layer and step at 2B batch 64, session 48's profile).
+    run latency_rows_attention 240 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 3 --cases 64x20,16x20 --prefill-kernels mosaic \
+      --batched-decode-attention xla,pallas --tokenizer "$tok"
+    run latency_rows_attention_7b 200 python benchmarks/latency.py --sizes 7b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 3 --cases 64x20 --prefill-kernels mosaic \
+      --batched-decode-attention xla,pallas --tokenizer "$tok" ;;
+  *) echo "part must be 1 to 28"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

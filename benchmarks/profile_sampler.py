@@ -35,7 +35,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import latency as L  # noqa: E402
 
 from endovla_jax.model import processor as proc  # noqa: E402
-from endovla_jax.model.config import DECODE_KERNELS, PREFILL_KERNELS, SINGLE_ROW_MATMULS, Qwen2VLConfig  # noqa: E402
+from endovla_jax.model.config import (BATCHED_DECODE_ATTENTION, DECODE_KERNELS, PREFILL_KERNELS,  # noqa: E402
+                                      SINGLE_ROW_MATMULS, Qwen2VLConfig)
 from endovla_jax.model import sampling  # noqa: E402
 
 
@@ -153,6 +154,8 @@ def main(argv: list[str] | None = None) -> None:
                   help=f"Qwen2VLConfig.decode_kernels: {', '.join(DECODE_KERNELS)}")
   ap.add_argument("--prefill-kernels", default=Qwen2VLConfig.prefill_kernels, choices=PREFILL_KERNELS,
                   help="Qwen2VLConfig.prefill_kernels")
+  ap.add_argument("--batched-decode-attention", default=Qwen2VLConfig.batched_decode_attention,
+                  choices=BATCHED_DECODE_ATTENTION, help="Qwen2VLConfig.batched_decode_attention")
   ap.add_argument("--phases", action="store_true", help="also trace the vision tower and the prefill alone")
   ap.add_argument("--calls", type=int, default=3)
   ap.add_argument("--top", type=int, default=25)
@@ -162,7 +165,7 @@ def main(argv: list[str] | None = None) -> None:
 
   cfg = next(iter(L.model_configs([args.size], args.tiny).values())).replace(
       attention=args.attention, single_row_matmul=args.single_row_matmul, decode_kernels=args.decode_kernels,
-      prefill_kernels=args.prefill_kernels)
+      prefill_kernels=args.prefill_kernels, batched_decode_attention=args.batched_decode_attention)
   grid = (1, 8, 8) if args.tiny else proc.image_grid_thw(L.FRAME, L.FRAME, proc.ImageProcessorConfig())
   ids_t, source = L.prompt_ids(cfg, L.find_tokenizer(args.tokenizer), grid)
   batch_np = L.build_batch(cfg, ids_t, grid, args.batch)
@@ -179,8 +182,8 @@ def main(argv: list[str] | None = None) -> None:
       jax.block_until_ready(fn())
   print(f"{jax.devices()[0].device_kind}: {args.size if not args.tiny else 'tiny'} B={args.batch} "
         f"N={args.new_tokens} attention={args.attention} exit check {args.exit_check_interval} single-row "
-        f"{args.single_row_matmul} decode kernels {args.decode_kernels} prefill kernels {args.prefill_kernels}; "
-        f"prompt {len(ids_t)} tokens ({source}); XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
+        f"{args.single_row_matmul} decode kernels {args.decode_kernels} prefill kernels {args.prefill_kernels} "
+        f"batched decode attention {args.batched_decode_attention}; prompt {len(ids_t)} tokens ({source}); XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
   os.makedirs(args.out, exist_ok=True)
   marks = collections.defaultdict(list)
   with jax.profiler.trace(args.out, create_perfetto_trace=True):

@@ -73,10 +73,11 @@ class Policy:
   @classmethod
   def from_pretrained(cls, path: str, *, dtype: str = "float32", param_dtype: str = "float32",
                       attention: str = "xla", decode_kernels: str = "auto", prefill_kernels: str = "xla",
-                      **kwargs) -> Policy:
+                      batched_decode_attention: str = "xla", **kwargs) -> Policy:
     """From a local HF checkpoint directory (weights, config, tokenizer, preprocessor_config.json)."""
     model, _ = load_pretrained(path, dtype=dtype, param_dtype=param_dtype, attention=attention,
-                               decode_kernels=decode_kernels, prefill_kernels=prefill_kernels)
+                               decode_kernels=decode_kernels, prefill_kernels=prefill_kernels,
+                               batched_decode_attention=batched_decode_attention)
     return cls(model, proc.Processor.from_dir(path), **kwargs)
 
   def act(self, frames_bhw3_uint8: Any, prompt_type: str, target_name: str, *,

@@ -127,8 +127,10 @@ def test_in_memory_names_and_bf16_params(saved, tmp_path):
   # The run config's kernel choices reach the loaded model (train.config.load_options -> load_pretrained).
   from endovla_jax.train.config import ModelConfig, load_options
   fused, fused_cfg = load_pretrained(str(tmp_path / "bf16"), **load_options(ModelConfig(
-      dtype="bfloat16", param_dtype="bfloat16", prefill_kernels="mosaic", decode_kernels="xla")))
+      dtype="bfloat16", param_dtype="bfloat16", prefill_kernels="mosaic", decode_kernels="xla",
+      batched_decode_attention="pallas")))
   assert (fused_cfg.prefill_kernels, fused_cfg.decode_kernels) == ("mosaic", "xla")
+  assert fused_cfg.batched_decode_attention == fused.language_model.batched_decode_attention == "pallas"
   assert fused.language_model.layers[0].mlp.kernels == fused.visual.blocks[0].mlp.kernels == "mosaic"
 
 

@@ -28,6 +28,8 @@ to the compute dtype after each add and the matrix products accumulate in float3
 On a GPU the kernels lower through Triton; elsewhere they run in Pallas' interpreter (tests, on tiny shapes).
 Only the one-row decode step uses them: prefill, training and batches > 1 keep the XLA path (`TextModel`), and so
 does a model with active LoRA adapters (merge them first). Numerics equal the XLA path's up to rounding order.
+One more kernel serves decode steps of many rows: `attend_rows`, their attention over the cache
+(`Qwen2VLConfig.batched_decode_attention="pallas"`; the rest of such a step stays XLA's).
 
 Status: the GPU default for bf16/fp16 models since session 35 (`decode_kernels="auto"` resolves to
 "pallas_attention" there, to "xla" on other backends and for float32 models: `resolve`). Session 11 (H100,

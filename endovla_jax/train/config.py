@@ -40,6 +40,8 @@ class ModelConfig:
                                           # (decode_kernels.py; auto = pallas_attention on a GPU for bf16/fp16)
   prefill_kernels: str = "xla"            # xla | mosaic: batched prefill's MLP GEMM + activation as one Mosaic GPU
                                           # kernel on Hopper (prefill_kernels.py; 2B batch 64 +3-5%, bf16 only)
+  batched_decode_attention: str = "xla"   # xla | pallas: decode steps of batch > 1 attend over the KV cache with
+                                          # one Triton kernel a layer (decode_kernels.attend_rows; experimental)
   # tiny preset only: where the random-initialised tiny checkpoint (weights + tokenizer) is built and cached
   tiny_seed: int = 0
   tiny_layers: int = 2                    # tiny preset only: decoder layers
@@ -49,7 +51,8 @@ class ModelConfig:
 def load_options(model: ModelConfig) -> dict:
   """What a run's `model:` section sets on a loaded checkpoint: `hf_io.load_pretrained`'s keyword arguments."""
   return dict(dtype=model.dtype, param_dtype=model.param_dtype, attention=model.attention,
-              decode_kernels=model.decode_kernels, prefill_kernels=model.prefill_kernels)
+              decode_kernels=model.decode_kernels, prefill_kernels=model.prefill_kernels,
+              batched_decode_attention=model.batched_decode_attention)
 
 
 @dataclasses.dataclass
