@@ -113,10 +113,11 @@ class Qwen2VLConfig:
   # for the norms and the attention block, XLA's GEMMs for the MLP, or "auto" = "pallas_attention" on a GPU for a
   # bf16/fp16 model (faster there, benchmarks/RESULTS.md), else "xla". Other calls keep XLA's ops.
   decode_kernels: str = "auto"
-  # The attention over the KV cache in a one-token decode step of other batch sizes (batched rollouts): "xla"
-  # (two batched GEMMs and the softmax between them, 5-6 kernels a layer) or "pallas" (one Triton kernel a layer,
-  # `decode_kernels.attend_rows`: each row's cache read once, scores never in memory), where it applies: no
-  # sharding plan, a cache in the compute dtype that is whole ATTEND_CHUNKs long (the Sampler allocates it so).
+  # The attention over the KV cache in the one-token decode steps that are not the fused batch-1 step (batched
+  # rollouts, or batch 1 with decode_kernels="xla"): "xla" (two batched GEMMs and the softmax between them, 5-6
+  # kernels a layer) or "pallas" (one Triton kernel a layer, `decode_kernels.attend_rows`: each row's cache read
+  # once, scores never in memory), where it applies: no sharding plan, a cache in the compute dtype that is whole
+  # ATTEND_CHUNKs long (the Sampler allocates it so); elsewhere XLA's form. Untimed on a GPU so far.
   batched_decode_attention: str = "xla"
   # The ViT MLP's fc1 + quick_gelu and the decoder MLP's gate/up + SwiGLU over many rows (batched prefill): "xla"
   # (cuBLAS, then the activation as its own pass) or "mosaic" (one Mosaic GPU kernel with the activation in its

@@ -563,7 +563,7 @@ def _generate_fn(graphdef: nnx.GraphDef, treedef: Any, config: SamplingConfig,
     delta_b = jnp.max(pos_3bt, axis=(0, 2)) + 1 - jnp.sum(mask_bt, axis=1)
     slots = t + decode_steps(config)
     text_model = model.language_model
-    if (text_model.decode_kernels_in_use() != "xla" and b == 1) or text_model.rows_attention_runs(b, 1):
+    if (text_model.decode_kernels_in_use() != "xla" and b == 1) or text_model.batched_attention_runs(b, 1):
       slots = decode_kernels.cache_length(slots)  # whole attention chunks; the extra slots stay invalid
     cache = init_cache(cfg.text, b, slots, dtype=cfg.compute_dtype, rope_delta_b=delta_b,
                        per_layer=config.cache_layout == "per_layer" and not text_model.pallas_step_runs(b, 1))

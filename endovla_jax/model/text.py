@@ -185,7 +185,7 @@ class TextModel(nnx.Module):
     if kv_cache is not None:
       new_k, new_v = kv_cache.keys, kv_cache.values
       cache_dtype = (new_k[0] if kv_cache.per_layer else new_k).dtype
-      rows_kernel = (self.rows_attention_runs(b, t) and not unpadded and cache_dtype == self.dtype
+      rows_kernel = (self.batched_attention_runs(b, t) and not unpadded and cache_dtype == self.dtype
                      and kv_cache.max_len % pallas_decode.ATTEND_CHUNK == 0)
     if unpadded:
       allowed_bts = None  # causal among this call's tokens (`attend(causal=True)`)
@@ -233,7 +233,7 @@ class TextModel(nnx.Module):
     stacked cache) rather than XLA's ops."""
     return self.decode_kernels_in_use() != "xla" and pallas_decode.supports(self, batch, tokens)
 
-  def rows_attention_runs(self, batch: int, tokens: int) -> bool:
+  def batched_attention_runs(self, batch: int, tokens: int) -> bool:
     """Whether a cached call of `batch` rows x `tokens` tokens attends over the cache with
     `decode_kernels.attend_rows` (given a cache in the compute dtype, whole ATTEND_CHUNKs long) rather than XLA's
     ops: one token a row, not the fused batch-1 step, no sharding plan (XLA cannot split a Pallas call)."""
