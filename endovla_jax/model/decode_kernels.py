@@ -1093,17 +1093,18 @@ def _attend_rows_kernel(q_ref, k_ref, v_ref, allowed_ref, o_ref, *, scale: float
   at = () if layer is None else (layer,)
   q = q_ref[b, g]  # (group rows, head_dim)
   rows, hd = q.shape
+  exact = dict(allow_tf32=False) if q.dtype == F32 else {}  # a float32 model's products in float32, not TF32
 
   def step(c, carry):
     acc, top, total = carry
     slots = pl.ds(pl.multiple_of(c * ATTEND_CHUNK, ATTEND_CHUNK), ATTEND_CHUNK)
     k, v = k_ref[at + (b, slots, g, slice(None))], v_ref[at + (b, slots, g, slice(None))]
     allowed = allowed_ref[b, slots] != 0
-    scores = jnp.where(allowed[None], pl_triton.dot(q, k, trans_b=True) * scale, -1e30)
+    scores = jnp.where(allowed[None], pl_triton.dot(q, k, trans_b=True, **exact) * scale, -1e30)
     new_top = jnp.maximum(top, jnp.max(scores, axis=1))
     p = jnp.where(allowed[None], jnp.exp(scores - new_top[:, None]), 0.0)
     rescale = jnp.exp(top - new_top)
-    acc = acc * rescale[:, None] + pl_triton.dot(p.astype(v.dtype), v)
+    acc = acc * rescale[:, None] + pl_triton.dot(p.astype(v.dtype), v, **exact)
     return acc, new_top, total * rescale + jnp.sum(p, axis=1)
 
   init = (jnp.zeros((rows, hd), F32), jnp.full((rows,), -1e30, F32), jnp.zeros((rows,), F32))
