@@ -76,7 +76,7 @@ class Variant:
   vision_qkv: str = "one_gemm"  # Qwen2VLConfig.vision_qkv: the ViT's qkv as one GEMM, or q|k and v apart
   vision_call: str = "auto"  # Sampler(vision_call=...): the vision tower in the one call, or dispatched ahead
   cache_layout: str = "per_layer"  # SamplingConfig.cache_layout: the KV cache one array a layer or stacked
-  rows_attention: str = "xla"  # Qwen2VLConfig.batched_decode_attention: XLA's ops or decode_kernels.attend_rows
+  batched_attention: str = "xla"  # Qwen2VLConfig.batched_decode_attention: XLA's ops or decode_kernels.attend_rows
 
   def __str__(self) -> str:
     packed = "" if self.pack_weights == "auto" else f"/packed-{self.pack_weights}"
@@ -87,7 +87,7 @@ class Variant:
     prefill += "" if self.vision_qkv == "one_gemm" else f"/vision-qkv-{self.vision_qkv}"
     prefill += "" if self.vision_call == "auto" else f"/vision-{self.vision_call}"
     prefill += "" if self.cache_layout == "per_layer" else f"/cache-{self.cache_layout}"
-    prefill += "" if self.rows_attention == "xla" else f"/rows-attention-{self.rows_attention}"
+    prefill += "" if self.batched_attention == "xla" else f"/batched-attention-{self.batched_attention}"
     return (f"{self.attention}/exit{self.interval}/{self.single_row}/{self.decode_kernels}{packed}{siblings}{pad}"
             f"{prefill}")
 
@@ -422,7 +422,7 @@ def main(argv: list[str] | None = None) -> None:
       vmodel = (graph_def(cfg.replace(attention=variant.attention, single_row_matmul=variant.single_row,
                                       decode_kernels=kernels, sibling_projections=variant.siblings,
                                       prefill_kernels=variant.prefill_kernels, vision_qkv=variant.vision_qkv,
-                                      batched_decode_attention=variant.rows_attention)),
+                                      batched_decode_attention=variant.batched_attention)),
                 model[1])
       for case in cases:
         try:
@@ -475,7 +475,7 @@ def main(argv: list[str] | None = None) -> None:
   print(f"\n### Policy latency on {name} (random weights, bf16 unless --tiny, greedy, exactly N new tokens"
         f"{'; XLA_FLAGS=' + flags if flags else ''})\n")
   print("| model | attention | exit check | single-row matmul | decode kernels | packed weights | sibling projections "
-        "| prompt pad to | prefill | prefill kernels | vision qkv | vision call | KV cache | rows attention | batch "
+        "| prompt pad to | prefill | prefill kernels | vision qkv | vision call | KV cache | batched attention | batch "
         "| new tokens "
         "| JAX frames/s | JAX ms | floor frames/s | JAX / floor | torch frames/s | JAX / torch |")
   print("|---|---|---:|---|---|---|---|---:|---|---|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
@@ -486,7 +486,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"| {size} | {variant.attention} | {variant.interval} | {variant.single_row} | {variant.decode_kernels} | "
           f"{variant.pack_weights} | {variant.siblings} | {variant.pad} | {variant.prefill} | "
           f"{variant.prefill_kernels} | {variant.vision_qkv} | {variant.vision_call} | {variant.cache_layout} | "
-          f"{variant.rows_attention} | "
+          f"{variant.batched_attention} | "
           f"{case.batch} | {case.new_tokens} | {fps:.1f} | "
           f"{r['jax'] * 1e3:.1f} | {floor_fps:.1f} | {fps / floor_fps:.2f} | "
           f"{'-' if tfps is None else f'{tfps:.2f}'} | {'-' if tfps is None else f'{fps / tfps:.1f}x'} |")
