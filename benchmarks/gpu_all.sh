@@ -313,10 +313,10 @@ pallas_attention+block,pallas_attention+block+rows1 --out /tmp/rows_trace
     run command_buffers_per_layer 150 python benchmarks/command_buffers.py --cases 64x20 --prefill-kernels mosaic \
       --cache-layout per_layer --calls 2 --tokenizer "$tok" --timeout 140 --hlo-census ;;
   28)
-    # Needs no .whl (~480 s). Session 49's batched_decode_attention="pallas": one Triton kernel a layer for the
+    # Needs no .whl (~560 s). Session 49's batched_decode_attention="pallas": one Triton kernel a layer for the
     # batched decode step's attention over the cache (XLA: two batched GEMMs and 3-4 softmax kernels, ~16 us of
     # the 76 us a layer and step at 2B batch 64, session 48's profile): alone, then end to end.
-    run decode_attention 100 python benchmarks/decode_attention.py
+    run decode_attention 140 python benchmarks/decode_attention.py --repeats 5
     run latency_rows_attention 240 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 3 --cases 64x20,16x20 --prefill-kernels mosaic \
       --batched-decode-attention xla,pallas --tokenizer "$tok"
