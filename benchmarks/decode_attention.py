@@ -25,10 +25,10 @@ import jax.numpy as jnp
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 from decode_step import median_seconds  # noqa: E402
+from latency import DEVICE_PEAKS  # noqa: E402
 from endovla_jax.model import decode_kernels as dk  # noqa: E402
 from endovla_jax.model.layers import dot_product_attention  # noqa: E402
 
-HBM_TB_S = {"H100": 3.35, "H200": 4.8}
 HEADS = {"2b": (12, 2, 128), "7b": (28, 4, 128), "tiny": (4, 2, 16)}  # query heads, KV heads, head_dim
 
 
@@ -80,7 +80,7 @@ def main(argv=None) -> None:
     args.sizes, args.batches, args.slots, args.layers, args.repeats = "tiny", "3", 2 * dk.ATTEND_CHUNK, 2, 1
   dtype = jnp.float32 if args.tiny else jnp.bfloat16
   device = jax.devices()[0].device_kind
-  peak = next((v for k, v in HBM_TB_S.items() if k in device), None)
+  peak = next((bandwidth for k, (bandwidth, _) in DEVICE_PEAKS.items() if k in device), None)  # bytes/s
   print(f"device: {device}; jax {jax.__version__}; cache {args.slots} slots, {args.layers} layers a call")
   rows = []
   for size in args.sizes.split(","):
@@ -93,7 +93,7 @@ def main(argv=None) -> None:
       for name, fn in forms(q, ks, vs, stacked, allowed).items():
         us = median_seconds(fn, args.repeats) / args.layers * 1e6
         diff = float(jnp.max(jnp.abs(fn() - want)))
-        share = "-" if peak is None else f"{layer_bytes / (us * 1e-6) / (peak * 1e12):.0%}"
+        share = "-" if peak is None else f"{layer_bytes / (us * 1e-6) / peak:.0%}"
         rows.append((size, batch, name, us, share, diff))
         print(f"{size} B={batch} {name}: {us:.2f} us a layer", flush=True)
   print("\n| heads | batch | form | us a layer | cache read / HBM peak | max abs diff vs f32 |")

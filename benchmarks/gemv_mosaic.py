@@ -38,10 +38,10 @@ from jax.experimental.pallas import mosaic_gpu as plgpu
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 from decode_step import median_seconds  # noqa: E402
+from latency import DEVICE_PEAKS  # noqa: E402
 from endovla_jax.model.prefill_kernels import swiglu_tanh, swizzled  # noqa: E402
 
 X_COLS = 64  # x^T's columns in SMEM: 128-byte rows (narrower B operands fail Mosaic's layout inference here)
-HBM_TB_S = {"H100": 3.35, "H200": 4.8}
 
 
 def mosaic_gemv(x_rk: jax.Array, w_kn: jax.Array, up_kn: jax.Array | None = None, *, tile_n: int = 128,
@@ -146,7 +146,7 @@ def main(argv=None) -> None:
           print(f"{label}: {type(e).__name__}: {str(e)[:100]}")
     return
   kind = jax.devices()[0].device_kind
-  peak = next((v for key, v in HBM_TB_S.items() if key in kind), None)
+  peak = next((bandwidth for key, (bandwidth, _) in DEVICE_PEAKS.items() if key in kind), None)  # bytes/s
   print(f"device: {kind}")
   rows = []
   keys = iter(jax.random.split(jax.random.key(0), 2 * (1 + args.layers)))
@@ -167,7 +167,7 @@ def main(argv=None) -> None:
       except Exception as e:  # noqa: BLE001
         rows.append((name, label, None, None, f"{type(e).__name__}: {str(e)[:60]}"))
         continue
-      share = None if peak is None else weight_bytes / sec / 1e12 / peak
+      share = None if peak is None else weight_bytes / sec / peak
       rows.append((name, label, sec * 1e6, share, f"{float(np.max(np.abs(out - ref))):.2e}"))
       print(f"{name} {label}: {sec * 1e6:.2f} us", flush=True)
   print(f"\n| GEMV ({args.rows} rows) | form | us | share of HBM peak | max abs diff vs xla |")

@@ -561,10 +561,8 @@ def _generate_fn(graphdef: nnx.GraphDef, treedef: Any, config: SamplingConfig,
     pos_3bt = text_position_ids(mask_bt) if pos_3bt is None else pos_3bt.astype(jnp.int32)
     # Later tokens continue after the prompt's largest position: pos = n_valid + delta + j (transformers).
     delta_b = jnp.max(pos_3bt, axis=(0, 2)) + 1 - jnp.sum(mask_bt, axis=1)
-    slots = t + decode_steps(config)
     text_model = model.language_model
-    if (text_model.decode_kernels_in_use() != "xla" and b == 1) or text_model.batched_attention_runs(b, 1):
-      slots = decode_kernels.cache_length(slots)  # whole attention chunks; the extra slots stay invalid
+    slots = text_model.decode_cache_slots(b, t + decode_steps(config))
     cache = init_cache(cfg.text, b, slots, dtype=cfg.compute_dtype, rope_delta_b=delta_b,
                        per_layer=config.cache_layout == "per_layer" and not text_model.pallas_step_runs(b, 1))
     image_embeds_md = arrays.get("image_embeds_md")

@@ -211,7 +211,7 @@ class TextModel(nnx.Module):
           new_v = jax.lax.dynamic_update_slice(new_v, v[None], (i, zero, cache_index, zero, zero))
         if unpadded:  # the slots just written, as the cache holds them
           k, v = k.astype(self.dtype), v.astype(self.dtype)
-        else:
+        elif not rows_kernel:  # (attend_rows reads the layer's cache itself)
           k, v = new_k[i].astype(self.dtype), new_v[i].astype(self.dtype)
       if rows_kernel:  # the layer's cache read in place, whichever layout
         k_cache, v_cache, stack_index = (new_k[i], new_v[i], None) if kv_cache.per_layer else (new_k, new_v, i)
@@ -232,6 +232,12 @@ class TextModel(nnx.Module):
     """Whether a cached call of `batch` rows x `tokens` tokens runs the fused Pallas decode step (which takes the
     stacked cache) rather than XLA's ops."""
     return self.decode_kernels_in_use() != "xla" and pallas_decode.supports(self, batch, tokens)
+
+  def decode_cache_slots(self, batch: int, slots: int) -> int:
+    """Cache slots to allocate for `slots` tokens of `batch` rows: whole attention chunks where a Pallas kernel
+    reads the cache (the batch-1 decode kernels, `attend_rows`); the extra slots stay invalid."""
+    pallas = (self.decode_kernels_in_use() != "xla" and batch == 1) or self.batched_attention_runs(batch, 1)
+    return pallas_decode.cache_length(slots) if pallas else slots
 
   def batched_attention_runs(self, batch: int, tokens: int) -> bool:
     """Whether a cached call of `batch` rows x `tokens` tokens attends over the cache with
