@@ -5,9 +5,10 @@ the 76 us a layer and step takes (RESULTS.md, session 48's profile), where readi
 ~5 us (22.7 MB at 4.8 TB/s). `Qwen2VLConfig.batched_decode_attention="pallas"` runs `attend_rows` instead. Here
 each form attends one query token a row over `--layers` distinct layers' caches per call (more than the L2
 holds, as in the step): XLA's form on one array per layer (the Sampler's default cache), the kernel on the same
-and on one stacked (L, B, S, m, head_dim) cache (layer i read in place). Printed: us per layer, the share of the
-HBM peak that reading each layer's cache once would take, and the max abs difference of the layers' summed
-outputs from float32 attention.
+with each of `--splits` slot splits (flash-decoding: more programs than B x KV heads), and on one stacked (L, B,
+S, m, head_dim) cache (layer i read in place). Printed: us per layer (best of `--rounds`, each form timed in
+turn), the share of the HBM peak that reading each layer's K and V once would take, and the max abs difference of
+the layers' summed outputs from float32 attention.
 
   python benchmarks/decode_attention.py                  # GPU: 2B and 7B head shapes, batch 64 and 16
   python benchmarks/decode_attention.py --tiny           # CPU smoke test (Pallas' interpreter)
@@ -46,7 +47,7 @@ def case_inputs(size: str, batch: int, slots: int, layers: int, dtype):
   return q, ks, vs, (jnp.stack(ks), jnp.stack(vs)), allowed
 
 
-def forms(q, ks, vs, stacked, allowed):
+def forms(q, ks, vs, stacked, allowed, splits):
   """name -> a jitted call that attends over every layer (the outputs summed, so none is dropped)."""
   layers = len(ks)
 
@@ -55,16 +56,23 @@ def forms(q, ks, vs, stacked, allowed):
     return sum(dot_product_attention(q[:, None], k, v, allowed[:, None])[:, 0].astype(jnp.float32)
                for k, v in zip(ks, vs))
 
-  @jax.jit
-  def kernel(q, ks, vs, allowed):
-    return sum(dk.attend_rows(q, k, v, allowed).astype(jnp.float32) for k, v in zip(ks, vs))
+  def kernel(split):
+    @jax.jit
+    def call(q, ks, vs, allowed):
+      return sum(dk.attend_rows(q, k, v, allowed, splits=split).astype(jnp.float32) for k, v in zip(ks, vs))
+    return lambda: call(q, ks, vs, allowed)
 
   @jax.jit
   def kernel_stacked(q, k_stack, v_stack, allowed):
     return sum(dk.attend_rows(q, k_stack, v_stack, allowed, layer=i).astype(jnp.float32) for i in range(layers))
 
-  return {"xla": lambda: xla(q, ks, vs, allowed), "attend_rows": lambda: kernel(q, ks, vs, allowed),
-          "attend_rows stacked": lambda: kernel_stacked(q, *stacked, allowed)}
+  chunks = ks[0].shape[1] // dk.ATTEND_CHUNK
+  default = dk.attend_splits(ks[0].shape[0] * ks[0].shape[2], chunks)
+  named = {"xla": lambda: xla(q, ks, vs, allowed)}
+  for split in sorted({min(chunks, x) for x in splits} | {default}):
+    named[f"attend_rows splits={split}{' (default)' if split == default else ''}"] = kernel(split)
+  named[f"attend_rows stacked splits={default}"] = lambda: kernel_stacked(q, *stacked, allowed)
+  return named
 
 
 def main(argv=None) -> None:
@@ -74,6 +82,8 @@ def main(argv=None) -> None:
   ap.add_argument("--slots", type=int, default=dk.cache_length(346), help="cache length (whole chunks)")
   ap.add_argument("--layers", type=int, default=28, help="distinct layers' caches per timed call")
   ap.add_argument("--repeats", type=int, default=10)
+  ap.add_argument("--splits", default="1,2,4,6,11", help="attend_rows' slot splits to time (plus the default)")
+  ap.add_argument("--rounds", type=int, default=2, help="times each form this many times, in turn; the best kept")
   ap.add_argument("--tiny", action="store_true", help="tiny heads, 2 layers, float32 (CPU smoke test)")
   args = ap.parse_args(argv)
   if args.tiny:
@@ -90,12 +100,17 @@ def main(argv=None) -> None:
       want = sum(dot_product_attention(f32(q)[:, None], f32(k), f32(v), allowed[:, None])[:, 0]
                  for k, v in zip(ks, vs))
       layer_bytes = 2 * ks[0].size * ks[0].dtype.itemsize
-      for name, fn in forms(q, ks, vs, stacked, allowed).items():
-        us = median_seconds(fn, args.repeats) / args.layers * 1e6
+      named = forms(q, ks, vs, stacked, allowed, [int(x) for x in args.splits.split(",")])
+      times = {name: [] for name in named}
+      for _ in range(args.rounds):  # in turn, so a drift in clocks between forms shows as a spread
+        for name, fn in named.items():
+          times[name].append(median_seconds(fn, args.repeats) / args.layers * 1e6)
+      for name, fn in named.items():
+        us = min(times[name])
         diff = float(jnp.max(jnp.abs(fn() - want)))
         share = "-" if peak is None else f"{layer_bytes / (us * 1e-6) / peak:.0%}"
         rows.append((size, batch, name, us, share, diff))
-        print(f"{size} B={batch} {name}: {us:.2f} us a layer", flush=True)
+        print(f"{size} B={batch} {name}: {' / '.join(f'{t:.2f}' for t in times[name])} us a layer", flush=True)
   print("\n| heads | batch | form | us a layer | cache read / HBM peak | max abs diff vs f32 |")
   print("|---|---:|---|---:|---:|---:|")
   for size, batch, name, us, share, diff in rows:

@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|28  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|29  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -42,6 +42,7 @@
 #           27: SamplingConfig.cache_layout (the KV cache stacked or one array per layer) at 2B batch 64 and 16
 #           28: Qwen2VLConfig.batched_decode_attention (XLA's ops or decode_kernels.attend_rows) at 2B batch 64 / 16
 #               and 7B batch 64
+#           29: attend_rows' slot splits alone, end to end with the default, and the 2B batch-64 call profiled
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -323,7 +324,22 @@ pallas_attention+block,pallas_attention+block+rows1 --out /tmp/rows_trace
     run latency_rows_attention_7b 200 python benchmarks/latency.py --sizes 7b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 3 --cases 64x20 --prefill-kernels mosaic \
       --batched-decode-attention xla,pallas --tokenizer "$tok" ;;
-  *) echo "part must be 1 to 28"; exit 2 ;;
+  29)
+    # Needs no .whl (~450 s). Session 50: attend_rows with its slots split among several programs (flash-decoding;
+    # part 28 on an H100: 41.7 us a layer at 2B batch 64 with one program per row and KV head, 128 programs in
+    # all), alone for several splits, end to end with the default (attend_splits), and the 2B batch-64 call's
+    # kernels with it.
+    run decode_attention_splits 180 python benchmarks/decode_attention.py --repeats 5 --rounds 2 --splits 1,2,4,11
+    run latency_rows_attention 200 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 3 --cases 64x20,16x20 --prefill-kernels mosaic \
+      --batched-decode-attention xla,pallas --tokenizer "$tok"
+    run profile_2b_b64_rows_attention 160 python benchmarks/profile_sampler.py --size 2b --batch 64 \
+      --new-tokens 20 --attention cudnn --prefill-kernels mosaic --batched-decode-attention pallas --calls 2 \
+      --top 40 --tokenizer "$tok" --out /tmp/trace_2b_b64
+    run latency_rows_attention_7b 150 python benchmarks/latency.py --sizes 7b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 3 --cases 64x20 --prefill-kernels mosaic \
+      --batched-decode-attention xla,pallas --tokenizer "$tok" ;;
+  *) echo "part must be 1 to 29"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

@@ -211,10 +211,11 @@ def test_attention_kernels_match_numpy_attention():
 
 def test_attend_rows_matches_numpy_attention():
   """attend_rows: each row's query group over its allowed cache slots (left padding, holes, one slot, none), as
-  numpy's softmax attention (float64); a layer of a stacked cache read in place gives the same; bf16 inputs within
-  bf16 rounding."""
+  numpy's softmax attention (float64), with the slots in one program or split among 2 (the last one ragged) or 3
+  (one split of row 1 with no allowed slot); a layer of a stacked cache read in place gives the same; bf16 inputs
+  within bf16 rounding."""
   rng = np.random.default_rng(5)
-  b, n, m, hd, slots = 4, 6, 2, 32, 2 * dk.ATTEND_CHUNK  # a group of 3 query heads (padded to 16 in the kernel)
+  b, n, m, hd, slots = 4, 6, 2, 32, 3 * dk.ATTEND_CHUNK  # a group of 3 query heads (padded to 16 in the kernel)
   q, k, v = _rand(rng, b, n, hd), _rand(rng, b, slots, m, hd), _rand(rng, b, slots, m, hd)
   allowed = rng.random((b, slots)) < 0.7
   allowed[0, :9] = False   # left padding
@@ -234,6 +235,11 @@ def test_attend_rows_matches_numpy_attention():
   assert got.shape == (b, n, hd) and got.dtype == jnp.float32
   np.testing.assert_allclose(_f64(got), want, rtol=1e-5, atol=1e-5)
   np.testing.assert_array_equal(_f64(got[3]), 0)
+  for splits in (2, 3):
+    split = dk.attend_rows(q, k, v, jnp.asarray(allowed), splits=splits)
+    np.testing.assert_allclose(_f64(split), want, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(_f64(split[3]), 0)
+  assert dk.attend_splits(128, 11) == 4 and dk.attend_splits(32, 11) == 5 and dk.attend_splits(2048, 11) == 1
   stack = lambda x: jnp.stack([x * 0 + 7, x, -x])  # noqa: E731  the layer between two others
   np.testing.assert_array_equal(_f64(dk.attend_rows(q, stack(k), stack(v), jnp.asarray(allowed), layer=1)), _f64(got))
   bf = lambda x: x.astype(jnp.bfloat16)  # noqa: E731
@@ -244,6 +250,8 @@ def test_attend_rows_matches_numpy_attention():
     dk.attend_rows(q, k[:, :40], v[:, :40], jnp.asarray(allowed[:, :40]))
   with pytest.raises(ValueError, match="allowed_bs has shape"):
     dk.attend_rows(q, k, v, jnp.asarray(allowed[:2]))
+  with pytest.raises(ValueError, match="splits=4, expected 1 to the cache's 3 chunks"):
+    dk.attend_rows(q, k, v, jnp.asarray(allowed), splits=4)
 
 
 @pytest.mark.parametrize("size,per_layer", [("2b", True), ("2b", False), ("7b", True)])

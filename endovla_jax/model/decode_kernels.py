@@ -73,6 +73,8 @@ ATTEND_CHUNK = 32    # cache slots per attention program: a Pallas cache is a wh
 # can try others (benchmarks/decode_step.py --variants pallas@1024).
 TARGET_PROGRAMS = 256
 _MAX_SPLITS = 16
+# Programs `attend_rows` aims for by default (`attend_splits`): B x KV heads alone is 128 at 2B batch 64.
+ATTEND_PROGRAMS = 512
 # Fold the input RMSNorm into the q/k/v GEMV when it sums at most two partials (XLA's MLP output, or none before
 # the first layer): one launch less per layer. Read at trace time (decode_step.py NAME+norm sets it False).
 FOLD_INPUT_NORM = True
@@ -1084,22 +1086,28 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
 
 # --- many rows, one new token each: attention over each row's cache -------------------------------------------
 
-def _attend_rows_kernel(q_ref, k_ref, v_ref, allowed_ref, o_ref, *, scale: float, layer: int | None):
-  # One program per (row, KV head): the head's query group (padded to a Triton dot's 16 rows) against the row's
-  # cache, ATTEND_CHUNK slots a loop step, online softmax in float32. The row's keys and values are read once,
-  # from HBM straight into the two dots, with no scores or probabilities in memory (XLA's form: two batched
-  # GEMMs and 3-4 softmax kernels a layer).
+def _attend_rows_kernel(q_ref, k_ref, v_ref, allowed_ref, *out_refs, scale: float, layer: int | None,
+                        split_chunks: int | None):
+  # One program per (row, KV head[, slot split]): the head's query group (padded to a Triton dot's 16 rows)
+  # against the row's cache (or its split's share of it), ATTEND_CHUNK slots a loop step, online softmax in
+  # float32. The keys and values are read once, from HBM straight into the two dots, with no scores or
+  # probabilities in memory (XLA's form: two batched GEMMs and 3-4 softmax kernels a layer).
   b, g = pl.program_id(0), pl.program_id(1)
   at = () if layer is None else (layer,)
   q = q_ref[b, g]  # (group rows, head_dim)
   rows, hd = q.shape
   exact = dict(allow_tf32=False) if q.dtype == F32 else {}  # a float32 model's products in float32, not TF32
+  chunks = k_ref.shape[-3] // ATTEND_CHUNK
+  first = 0 if split_chunks is None else pl.program_id(2) * split_chunks
 
-  def step(c, carry):
+  def step(i, carry):
     acc, top, total = carry
+    # The last split may run past the cache: its extra steps re-read the last chunk with every slot masked (a
+    # static trip count keeps the loop one Triton can pipeline).
+    c = jnp.minimum(first + i, chunks - 1)
     slots = pl.ds(pl.multiple_of(c * ATTEND_CHUNK, ATTEND_CHUNK), ATTEND_CHUNK)
     k, v = k_ref[at + (b, slots, g, slice(None))], v_ref[at + (b, slots, g, slice(None))]
-    allowed = allowed_ref[b, slots] != 0
+    allowed = (allowed_ref[b, slots] != 0) & (first + i < chunks)
     scores = jnp.where(allowed[None], pl_triton.dot(q, k, trans_b=True, **exact) * scale, -1e30)
     new_top = jnp.maximum(top, jnp.max(scores, axis=1))
     p = jnp.where(allowed[None], jnp.exp(scores - new_top[:, None]), 0.0)
@@ -1108,31 +1116,67 @@ def _attend_rows_kernel(q_ref, k_ref, v_ref, allowed_ref, o_ref, *, scale: float
     return acc, new_top, total * rescale + jnp.sum(p, axis=1)
 
   init = (jnp.zeros((rows, hd), F32), jnp.full((rows,), -1e30, F32), jnp.zeros((rows,), F32))
-  acc, _, total = jax.lax.fori_loop(0, k_ref.shape[-3] // ATTEND_CHUNK, step, init)
-  # a query with no allowed slot (never one the sampler makes: a row's new token is valid) gets zeros
-  o_ref[b, g] = jnp.where(total[:, None] > 0, acc / jnp.maximum(total, 1e-30)[:, None], 0.0).astype(o_ref.dtype)
+  acc, top, total = jax.lax.fori_loop(0, chunks if split_chunks is None else split_chunks, step, init)
+  if split_chunks is None:
+    # a query with no allowed slot (never one the sampler makes: a row's new token is valid) gets zeros
+    out_refs[0][b, g] = jnp.where(total[:, None] > 0, acc / jnp.maximum(total, 1e-30)[:, None], 0.0
+                                  ).astype(out_refs[0].dtype)
+  else:  # the split's unnormalised sums, combined by `attend_rows`
+    s = pl.program_id(2)
+    acc_ref, top_ref, total_ref = out_refs
+    acc_ref[b, g, s] = acc
+    top_ref[b, g, s] = top
+    total_ref[b, g, s] = total
 
 
-def attend_rows(q_bnk: Array, k_cache: Array, v_cache: Array, allowed_bs: Array, *, layer: int | None = None
-                ) -> Array:
+def attend_splits(programs: int, chunks: int) -> int:
+  """How many slot splits `attend_rows` gives each (row, KV head) by default: enough for ATTEND_PROGRAMS programs
+  in all, each split at least two chunks long (the splits' sums are combined in XLA, a few kernels more)."""
+  return max(1, min(-(-ATTEND_PROGRAMS // programs), chunks // 2))
+
+
+def attend_rows(q_bnk: Array, k_cache: Array, v_cache: Array, allowed_bs: Array, *, layer: int | None = None,
+                splits: int | None = None) -> Array:
   """Softmax attention of one new token per row: queries (B, n, head_dim) over the rows' caches (B, S, m,
   head_dim), or layer `layer` of stacked ones (L, B, S, m, head_dim), read in place; `allowed_bs` (B, S) marks
   the slots each row attends to. Returns (B, n, head_dim) in q's dtype: `layers.dot_product_attention`'s values
   up to rounding (its scores and probabilities are rounded to the compute dtype, here they stay float32 until
-  the probabilities meet the values). S must be whole ATTEND_CHUNKs (`cache_length`)."""
+  the probabilities meet the values). S must be whole ATTEND_CHUNKs (`cache_length`).
+
+  `splits` > 1 shares each (row, KV head)'s slots among that many programs (whole chunks each) and combines
+  their softmax sums after (flash-decoding): B x m programs alone leave most SMs idle at small batches. Default:
+  `attend_splits`."""
   b, n, hd = q_bnk.shape
   s, m = k_cache.shape[-3:-1]
   if s % ATTEND_CHUNK:
     raise ValueError(f"attend_rows: cache length {s} is not a multiple of {ATTEND_CHUNK} (decode_kernels.cache_length)")
   if allowed_bs.shape != (b, s):
     raise ValueError(f"attend_rows: allowed_bs has shape {allowed_bs.shape}, expected {(b, s)}")
+  chunks = s // ATTEND_CHUNK
+  splits = attend_splits(b * m, chunks) if splits is None else splits
+  if not 1 <= splits <= chunks:
+    raise ValueError(f"attend_rows: splits={splits}, expected 1 to the cache's {chunks} chunks")
+  split_chunks = -(-chunks // splits)
+  splits = -(-chunks // split_chunks)  # no split left empty
   group = n // m
   rows = max(16, pl.next_power_of_2(group))  # a Triton dot takes at least 16 rows
   q_bmrk = jnp.pad(q_bnk.reshape(b, m, group, hd), ((0, 0), (0, 0), (0, rows - group), (0, 0)))
-  kernel = functools.partial(_attend_rows_kernel, scale=hd ** -0.5, layer=layer)
-  out = _call(kernel, jax.ShapeDtypeStruct(q_bmrk.shape, q_bnk.dtype), (b, m), n_in=4, name="decode_attend_rows")(
-      q_bmrk, k_cache, v_cache, allowed_bs.astype(jnp.int32))
-  return out[:, :, :group].reshape(b, n, hd)
+  args = (q_bmrk, k_cache, v_cache, allowed_bs.astype(jnp.int32))
+  if splits == 1:
+    kernel = functools.partial(_attend_rows_kernel, scale=hd ** -0.5, layer=layer, split_chunks=None)
+    out = _call(kernel, jax.ShapeDtypeStruct(q_bmrk.shape, q_bnk.dtype), (b, m), n_in=4, name="decode_attend_rows"
+                )(*args)
+    return out[:, :, :group].reshape(b, n, hd)
+  kernel = functools.partial(_attend_rows_kernel, scale=hd ** -0.5, layer=layer, split_chunks=split_chunks)
+  shapes = (jax.ShapeDtypeStruct((b, m, splits, rows, hd), F32), jax.ShapeDtypeStruct((b, m, splits, rows), F32),
+            jax.ShapeDtypeStruct((b, m, splits, rows), F32))
+  acc, top, total = (x[:, :, :, :group] for x in _call(kernel, shapes, (b, m, splits), n_in=4,
+                                                        name="decode_attend_rows")(*args))
+  weight = jnp.exp(top - jnp.max(top, axis=2, keepdims=True))  # a split with no allowed slot: total 0
+  total = jnp.sum(total * weight, axis=2)
+  out = jnp.sum(acc * weight[..., None], axis=2)
+  out = jnp.where(total[..., None] > 0, out / jnp.maximum(total, 1e-30)[..., None], 0.0)
+  return out.astype(q_bnk.dtype).reshape(b, n, hd)
 
 
 def supports(text_model, batch: int, tokens: int) -> bool:
