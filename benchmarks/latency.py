@@ -76,7 +76,7 @@ class Variant:
   vision_qkv: str = "one_gemm"  # Qwen2VLConfig.vision_qkv: the ViT's qkv as one GEMM, or q|k and v apart
   vision_call: str = "auto"  # Sampler(vision_call=...): the vision tower in the one call, or dispatched ahead
   cache_layout: str = "per_layer"  # SamplingConfig.cache_layout: the KV cache one array a layer or stacked
-  batched_attention: str = "xla"  # Qwen2VLConfig.batched_decode_attention: XLA's ops or decode_kernels.attend_rows
+  batched_attention: str = "auto"  # Qwen2VLConfig.batched_decode_attention: XLA's ops or decode_kernels.attend_rows
 
   def __str__(self) -> str:
     packed = "" if self.pack_weights == "auto" else f"/packed-{self.pack_weights}"
@@ -87,7 +87,7 @@ class Variant:
     prefill += "" if self.vision_qkv == "one_gemm" else f"/vision-qkv-{self.vision_qkv}"
     prefill += "" if self.vision_call == "auto" else f"/vision-{self.vision_call}"
     prefill += "" if self.cache_layout == "per_layer" else f"/cache-{self.cache_layout}"
-    prefill += "" if self.batched_attention == "xla" else f"/batched-attention-{self.batched_attention}"
+    prefill += "" if self.batched_attention == "auto" else f"/batched-attention-{self.batched_attention}"
     return (f"{self.attention}/exit{self.interval}/{self.single_row}/{self.decode_kernels}{packed}{siblings}{pad}"
             f"{prefill}")
 
@@ -357,8 +357,9 @@ def main(argv: list[str] | None = None) -> None:
                        "cache as one array per layer, or stacked: XLA copies a layer's slice out; the batch-1 "
                        "Pallas step always takes the stacked one)")
   ap.add_argument("--batched-decode-attention", default=model_config.Qwen2VLConfig.batched_decode_attention,
-                  help="comma list of Qwen2VLConfig.batched_decode_attention: xla, pallas (the decode steps of "
-                       "batch > 1 attend over the cache with one Triton kernel a layer, decode_kernels.attend_rows)")
+                  help="comma list of Qwen2VLConfig.batched_decode_attention: auto, xla, pallas (the decode steps of "
+                       "batch > 1 attend over the cache with one Triton kernel a layer, decode_kernels.attend_rows; auto: "
+                       "pallas on a GPU for bf16/fp16)")
   ap.add_argument("--prefill-bias", choices=("smem", "gmem"), default=None,
                   help="with --prefill-kernels mosaic, for the whole run: the ViT fc1's bias staged in SMEM "
                        "(prefill_kernels.GemmTiles.bias_via_smem, the default) or read from GMEM (its tiles chain)")

@@ -73,7 +73,7 @@ class Policy:
   @classmethod
   def from_pretrained(cls, path: str, *, dtype: str = "float32", param_dtype: str = "float32",
                       attention: str = "xla", decode_kernels: str = "auto", prefill_kernels: str = "xla",
-                      batched_decode_attention: str = "xla", **kwargs) -> Policy:
+                      batched_decode_attention: str = "auto", **kwargs) -> Policy:
     """From a local HF checkpoint directory (weights, config, tokenizer, preprocessor_config.json)."""
     model, _ = load_pretrained(path, dtype=dtype, param_dtype=param_dtype, attention=attention,
                                decode_kernels=decode_kernels, prefill_kernels=prefill_kernels,

@@ -393,6 +393,25 @@ def test_auto_resolves_to_pallas_attention_on_a_gpu_for_16_bit_models_only(monke
   assert text_of("float32").decode_kernels_in_use() == "xla"
 
 
+def test_batched_attention_auto_resolves_to_pallas_on_a_gpu_for_16_bit_models_only(monkeypatch):
+  assert dk.resolve_batched_attention("auto", jnp.bfloat16, "gpu") == "pallas"
+  assert dk.resolve_batched_attention("auto", jnp.float16, "gpu") == "pallas"
+  assert dk.resolve_batched_attention("auto", jnp.float32, "gpu") == "xla"
+  assert dk.resolve_batched_attention("auto", jnp.bfloat16, "cpu") == "xla"
+  for name in ("xla", "pallas"):  # explicit choices stand on every backend
+    assert dk.resolve_batched_attention(name, jnp.float32, "cpu") == name
+  assert model_config.Qwen2VLConfig().batched_decode_attention == "auto"
+  text_of = lambda dtype, **kw: random_model(_tiny(dtype=dtype, param_dtype=dtype, **kw)).language_model  # noqa: E731
+  assert not text_of("bfloat16").batched_attention_runs(4, 1)  # the CPU: XLA's ops
+  monkeypatch.setattr(jax, "default_backend", lambda: "gpu")  # the backend is read when a step is traced
+  bf16 = text_of("bfloat16")
+  assert bf16.batched_attention_runs(4, 1) and not bf16.batched_attention_runs(4, 2)
+  assert not bf16.batched_attention_runs(1, 1)  # the fused batch-1 step ("auto" decode kernels) runs instead
+  assert text_of("bfloat16", decode_kernels="xla").batched_attention_runs(1, 1)
+  assert not text_of("float32").batched_attention_runs(4, 1)
+  assert bf16.decode_cache_slots(4, 346) == dk.cache_length(346) and text_of("float32").decode_cache_slots(4, 346) == 346
+
+
 def test_supports_one_row_without_active_lora_only():
   cfg = _tiny(decode_kernels="pallas")
   model = random_model(cfg)

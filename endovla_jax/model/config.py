@@ -17,8 +17,9 @@ ATTENTION_IMPLS = ("xla", "cudnn")
 # How a one-row decode step runs: XLA's ops, model/decode_kernels.py throughout, or its attention block + norms
 # with XLA's MLP GEMMs; "auto" picks by backend and dtype when traced (decode_kernels.resolve).
 DECODE_KERNELS = ("auto", "xla", "pallas", "pallas_attention")
-# The attention over the KV cache of a decode step of several rows: XLA's ops or decode_kernels.attend_rows.
-BATCHED_DECODE_ATTENTION = ("xla", "pallas")
+# The attention over the KV cache of a decode step of several rows: XLA's ops or decode_kernels.attend_rows;
+# "auto" picks by backend and dtype when traced (decode_kernels.resolve_batched_attention).
+BATCHED_DECODE_ATTENTION = ("auto", "xla", "pallas")
 SINGLE_ROW_MATMULS = ("plain", "rows2", "rows2_opaque")  # how Linear multiplies one row: layers.single_row_matmul
 PREFILL_KERNELS = ("xla", "mosaic")  # the MLPs' first GEMM + activation of many rows: XLA or prefill_kernels
 SIBLING_PROJECTIONS = ("auto", "xla", "separate")  # q/k/v and gate/up on one multi-row input: layers.sibling_inputs
@@ -117,8 +118,9 @@ class Qwen2VLConfig:
   # rollouts, or batch 1 with decode_kernels="xla"): "xla" (two batched GEMMs and the softmax between them, 5-6
   # kernels a layer) or "pallas" (one Triton kernel a layer, `decode_kernels.attend_rows`: each row's cache read
   # once, scores never in memory), where it applies: no sharding plan, a cache in the compute dtype that is whole
-  # ATTEND_CHUNKs long (the Sampler allocates it so); elsewhere XLA's form. Untimed on a GPU so far.
-  batched_decode_attention: str = "xla"
+  # ATTEND_CHUNKs long (the Sampler allocates it so); elsewhere XLA's form. "auto" = "pallas" on a GPU for a
+  # bf16/fp16 model (faster there at 2B/7B batch 64 and 16, benchmarks/RESULTS.md session 50), else "xla".
+  batched_decode_attention: str = "auto"
   # The ViT MLP's fc1 + quick_gelu and the decoder MLP's gate/up + SwiGLU over many rows (batched prefill): "xla"
   # (cuBLAS, then the activation as its own pass) or "mosaic" (one Mosaic GPU kernel with the activation in its
   # epilogue, endovla_jax/model/prefill_kernels.py) where it applies: a Hopper GPU, bf16/fp16, one device, from

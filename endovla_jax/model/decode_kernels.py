@@ -28,8 +28,11 @@ to the compute dtype after each add and the matrix products accumulate in float3
 On a GPU the kernels lower through Triton; elsewhere they run in Pallas' interpreter (tests, on tiny shapes).
 Only the one-row decode step uses them: prefill, training and batches > 1 keep the XLA path (`TextModel`), and so
 does a model with active LoRA adapters (merge them first). Numerics equal the XLA path's up to rounding order.
-One more kernel serves decode steps of many rows: `attend_rows`, their attention over the cache
-(`Qwen2VLConfig.batched_decode_attention="pallas"`; the rest of such a step stays XLA's).
+One more kernel serves decode steps of many rows: `attend_rows`, their attention over the cache, each row's slots
+split among a few programs (`Qwen2VLConfig.batched_decode_attention`, "auto" = on for bf16/fp16 on a GPU; the
+rest of such a step stays XLA's). Session 50 (`latency.py --batched-decode-attention xla,pallas`, in one
+process): H100 2B 64 x 20 230.8 -> 233.7 frames/s, 16 x 20 156.3 -> 161.1, 7B 64 x 20 94.4 -> 95.2; unsplit it
+gave +1.7 / +0.3 / +0.8% (H100), and split against unsplit on an H200: 233.3 vs 230.2, 173.2 vs 171.1.
 
 Status: the GPU default for bf16/fp16 models since session 35 (`decode_kernels="auto"` resolves to
 "pallas_attention" there, to "xla" on other backends and for float32 models: `resolve`). Session 11 (H100,
@@ -136,7 +139,10 @@ WAIT_ACQUIRE = True
 SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows1": ("XLA_MLP_ROWS", "one"),
             "rows2": ("XLA_MLP_ROWS", "two"), "rows2in": ("XLA_MLP_ROWS", "two_in"), "late": ("EARLY_LOADS", False),
             "prefetcho": ("PREFETCH_O_PROJ", True),
-            "block": ("FUSE_ATTENTION_BLOCK", True), "noacq": ("WAIT_ACQUIRE", False)}
+            "block": ("FUSE_ATTENTION_BLOCK", True), "noacq": ("WAIT_ACQUIRE", False),
+            # attend_rows' default slot splits aimed at fewer / more programs (attend1: never split)
+            "attend1": ("ATTEND_PROGRAMS", 1), "attend256": ("ATTEND_PROGRAMS", 256),
+            "attend1024": ("ATTEND_PROGRAMS", 1024)}
 # what `switched` sets and `switch_state` reports
 _SWITCHED = tuple(sorted({attr for attr, _ in SWITCHES.values()})) + ("TARGET_PROGRAMS", "BLOCK_PROGRAMS")
 
@@ -179,6 +185,16 @@ def resolve(decode_kernels: str, compute_dtype, backend: str | None = None) -> s
     return decode_kernels
   backend = backend or jax.default_backend()
   return "pallas_attention" if backend == "gpu" and jnp.dtype(compute_dtype).itemsize == 2 else "xla"
+
+
+def resolve_batched_attention(form: str, compute_dtype, backend: str | None = None) -> str:
+  """The form `Qwen2VLConfig.batched_decode_attention` names on `backend` (default: JAX's default backend):
+  "auto" is "pallas" (`attend_rows`) on a GPU with a bf16/fp16 compute dtype, where it was timed faster than XLA's
+  ops, and "xla" otherwise (the kernel only runs in Pallas' interpreter elsewhere). Other names pass through."""
+  if form != "auto":
+    return form
+  backend = backend or jax.default_backend()
+  return "pallas" if backend == "gpu" and jnp.dtype(compute_dtype).itemsize == 2 else "xla"
 
 
 def cache_length(n_slots: int) -> int:

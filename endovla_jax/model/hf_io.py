@@ -120,13 +120,13 @@ def _tensor_shapes(files: list[str]) -> dict[str, tuple[str, tuple[int, ...]]]:
 
 def load_pretrained(path: str, *, dtype: str = "float32", param_dtype: str = "float32",
                     attention: str = "xla", decode_kernels: str = "auto",
-                    prefill_kernels: str = "xla", batched_decode_attention: str = "xla"
+                    prefill_kernels: str = "xla", batched_decode_attention: str = "auto"
                     ) -> tuple[Qwen2VL, Qwen2VLConfig]:
   """Builds `Qwen2VL` from a local HF checkpoint directory. Any missing / unexpected / wrong-shape tensor -> one
   ValueError listing all of them. `attention`: `Qwen2VLConfig.attention` ("xla" | "cudnn"); `decode_kernels`:
   `Qwen2VLConfig.decode_kernels` ("auto" | "xla" | "pallas" | "pallas_attention"); `prefill_kernels`:
   `Qwen2VLConfig.prefill_kernels` ("xla" | "mosaic"); `batched_decode_attention`:
-  `Qwen2VLConfig.batched_decode_attention` ("xla" | "pallas")."""
+  `Qwen2VLConfig.batched_decode_attention` ("auto" | "xla" | "pallas")."""
   cfg = Qwen2VLConfig.from_pretrained_dir(path, dtype=dtype, param_dtype=param_dtype).replace(
       attention=attention, decode_kernels=decode_kernels, prefill_kernels=prefill_kernels,
       batched_decode_attention=batched_decode_attention)

@@ -138,7 +138,7 @@ class TextModel(nnx.Module):
 
   def __init__(self, cfg: TextConfig, *, dtype=jnp.float32, param_dtype=jnp.float32, rngs: nnx.Rngs,
                attention: str = "xla", single_row: str = "plain", decode_kernels: str = "auto",
-               sibling_projections: str = "auto", prefill_kernels: str = "xla", batched_decode_attention: str = "xla"):
+               sibling_projections: str = "auto", prefill_kernels: str = "xla", batched_decode_attention: str = "auto"):
     """`single_row`: how the projections multiply a one-row input (`Qwen2VLConfig.single_row_matmul`);
     `decode_kernels`: how a one-row decode step runs (`Qwen2VLConfig.decode_kernels`); `sibling_projections`:
     whether q/k/v and gate/up may run as one GEMM each (`Qwen2VLConfig.sibling_projections`); `prefill_kernels`:
@@ -243,8 +243,8 @@ class TextModel(nnx.Module):
     """Whether a cached call of `batch` rows x `tokens` tokens attends over the cache with
     `decode_kernels.attend_rows` (given a cache in the compute dtype, whole ATTEND_CHUNKs long) rather than XLA's
     ops: one token a row, not the fused batch-1 step, no sharding plan (XLA cannot split a Pallas call)."""
-    return (self.batched_decode_attention == "pallas" and tokens == 1 and not self.pallas_step_runs(batch, tokens)
-            and active_plan() is None)
+    form = pallas_decode.resolve_batched_attention(self.batched_decode_attention, self.dtype)
+    return form == "pallas" and tokens == 1 and not self.pallas_step_runs(batch, tokens) and active_plan() is None
 
   def _pallas_step(self, x_btd: Array, cos_btk: Array, sin_btk: Array, valid_bs: Array, kv_cache: KVCache,
                    index: Array) -> tuple[Array, KVCache]:

@@ -40,8 +40,9 @@ class ModelConfig:
                                           # (decode_kernels.py; auto = pallas_attention on a GPU for bf16/fp16)
   prefill_kernels: str = "xla"            # xla | mosaic: batched prefill's MLP GEMM + activation as one Mosaic GPU
                                           # kernel on Hopper (prefill_kernels.py; 2B batch 64 +3-5%, bf16 only)
-  batched_decode_attention: str = "xla"   # xla | pallas: decode steps of batch > 1 attend over the KV cache with
-                                          # one Triton kernel a layer (decode_kernels.attend_rows; experimental)
+  batched_decode_attention: str = "auto"  # auto | xla | pallas: decode steps of batch > 1 attend over the KV cache
+                                          # with one Triton kernel a layer (decode_kernels.attend_rows; auto =
+                                          # pallas on a GPU for bf16/fp16)
   # tiny preset only: where the random-initialised tiny checkpoint (weights + tokenizer) is built and cached
   tiny_seed: int = 0
   tiny_layers: int = 2                    # tiny preset only: decoder layers
