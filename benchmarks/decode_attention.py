@@ -5,8 +5,9 @@ the 76 us a layer and step takes (RESULTS.md, session 48's profile), where readi
 ~5 us (22.7 MB at 4.8 TB/s). `Qwen2VLConfig.batched_decode_attention="pallas"` runs `attend_rows` instead. Here
 each form attends one query token a row over `--layers` distinct layers' caches per call (more than the L2
 holds, as in the step): XLA's form on one array per layer (the Sampler's default cache), the kernel on the same
-with each of `--splits` slot splits (flash-decoding: more programs than B x KV heads), and on one stacked (L, B,
-S, m, head_dim) cache (layer i read in place). Printed: us per layer (best of `--rounds`, each form timed in
+with each of `--splits` slot splits (flash-decoding: more programs than B x KV heads), with the default splits
+combined in the kernel (`attend_rows_update` with counts: its max abs diff checks the last split's reads of the
+others' sums on the GPU), and on one stacked (L, B, S, m, head_dim) cache (layer i read in place). Printed: us per layer (best of `--rounds`, each form timed in
 turn), the share of the HBM peak that reading each layer's K and V once would take, and the max abs difference of
 the layers' summed outputs from float32 attention.
 
@@ -72,6 +73,17 @@ def forms(q, ks, vs, stacked, allowed, splits):
   for split in sorted({min(chunks, x) for x in splits} | {default}):
     named[f"attend_rows splits={split}{' (default)' if split == default else ''}"] = kernel(split)
   named[f"attend_rows stacked splits={default}"] = lambda: kernel_stacked(q, *stacked, allowed)
+
+  @jax.jit
+  def kernel_combines(q, ks, vs, allowed):  # the splits' sums combined in the kernel (decode_kernels.ROWS_COMBINE)
+    counts, total = jnp.zeros((ks[0].shape[0] * ks[0].shape[2],), jnp.int32), 0
+    for k, v in zip(ks, vs):
+      out, _, _, counts = dk.attend_rows_update(q, k, v, allowed, counts=counts)
+      total = total + out.astype(jnp.float32)
+    return total
+
+  if default > 1:
+    named[f"attend_rows_update combining splits={default}"] = lambda: kernel_combines(q, ks, vs, allowed)
   return named
 
 
@@ -87,7 +99,7 @@ def main(argv=None) -> None:
   ap.add_argument("--tiny", action="store_true", help="tiny heads, 2 layers, float32 (CPU smoke test)")
   args = ap.parse_args(argv)
   if args.tiny:
-    args.sizes, args.batches, args.slots, args.layers, args.repeats = "tiny", "3", 2 * dk.ATTEND_CHUNK, 2, 1
+    args.sizes, args.batches, args.slots, args.layers, args.repeats = "tiny", "3", 4 * dk.ATTEND_CHUNK, 2, 1
   dtype = jnp.float32 if args.tiny else jnp.bfloat16
   device = jax.devices()[0].device_kind
   peak = next((bandwidth for k, (bandwidth, _) in DEVICE_PEAKS.items() if k in device), None)  # bytes/s

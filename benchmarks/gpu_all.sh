@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|29  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|30  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -43,6 +43,8 @@
 #           28: Qwen2VLConfig.batched_decode_attention (XLA's ops or decode_kernels.attend_rows) at 2B batch 64 / 16
 #               and 7B batch 64
 #           29: attend_rows' slot splits alone, end to end with the default, and the 2B batch-64 call profiled
+#           30: attend_rows_update writing the cache and combining its splits in the kernel (decode-kernel switches
+#               rowswrite, rowscombine) at 2B batch 64 / 16 and 7B batch 64
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -339,7 +341,19 @@ pallas_attention+block,pallas_attention+block+rows1 --out /tmp/rows_trace
     run latency_rows_attention_7b 150 python benchmarks/latency.py --sizes 7b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 3 --cases 64x20 --prefill-kernels mosaic \
       --batched-decode-attention xla,pallas --tokenizer "$tok" ;;
-  *) echo "part must be 1 to 29"; exit 2 ;;
+  30)
+    # Needs no .whl (~550 s). attend_rows_update's extras, untimed: the kernel writes the new token's k / v into
+    # the cache (no XLA dynamic-update-slice fusions: two a layer and step, 1.6-2.8 us each in part 29's profile)
+    # and the last split combines the splits' sums (no XLA fusions after the kernel). decode_attention.py's
+    # "combining" row checks the in-kernel combine's values on the GPU; latency.py's token column the decode steps.
+    run decode_attention_combine 150 python benchmarks/decode_attention.py --repeats 5 --rounds 2 --splits 1
+    run latency_rows_update 280 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 3 --cases 64x20,16x20 --prefill-kernels mosaic \
+      --decode-kernels auto,auto+rowswrite,auto+rowscombine,auto+rowswrite+rowscombine --tokenizer "$tok"
+    run latency_rows_update_7b 150 python benchmarks/latency.py --sizes 7b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 3 --cases 64x20 --prefill-kernels mosaic \
+      --decode-kernels auto,auto+rowswrite+rowscombine --tokenizer "$tok" ;;
+  *) echo "part must be 1 to 30"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

@@ -188,9 +188,9 @@ def device_batch(batch_np: dict, masked_prefill: bool = False) -> dict:
 
 def time_jax(model, cfg, batch_np: dict, case: Case, repeats: int,
              interval: int, pack_weights: str = "auto", prefill: str = "auto", vision_call: str = "auto",
-             cache_layout: str = "per_layer") -> tuple[float, float, float, np.ndarray]:
+             cache_layout: str = "per_layer") -> tuple[float, float, float, np.ndarray, np.ndarray]:
   """(median seconds per generate call, first-call seconds incl. compile, host seconds until the call returns,
-  the log-probs of the first generated tokens (B,), to compare variants)."""
+  the log-probs of the first generated tokens (B,) and all generated tokens (B, N), to compare variants)."""
   sc = exact_tokens_config(case.new_tokens, interval, cache_layout)
   batch = device_batch(batch_np, masked_prefill=prefill == "masked")
   key = jax.random.key(0)
@@ -206,7 +206,8 @@ def time_jax(model, cfg, batch_np: dict, case: Case, repeats: int,
   out = sampler(batch, key)
   dispatch = time.perf_counter() - t0  # host time until the call returns (the device runs on)
   jax.block_until_ready(out)
-  return _median_time(run, repeats), first, dispatch, np.asarray(out.logprobs_bn[:, 0], np.float32)
+  return (_median_time(run, repeats), first, dispatch, np.asarray(out.logprobs_bn[:, 0], np.float32),
+          np.asarray(out.tokens_bn))
 
 
 def phase_fns(model, batch_np: dict) -> tuple[dict, object]:
@@ -414,6 +415,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"[{size}] params {counts} (init {time.perf_counter() - t0:.1f}s)")
     results = {}
     first_logits = {}
+    first_tokens = {}
     pads = sorted({v.pad for v in variants})
     batches = {(case, m): build_batch(cfg, ids_t, frame_grid, case.batch, m)  # host arrays, built once
                for case in cases for m in pads}
@@ -428,7 +430,7 @@ def main(argv: list[str] | None = None) -> None:
       for case in cases:
         try:
           with decode_kernels.switched(*switches):  # read as the sampler is traced (its first call)
-            sec, first, dispatch, logits = time_jax(vmodel, cfg, batches[case, variant.pad], case, args.repeats,
+            sec, first, dispatch, logits, tokens = time_jax(vmodel, cfg, batches[case, variant.pad], case, args.repeats,
                                                     variant.interval, variant.pack_weights, variant.prefill,
                                                     variant.vision_call, variant.cache_layout)
         except Exception as e:  # noqa: BLE001 - e.g. cuDNN without a kernel for this shape: report, go on
@@ -436,14 +438,18 @@ def main(argv: list[str] | None = None) -> None:
                 f"{str(e)[:300]}", flush=True)
           continue
         first_logits.setdefault(case, logits)
+        first_tokens.setdefault(case, tokens)
         drift = float(np.max(np.abs(logits - first_logits[case])))
+        # the decode steps' agreement: greedy tokens may part after a near-tie, a broken kernel parts them at once
+        same = float(np.mean(tokens == first_tokens[case]))
         pre, step = floor_seconds(cfg, counts, len(ids_t), n_patches, case, bandwidth, flops)
         floor = pre + (case.new_tokens - 1) * step
         results[case, variant] = dict(jax=sec, floor=floor)
         print(f"[{size}] JAX   {variant} B={case.batch:<3} N={case.new_tokens:<3} {sec * 1e3:9.2f} ms  "
               f"{case.batch / sec:9.1f} frames/s  (host dispatch {dispatch * 1e3:.2f} ms; first call {first:.1f}s; "
               f"floor {floor * 1e3:.2f} ms = prefill {pre * 1e3:.2f} + {case.new_tokens - 1} x step "
-              f"{step * 1e3:.3f}; max |first-token log-prob - first variant's| {drift:.3g})", flush=True)
+              f"{step * 1e3:.3f}; max |first-token log-prob - first variant's| {drift:.3g}; tokens as the first variant's "
+              f"{same:.1%})", flush=True)
       if args.phases:
         phases = time_phases(vmodel, build_batch(cfg, ids_t, frame_grid, 1, variant.pad), args.repeats)
         print(f"[{size}] JAX {variant} B=1 phases: vision tower {phases['vision'] * 1e3:.2f} ms, decoder prefill "

@@ -209,6 +209,21 @@ def test_attention_kernels_match_numpy_attention():
                      v_cache[:, :40], layer=0, n_heads=n)
 
 
+def _numpy_rows_attention(q, k, v, allowed):
+  """float64 softmax attention of each row's query heads over its allowed slots (zeros where none is)."""
+  q, k, v = _f64(q), _f64(k), _f64(v)
+  b, n, hd = q.shape
+  m = k.shape[2]
+  want = np.zeros((b, n, hd))
+  for r in range(b):
+    for h in range(n):
+      if allowed[r].any():
+        scores = k[r, allowed[r], h // (n // m)] @ q[r, h] / np.sqrt(hd)
+        p = np.exp(scores - scores.max())
+        want[r, h] = (p / p.sum()) @ v[r, allowed[r], h // (n // m)]
+  return want
+
+
 def test_attend_rows_matches_numpy_attention():
   """attend_rows: each row's query group over its allowed cache slots (left padding, holes, one slot, none), as
   numpy's softmax attention (float64), with the slots in one program or split among 2 (the last one ragged) or 3
@@ -223,14 +238,7 @@ def test_attend_rows_matches_numpy_attention():
   allowed[1] = False
   allowed[1, 40] = True    # one slot, in the second chunk
   allowed[3] = False       # none: zeros
-  want = np.zeros((b, n, hd))
-  for r in range(b):
-    for h in range(n):
-      if allowed[r].any():
-        kk, vv = _f64(k[r, allowed[r], h // (n // m)]), _f64(v[r, allowed[r], h // (n // m)])
-        scores = kk @ _f64(q[r, h]) / np.sqrt(hd)
-        p = np.exp(scores - scores.max())
-        want[r, h] = (p / p.sum()) @ vv
+  want = _numpy_rows_attention(q, k, v, allowed)
   got = dk.attend_rows(q, k, v, jnp.asarray(allowed))
   assert got.shape == (b, n, hd) and got.dtype == jnp.float32
   np.testing.assert_allclose(_f64(got), want, rtol=1e-5, atol=1e-5)
@@ -254,11 +262,54 @@ def test_attend_rows_matches_numpy_attention():
     dk.attend_rows(q, k, v, jnp.asarray(allowed), splits=4)
 
 
-@pytest.mark.parametrize("size,per_layer", [("2b", True), ("2b", False), ("7b", True)])
-def test_batched_decode_attention_lowers_to_triton(monkeypatch, size, per_layer):
+def test_attend_rows_update_writes_the_new_token_and_combines_in_the_kernel():
+  """attend_rows_update: the new token's k / v land at slot `index` of every row (per-layer cache, or one layer of
+  a stacked one, the others untouched) and the attention sees them there, as numpy's over the written cache; with
+  counts the last split of each (row, head) combines the sums (2 and 3 splits, one of row 1's with no allowed
+  slot), and the counts come back zeros."""
+  rng = np.random.default_rng(6)
+  b, n, m, hd, slots, index = 4, 6, 2, 32, 3 * dk.ATTEND_CHUNK, 70
+  q, k, v = _rand(rng, b, n, hd), _rand(rng, b, slots, m, hd), _rand(rng, b, slots, m, hd)
+  k_new, v_new = _rand(rng, b, m, hd), _rand(rng, b, m, hd)
+  allowed = rng.random((b, slots)) < 0.7
+  allowed[:, index] = True
+  allowed[:, index + 1:] = False  # slots past the new token
+  allowed[0, :9] = False
+  allowed[1] = False
+  allowed[1, 40] = allowed[1, index] = True
+  k_written, v_written = k.at[:, index].set(k_new), v.at[:, index].set(v_new)
+  want = _numpy_rows_attention(q, k_written, v_written, allowed)
+  zeros = jnp.zeros((b * m,), jnp.int32)
+  for splits in (1, 2, 3):
+    for counts in (None, zeros):
+      out, k_out, v_out, counts_out = dk.attend_rows_update(q, k, v, jnp.asarray(allowed), new=(k_new, v_new, index),
+                                                            counts=counts, splits=splits)
+      np.testing.assert_allclose(_f64(out), want, rtol=1e-5, atol=1e-5)
+      np.testing.assert_array_equal(_f64(k_out), _f64(k_written))
+      np.testing.assert_array_equal(_f64(v_out), _f64(v_written))
+      if counts is not None:
+        np.testing.assert_array_equal(np.asarray(counts_out), 0)
+  out, _, _, counts_out = dk.attend_rows_update(q, k_written, v_written, jnp.asarray(allowed), counts=zeros, splits=3)
+  np.testing.assert_allclose(_f64(out), want, rtol=1e-5, atol=1e-5)  # the combine alone, no write
+  np.testing.assert_array_equal(np.asarray(counts_out), 0)
+  stack = lambda x: jnp.stack([x * 0 + 7, x, -x])  # noqa: E731  the layer between two others
+  out, k_out, v_out, _ = dk.attend_rows_update(q, stack(k), stack(v), jnp.asarray(allowed), new=(k_new, v_new, index),
+                                               counts=zeros, splits=2, layer=1)
+  np.testing.assert_allclose(_f64(out), want, rtol=1e-5, atol=1e-5)
+  np.testing.assert_array_equal(_f64(k_out), _f64(jnp.stack([k * 0 + 7, k_written, -k])))
+  np.testing.assert_array_equal(_f64(v_out), _f64(jnp.stack([v * 0 + 7, v_written, -v])))
+  with pytest.raises(ValueError, match="new k / v"):
+    dk.attend_rows_update(q, k, v, jnp.asarray(allowed), new=(k_new[:, :1], v_new, index))
+  with pytest.raises(ValueError, match=r"counts int32\[3\]; expected int32\[8\]"):
+    dk.attend_rows_update(q, k, v, jnp.asarray(allowed), counts=zeros[:3], splits=2)
+
+
+@pytest.mark.parametrize("size,per_layer,switches", [("2b", True, ()), ("2b", False, ("rowswrite",)),
+                                                     ("7b", True, ("rowswrite", "rowscombine"))])
+def test_batched_decode_attention_lowers_to_triton(monkeypatch, size, per_layer, switches):
   """Qwen2VLConfig(batched_decode_attention="pallas"): a batch-64 decode step, lowered for a GPU from this CPU,
-  attends with one attend_rows kernel a layer (the real head shapes, two layers; either cache layout); "xla" with
-  none."""
+  attends with one attend_rows kernel a layer (the real head shapes, two layers; either cache layout; with the
+  kernel writing the cache, no XLA update of it is left); "xla" with none."""
   monkeypatch.setattr(dk, "INTERPRET", False)
   make = model_config.qwen2vl_2b if size == "2b" else model_config.qwen2vl_7b
   for rows_attention, expected in (("pallas", 2), ("xla", 0)):
@@ -273,9 +324,14 @@ def test_batched_decode_attention_lowers_to_triton(monkeypatch, size, per_layer)
       h, cache = m.decode(m.embed(tok), jnp.ones((64, 1), jnp.int32), kv_cache=cache, cache_index=index)
       return m.logits(h[:, 0]), cache
 
-    text = jax.jit(step).trace(abstract, cache, jax.ShapeDtypeStruct((64, 1), jnp.int32),
-                               jax.ShapeDtypeStruct((), jnp.int32)).lower(lowering_platforms=("cuda",)).as_text()
+    with dk.switched(*switches):
+      text = jax.jit(step).trace(abstract, cache, jax.ShapeDtypeStruct((64, 1), jnp.int32),
+                                 jax.ShapeDtypeStruct((), jnp.int32)).lower(lowering_platforms=("cuda",)).as_text()
     assert text.count('name = "decode_attend_rows"') == expected
+    slot_shape = f"x{dk.cache_length(346)}x{cfg.text.num_kv_heads}x{cfg.text.head_dim}xbf16>"
+    cache_updates = [line for line in text.splitlines() if "stablehlo.dynamic_update_slice" in line
+                     and slot_shape in line]
+    assert len(cache_updates) == (0 if expected and "rowswrite" in switches else 4), cache_updates
 
 
 @pytest.mark.parametrize("programs,two_rows", [(3, False), (16, True)])

@@ -241,25 +241,38 @@ def test_per_layer_cache_samples_the_same(model, processor):
                           jnp.ones((1, 1)), cache, 2)
 
 
-@pytest.mark.parametrize("cache_layout", ["per_layer", "stacked"])
-def test_batched_decode_attention_kernel_samples_the_same(model, processor, monkeypatch, cache_layout):
+@pytest.mark.parametrize("cache_layout,switches", [("per_layer", ()), ("stacked", ()),
+                                                    ("per_layer", ("rowswrite", "rowscombine")),
+                                                    ("stacked", ("rowswrite",))])
+def test_batched_decode_attention_kernel_samples_the_same(model, processor, monkeypatch, cache_layout, switches):
   """`Qwen2VLConfig(batched_decode_attention="pallas")`: every decode step attends with `decode_kernels.attend_rows`
   (one call a layer, the cache padded to whole chunks by the sampler) and samples the tokens and log-probs of XLA's
-  attention, for a batch of images of different sizes, with either cache layout."""
+  attention, for a batch of images of different sizes, with either cache layout; so does `attend_rows_update`
+  writing the new token's k / v into the cache itself (no XLA update) and combining its slot splits in the kernel
+  (`decode_kernels.ROWS_WRITE_CACHE` / `ROWS_COMBINE`, here 2+ splits a row)."""
   traced = []
-  attend_rows = decode_kernels.attend_rows
-  monkeypatch.setattr(decode_kernels, "attend_rows",
-                      lambda *a, **kw: traced.append(a[1].shape) or attend_rows(*a, **kw))
+  for name in ("attend_rows", "attend_rows_update"):
+    monkeypatch.setattr(decode_kernels, name, lambda *a, _f=getattr(decode_kernels, name), _n=name, **kw:
+                        traced.append((_n, a[1].shape, kw.get("new") is not None, kw.get("counts") is not None))
+                        or _f(*a, **kw))
   batch = model_batch(_image_prompts(processor), model.cfg)
   config = sampling.SamplingConfig(max_new_tokens=5, temperature=1.0, exit_check_interval=0,
                                    cache_layout=cache_layout)
   kernel_model = nnx.merge(graph_def(model.cfg.replace(batched_decode_attention="pallas")), nnx.state(model))
   want = jax.device_get(sampling.Sampler(model, config)(batch, jax.random.key(6)))
   assert not traced
-  got = jax.device_get(sampling.Sampler(kernel_model, config)(batch, jax.random.key(6)))
+  with decode_kernels.switched(*switches, "attend1024"):
+    got = jax.device_get(sampling.Sampler(kernel_model, config)(batch, jax.random.key(6)))
   layers, rows = model.cfg.text.num_layers, batch["input_ids_bt"].shape[0]
-  assert len(traced) == layers and all(shape[-3] % decode_kernels.ATTEND_CHUNK == 0 for shape in traced)
-  assert traced[0][:-3] == ((rows,) if cache_layout == "per_layer" else (layers, rows))
+  assert len(traced) == layers and all(shape[-3] % decode_kernels.ATTEND_CHUNK == 0 for _, shape, *_ in traced)
+  assert traced[0][1][:-3] == ((rows,) if cache_layout == "per_layer" else (layers, rows))
+  writes, combines = "rowswrite" in switches, "rowscombine" in switches
+  assert {t[0] for t in traced} == {"attend_rows_update" if switches else "attend_rows"}
+  assert all(t[2:] == (writes, combines) for t in traced if t[0] == "attend_rows_update")
+  if combines:
+    with decode_kernels.switched("attend1024"):
+      chunks = traced[0][1][-3] // decode_kernels.ATTEND_CHUNK
+      assert decode_kernels.attend_splits(rows * model.cfg.text.num_kv_heads, chunks) > 1
   np.testing.assert_array_equal(got.tokens_bn, want.tokens_bn)
   np.testing.assert_allclose(got.logprobs_bn, want.logprobs_bn, atol=1e-5)
   assert len(np.unique(want.tokens_bn)) > 2

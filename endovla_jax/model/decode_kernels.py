@@ -78,6 +78,12 @@ TARGET_PROGRAMS = 256
 _MAX_SPLITS = 16
 # Programs `attend_rows` aims for by default (`attend_splits`): B x KV heads alone is 128 at 2B batch 64.
 ATTEND_PROGRAMS = 512
+# How TextModel's batched decode steps use `attend_rows_update` (read at trace time; untimed, so off): the new
+# token's k / v written into the cache by the kernel instead of XLA's dynamic-update-slice fusions (two a layer
+# and step, 1.6-2.8 us each at 2B batch 64), and the splits' sums combined by the last split of each (row, head)
+# instead of XLA's fusions after the kernel (decode-kernel switches "rowswrite", "rowscombine").
+ROWS_WRITE_CACHE = False
+ROWS_COMBINE = False
 # Fold the input RMSNorm into the q/k/v GEMV when it sums at most two partials (XLA's MLP output, or none before
 # the first layer): one launch less per layer. Read at trace time (decode_step.py NAME+norm sets it False).
 FOLD_INPUT_NORM = True
@@ -142,7 +148,8 @@ SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows1": ("XLA_MLP_ROWS", "one")
             "block": ("FUSE_ATTENTION_BLOCK", True), "noacq": ("WAIT_ACQUIRE", False),
             # attend_rows' default slot splits aimed at fewer / more programs (attend1: never split)
             "attend1": ("ATTEND_PROGRAMS", 1), "attend256": ("ATTEND_PROGRAMS", 256),
-            "attend1024": ("ATTEND_PROGRAMS", 1024)}
+            "attend1024": ("ATTEND_PROGRAMS", 1024), "rowswrite": ("ROWS_WRITE_CACHE", True),
+            "rowscombine": ("ROWS_COMBINE", True)}
 # what `switched` sets and `switch_state` reports
 _SWITCHED = tuple(sorted({attr for attr, _ in SWITCHES.values()})) + ("TARGET_PROGRAMS", "BLOCK_PROGRAMS")
 
@@ -1102,12 +1109,21 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
 
 # --- many rows, one new token each: attention over each row's cache -------------------------------------------
 
-def _attend_rows_kernel(q_ref, k_ref, v_ref, allowed_ref, *out_refs, scale: float, layer: int | None,
-                        split_chunks: int | None):
+def _attend_rows_kernel(*refs, scale: float, layer: int | None, split_chunks: int | None, splits: int,
+                        writes: bool, combines: bool):
   # One program per (row, KV head[, slot split]): the head's query group (padded to a Triton dot's 16 rows)
   # against the row's cache (or its split's share of it), ATTEND_CHUNK slots a loop step, online softmax in
   # float32. The keys and values are read once, from HBM straight into the two dots, with no scores or
   # probabilities in memory (XLA's form: two batched GEMMs and 3-4 softmax kernels a layer).
+  # `writes`: the new token's k / v (inputs) replace slot `index` as the chunks are read and are written there by
+  # the program whose split holds it (the caches are aliased: updated in place; no program reads the slot another
+  # writes). `combines`: each split stores its sums, and the last of a (row, head) to arrive (counted on `counts`,
+  # zeros on entry and reset) folds them all into the output.
+  q_ref, k_ref, v_ref, allowed_ref, *refs = refs
+  knew_ref, vnew_ref, index_ref, *refs = refs if writes else (None, None, None, *refs)
+  refs = refs[1:] if combines else refs  # the counts' input (aliased to their output, which the kernel uses)
+  k_out_ref, v_out_ref = refs[-2:] if writes else (None, None)
+  out_refs = refs[:-2] if writes else refs
   b, g = pl.program_id(0), pl.program_id(1)
   at = () if layer is None else (layer,)
   q = q_ref[b, g]  # (group rows, head_dim)
@@ -1115,6 +1131,9 @@ def _attend_rows_kernel(q_ref, k_ref, v_ref, allowed_ref, *out_refs, scale: floa
   exact = dict(allow_tf32=False) if q.dtype == F32 else {}  # a float32 model's products in float32, not TF32
   chunks = k_ref.shape[-3] // ATTEND_CHUNK
   first = 0 if split_chunks is None else pl.program_id(2) * split_chunks
+  if writes:
+    index = index_ref[0]
+    k_new, v_new = knew_ref[b, g], vnew_ref[b, g]  # (head_dim,) in the cache's dtype
 
   def step(i, carry):
     acc, top, total = carry
@@ -1123,6 +1142,9 @@ def _attend_rows_kernel(q_ref, k_ref, v_ref, allowed_ref, *out_refs, scale: floa
     c = jnp.minimum(first + i, chunks - 1)
     slots = pl.ds(pl.multiple_of(c * ATTEND_CHUNK, ATTEND_CHUNK), ATTEND_CHUNK)
     k, v = k_ref[at + (b, slots, g, slice(None))], v_ref[at + (b, slots, g, slice(None))]
+    if writes:
+      is_new = (c * ATTEND_CHUNK + jnp.arange(ATTEND_CHUNK) == index)[:, None]
+      k, v = jnp.where(is_new, k_new[None], k), jnp.where(is_new, v_new[None], v)
     allowed = (allowed_ref[b, slots] != 0) & (first + i < chunks)
     scores = jnp.where(allowed[None], pl_triton.dot(q, k, trans_b=True, **exact) * scale, -1e30)
     new_top = jnp.maximum(top, jnp.max(scores, axis=1))
@@ -1133,22 +1155,115 @@ def _attend_rows_kernel(q_ref, k_ref, v_ref, allowed_ref, *out_refs, scale: floa
 
   init = (jnp.zeros((rows, hd), F32), jnp.full((rows,), -1e30, F32), jnp.zeros((rows,), F32))
   acc, top, total = jax.lax.fori_loop(0, chunks if split_chunks is None else split_chunks, step, init)
-  if split_chunks is None:
+
+  if writes:
+    def write_new_token():
+      k_out_ref[at + (b, index, g, slice(None))] = k_new
+      v_out_ref[at + (b, index, g, slice(None))] = v_new
+
+    home = index // ATTEND_CHUNK  # the one split that holds the slot writes it
+    write_new_token() if split_chunks is None else pl.when((home >= first) & (home < first + split_chunks))(
+        write_new_token)
+
+  def normalised(acc, total):
     # a query with no allowed slot (never one the sampler makes: a row's new token is valid) gets zeros
-    out_refs[0][b, g] = jnp.where(total[:, None] > 0, acc / jnp.maximum(total, 1e-30)[:, None], 0.0
-                                  ).astype(out_refs[0].dtype)
-  else:  # the split's unnormalised sums, combined by `attend_rows`
-    s = pl.program_id(2)
-    acc_ref, top_ref, total_ref = out_refs
-    acc_ref[b, g, s] = acc
-    top_ref[b, g, s] = top
-    total_ref[b, g, s] = total
+    return jnp.where(total[:, None] > 0, acc / jnp.maximum(total, 1e-30)[:, None], 0.0)
+
+  if split_chunks is None:
+    out_refs[0][b, g] = normalised(acc, total).astype(out_refs[0].dtype)
+    return
+  s = pl.program_id(2)
+  o_ref, (acc_ref, top_ref, total_ref), count_ref = ((out_refs[0], out_refs[1:4], out_refs[4]) if combines
+                                                     else (None, out_refs, None))
+  acc_ref[b, g, s] = acc
+  top_ref[b, g, s] = top
+  total_ref[b, g, s] = total
+  if not combines:  # `attend_rows` combines the splits' sums in XLA
+    return
+  counter = b * pl.num_programs(1) + g
+
+  @pl.when(_arrive(count_ref, counter) == splits - 1)
+  def _last_split_combines():
+    _barrier()  # (the arrival's acquire, by one thread, before every thread's loads)
+
+    def fold(j, carry):  # the splits' sums from L2 (other programs wrote them), merged as the online softmax does
+      acc, top, total = carry
+      top_j = _load(top_ref.at[b, g, j], True)
+      new_top = jnp.maximum(top, top_j)
+      mine, theirs = jnp.exp(top - new_top), jnp.exp(top_j - new_top)
+      return (acc * mine[:, None] + _load(acc_ref.at[b, g, j], True) * theirs[:, None], new_top,
+              total * mine + _load(total_ref.at[b, g, j], True) * theirs)
+
+    acc, _, total = jax.lax.fori_loop(0, splits, fold, init)
+    o_ref[b, g] = normalised(acc, total).astype(o_ref.dtype)
+    count_ref[counter] = jnp.int32(0) * counter  # zeros again, for the next call (a run-time zero: see above)
 
 
 def attend_splits(programs: int, chunks: int) -> int:
   """How many slot splits `attend_rows` gives each (row, KV head) by default: enough for ATTEND_PROGRAMS programs
   in all, each split at least two chunks long (the splits' sums are combined in XLA, a few kernels more)."""
   return max(1, min(-(-ATTEND_PROGRAMS // programs), chunks // 2))
+
+
+def _attend_rows_call(q_bnk: Array, k_cache: Array, v_cache: Array, allowed_bs: Array, *, layer: int | None,
+                      splits: int | None, new: tuple[Array, Array, Array] | None = None,
+                      counts: Array | None = None) -> tuple[Array, ...]:
+  """`attend_rows` and `attend_rows_update`: (out, k_cache, v_cache, counts), the caches and counts as given
+  where unused."""
+  b, n, hd = q_bnk.shape
+  s, m = k_cache.shape[-3:-1]
+  if s % ATTEND_CHUNK:
+    raise ValueError(f"attend_rows: cache length {s} is not a multiple of {ATTEND_CHUNK} (decode_kernels.cache_length)")
+  if allowed_bs.shape != (b, s):
+    raise ValueError(f"attend_rows: allowed_bs has shape {allowed_bs.shape}, expected {(b, s)}")
+  chunks = s // ATTEND_CHUNK
+  splits = attend_splits(b * m, chunks) if splits is None else splits
+  if not 1 <= splits <= chunks:
+    raise ValueError(f"attend_rows: splits={splits}, expected 1 to the cache's {chunks} chunks")
+  split_chunks = -(-chunks // splits)
+  splits = -(-chunks // split_chunks)  # no split left empty
+  combines = counts is not None and splits > 1
+  if combines and (counts.dtype != jnp.int32 or counts.shape != (b * m,)):
+    raise ValueError(f"attend_rows_update: counts {counts.dtype}{list(counts.shape)}; expected int32[{b * m}] "
+                     "(zeros: one per row and KV head)")
+  group = n // m
+  rows = max(16, pl.next_power_of_2(group))  # a Triton dot takes at least 16 rows
+  q_bmrk = jnp.pad(q_bnk.reshape(b, m, group, hd), ((0, 0), (0, 0), (0, rows - group), (0, 0)))
+  args = [q_bmrk, k_cache, v_cache, allowed_bs.astype(jnp.int32)]
+  if new is not None:
+    k_new, v_new, index = new
+    if k_new.shape != (b, m, hd) or v_new.shape != (b, m, hd):
+      raise ValueError(f"attend_rows_update: new k / v {k_new.shape} / {v_new.shape}, expected {(b, m, hd)}")
+    args += [k_new.astype(k_cache.dtype), v_new.astype(v_cache.dtype), jnp.reshape(index, (1,)).astype(jnp.int32)]
+  out_shape = jax.ShapeDtypeStruct(q_bmrk.shape, q_bnk.dtype)
+  parts = (jax.ShapeDtypeStruct((b, m, splits, rows, hd), F32), jax.ShapeDtypeStruct((b, m, splits, rows), F32),
+           jax.ShapeDtypeStruct((b, m, splits, rows), F32))
+  shapes = (out_shape,) if splits == 1 else parts if not combines else (out_shape,) + parts
+  aliases = {}
+  if combines:
+    aliases[len(args)] = len(shapes)
+    args.append(counts)
+    shapes += (jax.ShapeDtypeStruct(counts.shape, jnp.int32),)
+  if new is not None:
+    aliases.update({1: len(shapes), 2: len(shapes) + 1})
+    shapes += (jax.ShapeDtypeStruct(k_cache.shape, k_cache.dtype), jax.ShapeDtypeStruct(v_cache.shape, v_cache.dtype))
+  kernel = functools.partial(_attend_rows_kernel, scale=hd ** -0.5, layer=layer, splits=splits,
+                             split_chunks=None if splits == 1 else split_chunks, writes=new is not None,
+                             combines=combines)
+  grid = (b, m) if splits == 1 else (b, m, splits)
+  results = list(_call(kernel, shapes, grid, n_in=len(args), aliases=aliases, name="decode_attend_rows")(*args))
+  k_cache, v_cache = results[-2:] if new is not None else (k_cache, v_cache)
+  if combines:
+    counts = results[4]
+  if splits == 1 or combines:
+    out = results[0][:, :, :group]
+  else:
+    acc, top, total = (x[:, :, :, :group] for x in results[:3])
+    weight = jnp.exp(top - jnp.max(top, axis=2, keepdims=True))  # a split with no allowed slot: total 0
+    total = jnp.sum(total * weight, axis=2)
+    out = jnp.sum(acc * weight[..., None], axis=2)
+    out = jnp.where(total[..., None] > 0, out / jnp.maximum(total, 1e-30)[..., None], 0.0)
+  return out.astype(q_bnk.dtype).reshape(b, n, hd), k_cache, v_cache, counts
 
 
 def attend_rows(q_bnk: Array, k_cache: Array, v_cache: Array, allowed_bs: Array, *, layer: int | None = None,
@@ -1162,37 +1277,20 @@ def attend_rows(q_bnk: Array, k_cache: Array, v_cache: Array, allowed_bs: Array,
   `splits` > 1 shares each (row, KV head)'s slots among that many programs (whole chunks each) and combines
   their softmax sums after (flash-decoding): B x m programs alone leave most SMs idle at small batches. Default:
   `attend_splits`."""
-  b, n, hd = q_bnk.shape
-  s, m = k_cache.shape[-3:-1]
-  if s % ATTEND_CHUNK:
-    raise ValueError(f"attend_rows: cache length {s} is not a multiple of {ATTEND_CHUNK} (decode_kernels.cache_length)")
-  if allowed_bs.shape != (b, s):
-    raise ValueError(f"attend_rows: allowed_bs has shape {allowed_bs.shape}, expected {(b, s)}")
-  chunks = s // ATTEND_CHUNK
-  splits = attend_splits(b * m, chunks) if splits is None else splits
-  if not 1 <= splits <= chunks:
-    raise ValueError(f"attend_rows: splits={splits}, expected 1 to the cache's {chunks} chunks")
-  split_chunks = -(-chunks // splits)
-  splits = -(-chunks // split_chunks)  # no split left empty
-  group = n // m
-  rows = max(16, pl.next_power_of_2(group))  # a Triton dot takes at least 16 rows
-  q_bmrk = jnp.pad(q_bnk.reshape(b, m, group, hd), ((0, 0), (0, 0), (0, rows - group), (0, 0)))
-  args = (q_bmrk, k_cache, v_cache, allowed_bs.astype(jnp.int32))
-  if splits == 1:
-    kernel = functools.partial(_attend_rows_kernel, scale=hd ** -0.5, layer=layer, split_chunks=None)
-    out = _call(kernel, jax.ShapeDtypeStruct(q_bmrk.shape, q_bnk.dtype), (b, m), n_in=4, name="decode_attend_rows"
-                )(*args)
-    return out[:, :, :group].reshape(b, n, hd)
-  kernel = functools.partial(_attend_rows_kernel, scale=hd ** -0.5, layer=layer, split_chunks=split_chunks)
-  shapes = (jax.ShapeDtypeStruct((b, m, splits, rows, hd), F32), jax.ShapeDtypeStruct((b, m, splits, rows), F32),
-            jax.ShapeDtypeStruct((b, m, splits, rows), F32))
-  acc, top, total = (x[:, :, :, :group] for x in _call(kernel, shapes, (b, m, splits), n_in=4,
-                                                        name="decode_attend_rows")(*args))
-  weight = jnp.exp(top - jnp.max(top, axis=2, keepdims=True))  # a split with no allowed slot: total 0
-  total = jnp.sum(total * weight, axis=2)
-  out = jnp.sum(acc * weight[..., None], axis=2)
-  out = jnp.where(total[..., None] > 0, out / jnp.maximum(total, 1e-30)[..., None], 0.0)
-  return out.astype(q_bnk.dtype).reshape(b, n, hd)
+  return _attend_rows_call(q_bnk, k_cache, v_cache, allowed_bs, layer=layer, splits=splits)[0]
+
+
+def attend_rows_update(q_bnk: Array, k_cache: Array, v_cache: Array, allowed_bs: Array, *,
+                       new: tuple[Array, Array, Array] | None = None, counts: Array | None = None,
+                       layer: int | None = None, splits: int | None = None
+                       ) -> tuple[Array, Array, Array, Array | None]:
+  """`attend_rows` with more done in the kernel. `new` = (k_new, v_new (B, m, head_dim), index): the new token's
+  keys and values are written at slot `index` (a scalar, every row's) of the caches, in place, by the kernel
+  itself (`ROWS_WRITE_CACHE`: no XLA update of the cache; the attention sees them as if written first). `counts`
+  (int32 zeros, one per row and KV head): the last split of each (row, head) to finish combines the splits' sums
+  in the kernel (`ROWS_COMBINE`) rather than XLA's ops after it; they come back zeroed, for the next call.
+  Returns (out, k_cache, v_cache, counts), the caches and counts as given where unused."""
+  return _attend_rows_call(q_bnk, k_cache, v_cache, allowed_bs, layer=layer, splits=splits, new=new, counts=counts)
 
 
 def supports(text_model, batch: int, tokens: int) -> bool:

@@ -187,6 +187,11 @@ class TextModel(nnx.Module):
       cache_dtype = (new_k[0] if kv_cache.per_layer else new_k).dtype
       rows_kernel = (self.batched_attention_runs(b, t) and not unpadded and cache_dtype == self.dtype
                      and kv_cache.max_len % pallas_decode.ATTEND_CHUNK == 0)
+    # attend_rows_update's extras (trace-time switches): the kernel writes the new token's k / v into the cache,
+    # and / or its last split of each (row, KV head) combines the splits' sums (counts threaded through the layers)
+    kernel_writes = rows_kernel and pallas_decode.ROWS_WRITE_CACHE
+    counts = (jnp.zeros((b * self.cfg.num_kv_heads,), jnp.int32) if rows_kernel and pallas_decode.ROWS_COMBINE
+              else None)
     if unpadded:
       allowed_bts = None  # causal among this call's tokens (`attend(causal=True)`)
     elif kv_cache is None:
@@ -202,7 +207,9 @@ class TextModel(nnx.Module):
       if kv_cache is not None:
         zero = jnp.zeros((), jnp.int32)
         k, v = k.astype(cache_dtype), v.astype(cache_dtype)
-        if kv_cache.per_layer:  # layer i's own arrays, updated in place and read whole
+        if kernel_writes:
+          pass  # attend_rows_update writes k / v below
+        elif kv_cache.per_layer:  # layer i's own arrays, updated in place and read whole
           at = (zero, cache_index, zero, zero)
           new_k = new_k[:i] + (jax.lax.dynamic_update_slice(new_k[i], k, at),) + new_k[i + 1:]
           new_v = new_v[:i] + (jax.lax.dynamic_update_slice(new_v[i], v, at),) + new_v[i + 1:]
@@ -215,7 +222,16 @@ class TextModel(nnx.Module):
           k, v = new_k[i].astype(self.dtype), new_v[i].astype(self.dtype)
       if rows_kernel:  # the layer's cache read in place, whichever layout
         k_cache, v_cache, stack_index = (new_k[i], new_v[i], None) if kv_cache.per_layer else (new_k, new_v, i)
-        attended = pallas_decode.attend_rows(q[:, 0], k_cache, v_cache, allowed_bts[:, 0], layer=stack_index)
+        if kernel_writes or counts is not None:
+          attended, k_cache, v_cache, counts = pallas_decode.attend_rows_update(
+              q[:, 0], k_cache, v_cache, allowed_bts[:, 0], layer=stack_index, counts=counts,
+              new=(k[:, 0], v[:, 0], cache_index) if kernel_writes else None)
+          if kv_cache.per_layer:
+            new_k, new_v = new_k[:i] + (k_cache,) + new_k[i + 1:], new_v[:i] + (v_cache,) + new_v[i + 1:]
+          else:
+            new_k, new_v = k_cache, v_cache
+        else:
+          attended = pallas_decode.attend_rows(q[:, 0], k_cache, v_cache, allowed_bts[:, 0], layer=stack_index)
         x_btd = x_btd + layer.self_attn.o_proj(attended.reshape(b, 1, -1))
       else:
         x_btd = x_btd + layer.self_attn(q, k, v, allowed_bts, causal=unpadded)
