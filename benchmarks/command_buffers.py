@@ -121,9 +121,8 @@ def hlo_opcode(line: str) -> str | None:
   return opcode.group(1) if opcode else None
 
 
-def hlo_census(text: str) -> list[tuple[str, collections.Counter, list[str]]]:
-  """For each while body of an optimised HLO module: (its name, instructions by opcode, fusions also by kind,
-  the copy / in-place update lines). Fused computations are not entered: a body's instructions are its thunks."""
+def hlo_computations(text: str) -> dict[str, list[str]]:
+  """An HLO module's computations: name -> its instruction lines."""
   computations, current = {}, None
   for line in text.splitlines():
     header = HLO_COMPUTATION.match(line)
@@ -134,6 +133,45 @@ def hlo_census(text: str) -> list[tuple[str, collections.Counter, list[str]]]:
       current = None
     elif current is not None:
       computations[current].append(line)
+  return computations
+
+
+# Instructions a fusion's description leaves out: plumbing, not work.
+_PLUMBING = {"parameter", "constant", "bitcast", "get-tuple-element", "tuple", "broadcast", "reshape", "iota"}
+HLO_CALLS = re.compile(r"\bcalls=%?([\w.\-]+)")
+HLO_TARGET = re.compile(r'custom_call_target="([^"]+)"')
+
+
+def fusion_descriptions(text: str) -> dict[str, str]:
+  """What each fusion and custom call of an optimised HLO module does, keyed by the kernel name a profiler shows
+  (the instruction's name with '.' as '_'): its kind, output type and the fused computation's main opcodes, e.g.
+  "kLoop bf16[64,1,1536]: add x2, multiply" (a custom call: its target)."""
+  computations, out = hlo_computations(text), {}
+  for lines in computations.values():
+    for line in lines:
+      name, opcode = HLO_NAME.match(line), hlo_opcode(line)
+      if not name or opcode not in ("fusion", "custom-call"):
+        continue
+      result = line.split(" = ", 1)[1]
+      result = result[:result.index(f" {opcode}(")] if f" {opcode}(" in result else result[:40]
+      result = re.sub(r"\{[^{}]*\}", "", result)  # layouts
+      if opcode == "custom-call":
+        target = HLO_TARGET.search(line)
+        what = f"custom-call {target.group(1) if target else '?'} {result[:60]}"
+      else:
+        kind, calls = HLO_FUSION_KIND.search(line), HLO_CALLS.search(line)
+        ops = collections.Counter(op for op in map(hlo_opcode, computations.get(calls.group(1), []) if calls else [])
+                                  if op and op not in _PLUMBING)
+        body = ", ".join(f"{op} x{n}" if n > 1 else op for op, n in ops.most_common(5))
+        what = f"{kind.group(1) if kind else 'fusion'} {result[:60]}: {body}"
+      out.setdefault(name.group(1).replace(".", "_"), what)
+  return out
+
+
+def hlo_census(text: str) -> list[tuple[str, collections.Counter, list[str]]]:
+  """For each while body of an optimised HLO module: (its name, instructions by opcode, fusions also by kind,
+  the copy / in-place update lines). Fused computations are not entered: a body's instructions are its thunks."""
+  computations = hlo_computations(text)
   bodies = [m.group(1) for lines in computations.values() for line in lines if (m := HLO_WHILE_BODY.search(line))]
   out = []
   for body in dict.fromkeys(bodies):

@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|30  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|31  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -45,6 +45,7 @@
 #           29: attend_rows' slot splits alone, end to end with the default, and the 2B batch-64 call profiled
 #           30: attend_rows_update writing the cache and combining its splits in the kernel (decode-kernel switches
 #               rowswrite, rowscombine) at 2B batch 64 / 16 and 7B batch 64
+#           31: the 2B batch-64 call profiled with each kernel named by its optimised HLO (profile_sampler --hlo-what)
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -353,7 +354,18 @@ pallas_attention+block,pallas_attention+block+rows1 --out /tmp/rows_trace
     run latency_rows_update_7b 150 python benchmarks/latency.py --sizes 7b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 3 --cases 64x20 --prefill-kernels mosaic \
       --decode-kernels auto,auto+rowswrite+rowscombine --tokenizer "$tok" ;;
-  *) echo "part must be 1 to 30"; exit 2 ;;
+  31)
+    # Needs no .whl (~300 s). The 2B batch-64 call's kernels named by what they do (profile_sampler.py --hlo-what:
+    # each fusion's kind, output and main ops from the optimised HLO), as the defaults run it and with the
+    # attention kernel writing the cache and combining its splits: which of the ~10 small fusions a layer and step
+    # (part 29: 1.3-3.9 us each, ~21 us in all) are the norms, residual adds, rotary, casts and the splits' combine.
+    run profile_2b_b64_what 160 python benchmarks/profile_sampler.py --size 2b --batch 64 --new-tokens 20 \
+      --attention cudnn --prefill-kernels mosaic --calls 2 --top 45 --hlo-what --tokenizer "$tok" \
+      --out /tmp/trace_2b_b64_what
+    run profile_2b_b64_what_rows_update 160 python benchmarks/profile_sampler.py --size 2b --batch 64 \
+      --new-tokens 20 --attention cudnn --prefill-kernels mosaic --decode-kernels auto+rowswrite+rowscombine \
+      --calls 2 --top 45 --hlo-what --tokenizer "$tok" --out /tmp/trace_2b_b64_what_update ;;
+  *) echo "part must be 1 to 31"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

@@ -24,6 +24,7 @@ import json
 import os
 import re
 import sys
+import tempfile
 import time
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
@@ -33,11 +34,12 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import latency as L  # noqa: E402
+from command_buffers import fusion_descriptions  # noqa: E402
 
 from endovla_jax.model import processor as proc  # noqa: E402
 from endovla_jax.model.config import (BATCHED_DECODE_ATTENTION, DECODE_KERNELS, PREFILL_KERNELS,  # noqa: E402
                                       SINGLE_ROW_MATMULS, Qwen2VLConfig)
-from endovla_jax.model import sampling  # noqa: E402
+from endovla_jax.model import decode_kernels, sampling  # noqa: E402
 
 
 def load_trace(log_dir: str) -> list[dict]:
@@ -115,7 +117,8 @@ def print_triton_fusions(found: collections.Counter, title: str) -> None:
     print("| 0 | - | no Triton fusion and no cuBLAS / cuDNN call in the module's text | - |")
 
 
-def summarise(kernels: list[dict], calls: list[tuple[float, float]], top: int, title: str = "call") -> None:
+def summarise(kernels: list[dict], calls: list[tuple[float, float]], top: int, title: str = "call",
+              what: dict[str, str] | None = None) -> None:
   per_call = []
   for lo, hi in calls:
     ks = [e for e in kernels if lo <= e["ts"] < hi]
@@ -134,10 +137,12 @@ def summarise(kernels: list[dict], calls: list[tuple[float, float]], top: int, t
   for e in inside:
     by_name[e["name"]].append(e["dur"])
   total = sum(sum(v) for v in by_name.values()) or 1.0
-  print(f"\n| kernel (top {top} by device time) | per call | mean us | share |")
-  print("|---|---:|---:|---:|")
+  column = "" if what is None else " what (optimised HLO) |"
+  print(f"\n| kernel (top {top} by device time) | per call | mean us | share |{column}")
+  print("|---|---:|---:|---:|" + ("---|" if what is not None else ""))
   for name, durs in sorted(by_name.items(), key=lambda kv: -sum(kv[1]))[:top]:
-    print(f"| {name[:90]} | {len(durs) / len(calls):.1f} | {np.mean(durs):.1f} | {sum(durs) / total:.1%} |")
+    row = f"| {name[:90]} | {len(durs) / len(calls):.1f} | {np.mean(durs):.1f} | {sum(durs) / total:.1%} |"
+    print(row + ("" if what is None else f" {what.get(name.replace('.', '_'), '-')[:120]} |"))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -151,20 +156,29 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--single-row-matmul", default=Qwen2VLConfig.single_row_matmul,
                   help=f"Qwen2VLConfig.single_row_matmul: {', '.join(SINGLE_ROW_MATMULS)}")
   ap.add_argument("--decode-kernels", default=Qwen2VLConfig.decode_kernels,
-                  help=f"Qwen2VLConfig.decode_kernels: {', '.join(DECODE_KERNELS)}")
+                  help=f"Qwen2VLConfig.decode_kernels: {', '.join(DECODE_KERNELS)}, +switch for each of "
+                       f"decode_kernels.SWITCHES to set while the sampler is traced (e.g. auto+rowswrite)")
   ap.add_argument("--prefill-kernels", default=Qwen2VLConfig.prefill_kernels, choices=PREFILL_KERNELS,
                   help="Qwen2VLConfig.prefill_kernels")
   ap.add_argument("--batched-decode-attention", default=Qwen2VLConfig.batched_decode_attention,
                   choices=BATCHED_DECODE_ATTENTION, help="Qwen2VLConfig.batched_decode_attention")
   ap.add_argument("--phases", action="store_true", help="also trace the vision tower and the prefill alone")
+  ap.add_argument("--hlo-what", action="store_true",
+                  help="dump the optimised HLO and say what each listed kernel is (its fusion's main ops)")
   ap.add_argument("--calls", type=int, default=3)
   ap.add_argument("--top", type=int, default=25)
   ap.add_argument("--tokenizer", default=None)
   ap.add_argument("--out", default=os.path.join(os.environ.get("OUT", "/tmp"), "profile_sampler"))
   args = ap.parse_args(argv)
+  dump_dir = None
+  if args.hlo_what:  # read when the backend starts, i.e. below
+    dump_dir = tempfile.mkdtemp(prefix="profile_sampler_hlo_")
+    os.environ["XLA_FLAGS"] = (f"{os.environ.get('XLA_FLAGS', '')} --xla_dump_to={dump_dir} --xla_dump_hlo_as_text "
+                               "--xla_dump_hlo_module_re=run").strip()
+  kernels_form, *switches = args.decode_kernels.split("+")
 
   cfg = next(iter(L.model_configs([args.size], args.tiny).values())).replace(
-      attention=args.attention, single_row_matmul=args.single_row_matmul, decode_kernels=args.decode_kernels,
+      attention=args.attention, single_row_matmul=args.single_row_matmul, decode_kernels=kernels_form,
       prefill_kernels=args.prefill_kernels, batched_decode_attention=args.batched_decode_attention)
   grid = (1, 8, 8) if args.tiny else proc.image_grid_thw(L.FRAME, L.FRAME, proc.ImageProcessorConfig())
   ids_t, source = L.prompt_ids(cfg, L.find_tokenizer(args.tokenizer), grid)
@@ -177,9 +191,16 @@ def main(argv: list[str] | None = None) -> None:
   if args.phases:
     fns, state = L.phase_fns(model, batch_np)
     phases.update({name: (lambda fn=fn: fn(state)) for name, fn in fns.items()})
-  for fn in phases.values():  # compile + warm up
-    for _ in range(3):
-      jax.block_until_ready(fn())
+  with decode_kernels.switched(*switches):  # read as the sampler is traced (its first call)
+    for fn in phases.values():  # compile + warm up
+      for _ in range(3):
+        jax.block_until_ready(fn())
+  what = None
+  if dump_dir is not None:
+    what = {}
+    for path in glob.glob(os.path.join(dump_dir, "*after_optimizations.txt")):
+      for name, description in fusion_descriptions(open(path).read()).items():
+        what.setdefault(name, description)
   print(f"{jax.devices()[0].device_kind}: {args.size if not args.tiny else 'tiny'} B={args.batch} "
         f"N={args.new_tokens} attention={args.attention} exit check {args.exit_check_interval} single-row "
         f"{args.single_row_matmul} decode kernels {args.decode_kernels} prefill kernels {args.prefill_kernels} "
@@ -201,7 +222,7 @@ def main(argv: list[str] | None = None) -> None:
     calls = sorted((e["ts"], e["ts"] + e["dur"]) for e in events
                    if e.get("ph") == "X" and str(e.get("name", "")).startswith(f"{name}_call_"))
     print(f"\n## {name}: host-timed calls (ms):", ", ".join(f"{m * 1e3:.2f}" for m in marks[name]))
-    summarise(kernels, calls, args.top, title=f"{name} call")
+    summarise(kernels, calls, args.top, title=f"{name} call", what=what)
     if calls:  # what the host does during the last call (nested events: each row is one span, longest first)
       lo, hi = calls[-1]
       spans = sorted((e for e in host if lo <= e["ts"] < hi), key=lambda e: -e["dur"])[:args.top]

@@ -1,0 +1,24 @@
+"""The benchmarks' HLO readers (benchmarks/command_buffers.py) on optimised HLO that XLA compiled here."""
+
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks"))
+from command_buffers import fusion_descriptions, hlo_census  # noqa: E402
+
+
+def test_fusion_descriptions_name_each_fusion_by_its_main_ops():
+  def f(x, w):
+    y = jnp.exp(x) * 2.0 + 1.0  # one loop fusion
+    return jax.lax.fori_loop(0, 3, lambda i, h: jnp.tanh(h @ w), y)  # a while loop: its body is censused
+
+  text = jax.jit(f).lower(jnp.ones((8, 16)), jnp.ones((16, 16))).compile().as_text()
+  what = fusion_descriptions(text)
+  assert what, text[:2000]
+  assert all("." not in name for name in what)  # keyed as a profiler names kernels
+  assert any("exponential" in d and "f32[8,16]" in d for d in what.values()), what
+  (body, counts, _), *_ = hlo_census(text)
+  assert sum(counts.values()) > 0 and body
