@@ -1161,9 +1161,11 @@ def _attend_rows_kernel(*refs, scale: float, layer: int | None, split_chunks: in
       k_out_ref[at + (b, index, g, slice(None))] = k_new
       v_out_ref[at + (b, index, g, slice(None))] = v_new
 
-    home = index // ATTEND_CHUNK  # the one split that holds the slot writes it
-    write_new_token() if split_chunks is None else pl.when((home >= first) & (home < first + split_chunks))(
-        write_new_token)
+    if split_chunks is None:
+      write_new_token()
+    else:  # the one split that holds the slot writes it
+      home = index // ATTEND_CHUNK
+      pl.when((home >= first) & (home < first + split_chunks))(write_new_token)
 
   def normalised(acc, total):
     # a query with no allowed slot (never one the sampler makes: a row's new token is valid) gets zeros

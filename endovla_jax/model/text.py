@@ -207,13 +207,11 @@ class TextModel(nnx.Module):
       if kv_cache is not None:
         zero = jnp.zeros((), jnp.int32)
         k, v = k.astype(cache_dtype), v.astype(cache_dtype)
-        if kernel_writes:
-          pass  # attend_rows_update writes k / v below
-        elif kv_cache.per_layer:  # layer i's own arrays, updated in place and read whole
+        if kv_cache.per_layer and not kernel_writes:  # layer i's own arrays, updated in place and read whole
           at = (zero, cache_index, zero, zero)
           new_k = new_k[:i] + (jax.lax.dynamic_update_slice(new_k[i], k, at),) + new_k[i + 1:]
           new_v = new_v[:i] + (jax.lax.dynamic_update_slice(new_v[i], v, at),) + new_v[i + 1:]
-        else:
+        elif not kernel_writes:  # (with kernel_writes, attend_rows_update writes k / v below)
           new_k = jax.lax.dynamic_update_slice(new_k, k[None], (i, zero, cache_index, zero, zero))
           new_v = jax.lax.dynamic_update_slice(new_v, v[None], (i, zero, cache_index, zero, zero))
         if unpadded:  # the slots just written, as the cache holds them
