@@ -190,8 +190,7 @@ def resolve(decode_kernels: str, compute_dtype, backend: str | None = None) -> s
   models (the CPU-sized tiny preset) were never timed with them. Other names are returned as they are."""
   if decode_kernels != "auto":
     return decode_kernels
-  backend = backend or jax.default_backend()
-  return "pallas_attention" if backend == "gpu" and jnp.dtype(compute_dtype).itemsize == 2 else "xla"
+  return "pallas_attention" if _kernels_by_default(compute_dtype, backend) else "xla"
 
 
 def resolve_batched_attention(form: str, compute_dtype, backend: str | None = None) -> str:
@@ -200,8 +199,12 @@ def resolve_batched_attention(form: str, compute_dtype, backend: str | None = No
   ops, and "xla" otherwise (the kernel only runs in Pallas' interpreter elsewhere). Other names pass through."""
   if form != "auto":
     return form
-  backend = backend or jax.default_backend()
-  return "pallas" if backend == "gpu" and jnp.dtype(compute_dtype).itemsize == 2 else "xla"
+  return "pallas" if _kernels_by_default(compute_dtype, backend) else "xla"
+
+
+def _kernels_by_default(compute_dtype, backend: str | None) -> bool:
+  """Where "auto" picks this module's kernels: a GPU (JAX's default backend unless named) and a 16-bit model."""
+  return (backend or jax.default_backend()) == "gpu" and jnp.dtype(compute_dtype).itemsize == 2
 
 
 def cache_length(n_slots: int) -> int:
@@ -1109,6 +1112,12 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
 
 # --- many rows, one new token each: attention over each row's cache -------------------------------------------
 
+def _normalised(acc: Array, total: Array) -> Array:
+  """Softmax-weighted values (..., head_dim) over their weights' sums (...); a query with no allowed slot (never
+  one the sampler makes: a row's new token is valid) gets zeros."""
+  return jnp.where(total[..., None] > 0, acc / jnp.maximum(total, 1e-30)[..., None], 0.0)
+
+
 def _attend_rows_kernel(*refs, scale: float, layer: int | None, split_chunks: int | None, splits: int,
                         writes: bool, combines: bool):
   # One program per (row, KV head[, slot split]): the head's query group (padded to a Triton dot's 16 rows)
@@ -1167,12 +1176,8 @@ def _attend_rows_kernel(*refs, scale: float, layer: int | None, split_chunks: in
       home = index // ATTEND_CHUNK
       pl.when((home >= first) & (home < first + split_chunks))(write_new_token)
 
-  def normalised(acc, total):
-    # a query with no allowed slot (never one the sampler makes: a row's new token is valid) gets zeros
-    return jnp.where(total[:, None] > 0, acc / jnp.maximum(total, 1e-30)[:, None], 0.0)
-
   if split_chunks is None:
-    out_refs[0][b, g] = normalised(acc, total).astype(out_refs[0].dtype)
+    out_refs[0][b, g] = _normalised(acc, total).astype(out_refs[0].dtype)
     return
   s = pl.program_id(2)
   o_ref, (acc_ref, top_ref, total_ref), count_ref = ((out_refs[0], out_refs[1:4], out_refs[4]) if combines
@@ -1197,7 +1202,7 @@ def _attend_rows_kernel(*refs, scale: float, layer: int | None, split_chunks: in
               total * mine + _load(total_ref.at[b, g, j], True) * theirs)
 
     acc, _, total = jax.lax.fori_loop(0, splits, fold, init)
-    o_ref[b, g] = normalised(acc, total).astype(o_ref.dtype)
+    o_ref[b, g] = _normalised(acc, total).astype(o_ref.dtype)
     count_ref[counter] = jnp.int32(0) * counter  # zeros again, for the next call (a run-time zero: see above)
 
 
@@ -1264,7 +1269,7 @@ def _attend_rows_call(q_bnk: Array, k_cache: Array, v_cache: Array, allowed_bs: 
     weight = jnp.exp(top - jnp.max(top, axis=2, keepdims=True))  # a split with no allowed slot: total 0
     total = jnp.sum(total * weight, axis=2)
     out = jnp.sum(acc * weight[..., None], axis=2)
-    out = jnp.where(total[..., None] > 0, out / jnp.maximum(total, 1e-30)[..., None], 0.0)
+    out = _normalised(out, total)
   return out.astype(q_bnk.dtype).reshape(b, n, hd), k_cache, v_cache, counts
 
 

@@ -48,6 +48,11 @@ class KVCache(NamedTuple):
     return self._replace(keys=jnp.stack(self.keys), values=jnp.stack(self.values))
 
 
+def _with_layer(per_layer: tuple[Array, ...], i: int, array: Array) -> tuple[Array, ...]:
+  """A per-layer cache's arrays with layer i's replaced."""
+  return per_layer[:i] + (array,) + per_layer[i + 1:]
+
+
 def init_cache(cfg: TextConfig, batch: int, max_len: int, *, dtype=jnp.float32,
                rope_delta_b: Array | None = None, per_layer: bool = False) -> KVCache:
   """An empty cache for `batch` rows of up to `max_len` tokens (prompt + generated); `per_layer`: keys/values as
@@ -209,8 +214,8 @@ class TextModel(nnx.Module):
         k, v = k.astype(cache_dtype), v.astype(cache_dtype)
         if kv_cache.per_layer and not kernel_writes:  # layer i's own arrays, updated in place and read whole
           at = (zero, cache_index, zero, zero)
-          new_k = new_k[:i] + (jax.lax.dynamic_update_slice(new_k[i], k, at),) + new_k[i + 1:]
-          new_v = new_v[:i] + (jax.lax.dynamic_update_slice(new_v[i], v, at),) + new_v[i + 1:]
+          new_k = _with_layer(new_k, i, jax.lax.dynamic_update_slice(new_k[i], k, at))
+          new_v = _with_layer(new_v, i, jax.lax.dynamic_update_slice(new_v[i], v, at))
         elif not kernel_writes:  # (with kernel_writes, attend_rows_update writes k / v below)
           new_k = jax.lax.dynamic_update_slice(new_k, k[None], (i, zero, cache_index, zero, zero))
           new_v = jax.lax.dynamic_update_slice(new_v, v[None], (i, zero, cache_index, zero, zero))
@@ -224,10 +229,8 @@ class TextModel(nnx.Module):
           attended, k_cache, v_cache, counts = pallas_decode.attend_rows_update(
               q[:, 0], k_cache, v_cache, allowed_bts[:, 0], layer=stack_index, counts=counts,
               new=(k[:, 0], v[:, 0], cache_index) if kernel_writes else None)
-          if kv_cache.per_layer:
-            new_k, new_v = new_k[:i] + (k_cache,) + new_k[i + 1:], new_v[:i] + (v_cache,) + new_v[i + 1:]
-          else:
-            new_k, new_v = k_cache, v_cache
+          new_k, new_v = ((_with_layer(new_k, i, k_cache), _with_layer(new_v, i, v_cache)) if kv_cache.per_layer
+                          else (k_cache, v_cache))
         else:
           attended = pallas_decode.attend_rows(q[:, 0], k_cache, v_cache, allowed_bts[:, 0], layer=stack_index)
         x_btd = x_btd + layer.self_attn.o_proj(attended.reshape(b, 1, -1))
