@@ -168,6 +168,19 @@ def fusion_descriptions(text: str) -> dict[str, str]:
   return out
 
 
+def described_kernels(paths: list[str]) -> dict[str, str]:
+  """Kernel name -> what it does (`fusion_descriptions`) over the optimised HLO modules at `paths`. XLA names
+  fusions per module, so two modules (e.g. the vision tower's call and the decoder's) can both have a
+  "loop_add_fusion_27": such a name gets every module's description, as "one of: A || B"."""
+  found = collections.defaultdict(list)
+  for path in sorted(paths):
+    with open(path) as f:
+      for name, description in fusion_descriptions(f.read()).items():
+        if description not in found[name]:
+          found[name].append(description)
+  return {name: ds[0] if len(ds) == 1 else "one of: " + " || ".join(ds) for name, ds in found.items()}
+
+
 def hlo_census(text: str) -> list[tuple[str, collections.Counter, list[str]]]:
   """For each while body of an optimised HLO module: (its name, instructions by opcode, fusions also by kind,
   the copy / in-place update lines). Fused computations are not entered: a body's instructions are its thunks."""

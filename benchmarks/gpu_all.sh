@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|31  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|34  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -46,6 +46,14 @@
 #           30: attend_rows_update writing the cache and combining its splits in the kernel (decode-kernel switches
 #               rowswrite, rowscombine) at 2B batch 64 / 16 and 7B batch 64
 #           31: the 2B batch-64 call profiled with each kernel named by its optimised HLO (profile_sampler --hlo-what)
+#           32: the batch-64 decode step's GEMMs (64 rows) in fused_matmul / jax's Mosaic GEMM vs XLA's; the 2B
+#               batch-1 1 x 6 call profiled (vision_call="ahead": the tower's call and the decoder's)
+#           33: the batched decode step's gate/up + SwiGLU through fused_matmul (the default with prefill_kernels=
+#               mosaic since session 51; switch stepmlpxla: XLA's form): alone at 64 and 16 rows, then 2B batch 64 /
+#               16 and 7B batch 64 end to end
+#           34: the ViT attention (64 x 784 x 16 x 80) in vision_kernels.frame_attention (Pallas Triton, head_dim as
+#               64 + 16) against cuDNN, over its block sizes and warps; then 2B batch 64 / 16 end to end with it
+#               (switch vitpallas)
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -365,7 +373,39 @@ pallas_attention+block,pallas_attention+block+rows1 --out /tmp/rows_trace
     run profile_2b_b64_what_rows_update 160 python benchmarks/profile_sampler.py --size 2b --batch 64 \
       --new-tokens 20 --attention cudnn --prefill-kernels mosaic --decode-kernels auto+rowswrite+rowscombine \
       --calls 2 --top 45 --hlo-what --tokenizer "$tok" --out /tmp/trace_2b_b64_what_update ;;
-  *) echo "part must be 1 to 31"; exit 2 ;;
+  32)
+    # Needs no .whl (~300 s). The decode step at batch 64 streams its weights at ~63% of the HBM peak through
+    # cuBLAS (gate/up 26.4 us, down 12.6 a layer, part 29): can a Mosaic GEMM with 64-row tiles and SwiGLU in its
+    # epilogue (no separate activation pass) stream them closer to it? Then where the batch-1 1 x 6 call goes.
+    run decode_gemms 200 python benchmarks/prefill_gemm.py --rows 64 \
+      --gemms text_gate_up,text_down,text_qkv,text_gate_up_7b,text_down_7b \
+      --own-tiles 64x64x64x6,64x64x64x8,64x64x128x4,64x128x64x4
+    run profile_2b_b1_x6 150 python benchmarks/profile_sampler.py --size 2b --batch 1 --new-tokens 6 \
+      --attention cudnn --calls 3 --top 40 --hlo-what --tokenizer "$tok" --out /tmp/trace_2b_b1_x6 ;;
+  33)
+    # Needs no .whl (~420 s). Part 32: alone at 64 rows fused_matmul's gate/up + SwiGLU took the 7B's in 66.0 us
+    # against XLA's 73.4 (H200), the 2B's in 22.4 against 19.0 with its 70 tiles chained into 35 programs (since
+    # session 51 fused_matmul chains tiles only where there are more tiles than programs).
+    run step_gemms 120 python benchmarks/prefill_gemm.py --rows 64,16 --gemms text_gate_up,text_gate_up_7b \
+      --sweep none --own-tiles 64x128x64x4,64x128x64x4u
+    run latency_step_mlp 200 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 3 --cases 64x20,16x20 --prefill-kernels mosaic \
+      --decode-kernels auto+stepmlpxla,auto --tokenizer "$tok"
+    run latency_step_mlp_7b 150 python benchmarks/latency.py --sizes 7b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 3 --cases 64x20 --prefill-kernels mosaic \
+      --decode-kernels auto+stepmlpxla,auto --tokenizer "$tok" ;;
+  34)
+    # Needs no .whl (~380 s). cuDNN runs the ViT's attention at ~250 TFLOP/s (0.81 ms a layer on an H100, ~26 ms
+    # of the 2B batch-64 call): does a flash-attention kernel that splits head_dim 80 into 64 + 16 (no padding)
+    # beat it? End to end the model takes it with switch vitpallas (its default blocks: 128 queries, 64 keys, 8
+    # warps); if a form wins there, it becomes a Qwen2VLConfig setting.
+    run vit_frame_attention 200 python benchmarks/prefill_forms.py --parts attention --images 64,16,1 \
+      --attention-forms cudnn,pallas,pallas_q64_k64_w4,pallas_q128_k128_w8,pallas_q128_k32_w4,pallas_q64_k32_w4_s4,\
+pallas_q128_k64_w4
+    run latency_vit_pallas 200 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 3 --cases 64x20,16x20 --prefill-kernels mosaic \
+      --decode-kernels auto,auto+vitpallas --tokenizer "$tok" ;;
+  *) echo "part must be 1 to 34"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

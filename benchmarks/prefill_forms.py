@@ -4,7 +4,8 @@ Background (RESULTS.md, session 7 profile, H100, 2B batch 64 x 20, 306 ms of ker
   attention  the 60 flash-attention calls take 31.6 ms, ~240 TFLOP/s; the ViT's 32 layers hold almost all of those
              FLOPs (64 frames x 16 heads x 784 x 784 patches at head_dim 80). Forms: cuDNN at head_dim 80, and
              with q/k/v zero-padded to 96 / 128 columns (no score changes, the extra output columns are zero and
-             sliced off; the softmax scale stays 1/sqrt(80)); XLA's fp32 attention for reference.
+             sliced off; the softmax scale stays 1/sqrt(80)); XLA's fp32 attention for reference; our Pallas
+             Triton kernel (`vision_kernels.frame_attention`: head_dim 80 as dots of 64 and 16 columns, no pad).
   mlp        quick_gelu after fc1 is its own pass over the [50176, 5120] activation (365 us a layer, at HBM
              bandwidth: cuBLAS epilogues cannot take it). Forms: the model's fc2(quick_gelu(fc1(x))) over all rows,
              and the same over row chunks in a `lax.map` (chunk<N>: N rows at a time), so that fc1's output, the
@@ -47,10 +48,20 @@ from endovla_jax.model.vision import quick_gelu  # noqa: E402
 
 def attention(q, k, v, form: str):
   """(I, P, H, K) self-attention, no mask. Forms: the model's xla (fp32 scores and softmax) and cudnn
-  (`layers.dot_product_attention`), cudnn_pad<N>."""
+  (`layers.dot_product_attention`), cudnn_pad<N>, and pallas (`vision_kernels.frame_attention`; pallas_q<BQ>_k<BK>_w<W>
+  with its query / key blocks and warps, e.g. pallas_q64_k64_w4, otherwise 128 / 64 / 8)."""
   hd = q.shape[-1]
   if form in ("xla", "cudnn"):
     return dot_product_attention(q, k, v, None, impl=form)
+  if form == "pallas" or form.startswith("pallas_"):
+    from endovla_jax.model.vision_kernels import frame_attention
+    sizes = dict(block_q=128, block_k=64, warps=8)
+    for spec in form.split("_")[1:]:
+      name = {"q": "block_q", "k": "block_k", "w": "warps", "s": "stages"}.get(spec[:1])
+      if name is None or not spec[1:].isdigit():
+        raise ValueError(f"attention form {form!r}: expected pallas_q<N>_k<N>_w<N>_s<N> (any of them)")
+      sizes[name] = int(spec[1:])
+    return frame_attention(q, k, v, **sizes)
   if form.startswith("cudnn_pad"):
     width = int(form[len("cudnn_pad"):])
     pad = lambda x: jnp.pad(x, ((0, 0), (0, 0), (0, 0), (0, width - hd)))  # noqa: E731

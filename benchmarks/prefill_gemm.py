@@ -26,6 +26,8 @@ through jax's Mosaic GPU profiler).
   python benchmarks/prefill_gemm.py --frames 64 --gemms vit_fc1,text_gate_up
   python benchmarks/prefill_gemm.py --frames 64 --gemms vit_fc1,text_gate_up --sweep none   # fused_matmul only
   python benchmarks/prefill_gemm.py --frames 64 --gemms text_qkv_7b,text_gate_up_7b,text_down_7b
+  python benchmarks/prefill_gemm.py --rows 64 --gemms text_gate_up,text_down --own-tiles 64x128x64x4,64x128x64x4u
+                                                           # the batch-64 decode step's GEMMs (weight-bound: GB/s)
 """
 
 from __future__ import annotations
@@ -116,13 +118,14 @@ def cta_rows(config) -> int:
   return config.tile_m * (2 if config.wg_dimension.name == "M" else 1)
 
 
-def time_gemm(g: Gemm, frames: int, sweep: str, iterations: int, keys) -> dict:
-  m = frames * ROWS_PER_FRAME[g.tower]
+def time_gemm(g: Gemm, m: int, sweep: str, iterations: int, keys, own_tiles: list[dict]) -> dict:
   x = jax.random.normal(next(keys), (m, g.k), jnp.bfloat16)
   w = (jax.random.normal(next(keys), (g.k, g.n)) * g.k ** -0.5).astype(jnp.bfloat16)
   b = (jax.random.normal(next(keys), (g.n,)) * 0.1).astype(jnp.bfloat16)
   flops = 2 * m * g.k * g.n
-  row = dict(gemm=g.name, shape=f"{m} x {g.k} -> {g.n}", act=g.act, flops=flops)
+  out_n = g.n // 2 if g.act == "swiglu" else g.n
+  hbm_bytes = 2 * (g.k * g.n + m * g.k + m * out_n)  # bf16 weights, input and output, each moved once
+  row = dict(gemm=g.name, shape=f"{m} x {g.k} -> {g.n}", act=g.act, flops=flops, hbm_bytes=hbm_bytes)
 
   # XLA: the model's form, kernel by kernel (GEMM = the longest kernel, the rest = everything else).
   xla = kernel_times(model_form(g), (x, w, b), iterations)
@@ -146,15 +149,15 @@ def time_gemm(g: Gemm, frames: int, sweep: str, iterations: int, keys) -> dict:
       times = kernel_times(fn, (xp, w), iterations)
       us = sum(t for _, t in times) * 1e3
     except Exception as e:  # noqa: BLE001 - a config this card or this jax cannot run is reported, not fatal
-      print(f"  {g.name} {frames} frames mosaic {label}: {type(e).__name__}: {str(e)[:160]}", flush=True)
+      print(f"  {g.name} {m} rows mosaic {label}: {type(e).__name__}: {str(e)[:160]}", flush=True)
       continue
-    print(f"  {g.name} {frames} frames mosaic {label}: {us:.1f} us (rel err {err:.1e})", flush=True)
+    print(f"  {g.name} {m} rows mosaic {label}: {us:.1f} us (rel err {err:.1e})", flush=True)
     if err < 2e-2 and (best is None or us < best[0]):
       best = (us, label, err)
   if best is not None:
     row.update(mosaic_us=best[0], mosaic_config=best[1], mosaic_err=best[2])
-  row.update(time_own(g, x, w, b, m, iterations))
-  print(f"{g.name} {frames} frames: xla {row['xla_total_us']:.1f} us ({row['xla_kernels']} kernels, GEMM "
+  row.update(time_own(g, x, w, b, m, iterations, own_tiles))
+  print(f"{g.name} {m} rows: xla {row['xla_total_us']:.1f} us ({row['xla_kernels']} kernels, GEMM "
         f"{row['xla_gemm_us']:.1f}), best mosaic {'-' if best is None else f'{best[0]:.1f}'} us", flush=True)
   return row
 
@@ -165,14 +168,29 @@ OWN_TILES = [dict(tile_m=128, tile_n=128, tile_k=64, stages=4),
              dict(tile_m=128, tile_n=128, tile_k=64, stages=3, chain_tiles=False)]
 
 
-def time_own(g: Gemm, x, w, b, m: int, iterations: int) -> dict:
+def parse_own_tiles(text: str) -> list[dict]:
+  """'64x128x64x4,64x128x64x4u,...' (tile_m x tile_n x tile_k x stages each, "u": tiles not chained) ->
+  fused_matmul tile settings."""
+  found = []
+  for spec in text.split(","):
+    try:
+      sizes = dict(zip(("tile_m", "tile_n", "tile_k", "stages"), map(int, spec.removesuffix("u").split("x")),
+                       strict=True))
+    except ValueError as e:
+      raise ValueError(f"--own-tiles {spec!r}: expected tile_m x tile_n x tile_k x stages, e.g. 64x128x64x4 "
+                       "(and 'u' after it for tiles not chained)") from e
+    found.append(sizes | ({"chain_tiles": False} if spec.endswith("u") else {}))
+  return found
+
+
+def time_own(g: Gemm, x, w, b, m: int, iterations: int, own_tiles: list[dict]) -> dict:
   """endovla_jax's `prefill_kernels.fused_matmul`: the plain GEMM (against jax's, same tiles) and, for a GEMM
   with an activation, the GEMM with bias and activation in its epilogue (against XLA's whole form)."""
   from endovla_jax.model import prefill_kernels as PK
   ref = {"own": np.asarray(jax.jit(lambda x, w: x @ w)(x, w), np.float32),
          "own_fused": np.asarray(model_form(g)(x, w, b), np.float32)}
   found = {}
-  for kw in OWN_TILES:
+  for kw in own_tiles:
     tiles = PK.GemmTiles(**kw)
     xp = jnp.pad(x, ((0, PK.row_padding(m, tiles.tile_m)), (0, 0)))
     forms = {"own": (lambda xp, w, b, t=tiles: PK.fused_matmul(xp, w, tiles=t), (xp, w, b))}
@@ -200,6 +218,15 @@ def time_own(g: Gemm, x, w, b, m: int, iterations: int) -> dict:
   return found
 
 
+def best_us(r: dict) -> float:
+  """The fastest of the forms that compute the model's whole output (XLA's, fused_matmul's with its epilogue, or
+  a plain GEMM where the model applies nothing after it)."""
+  whole = [r["xla_total_us"], r.get("own_fused_us")]
+  if r["act"] == "none":
+    whole += [r.get("mosaic_us"), r.get("own_us")]
+  return min(us for us in whole if us is not None)
+
+
 def us_cell(us: float | None) -> str:
   return "-" if us is None else f"{us:.1f}"
 
@@ -211,23 +238,35 @@ def main(argv=None) -> None:
                  help=f"comma list of {', '.join(GEMMS)} (default: the 2B's)")
   p.add_argument("--sweep", default="small", choices=("small", "wide", "none"),
                  help="jax's Hopper GEMM configs to try (none: only fused_matmul against XLA)")
+  p.add_argument("--rows", default=None,
+                 help="comma list: rows per call as they are (e.g. 64: a batch-64 decode step), instead of --frames")
+  p.add_argument("--own-tiles", default=None,
+                 help="comma list of fused_matmul tiles, tile_m x tile_n x tile_k x stages, 'u' after one: its tiles "
+                      "not chained (default: four settings at 128 x 128 x 64, chained or not, bias from SMEM or GMEM)")
   p.add_argument("--iterations", type=int, default=10, help="calls timed per form (median per kernel)")
   args = p.parse_args(argv)
+  try:
+    own_tiles = OWN_TILES if args.own_tiles is None else parse_own_tiles(args.own_tiles)
+  except ValueError as e:
+    p.error(str(e))
   unknown = set(args.gemms.split(",")) - set(GEMMS)
   if unknown:
     p.error(f"--gemms: unknown {sorted(unknown)}; expected some of {sorted(GEMMS)}")
   dev = jax.devices()[0]
   print(f"device: {dev.device_kind} ({dev.platform}); jax {jax.__version__}")
   keys = iter(jax.random.split(jax.random.key(0), 1024))
-  rows = [time_gemm(GEMMS[name], int(f), args.sweep, args.iterations, keys)
-          for f in args.frames.split(",") for name in args.gemms.split(",")]
+  row_counts = ([int(r) for r in args.rows.split(",")] if args.rows else None)
+  calls = [(GEMMS[name], int(f) * ROWS_PER_FRAME[GEMMS[name].tower]) for f in args.frames.split(",")
+           for name in args.gemms.split(",")] if row_counts is None else [
+      (GEMMS[name], m) for m in row_counts for name in args.gemms.split(",")]
+  rows = [time_gemm(g, m, args.sweep, args.iterations, keys, own_tiles) for g, m in calls]
 
   print(f"\n### Prefill GEMMs on {dev.device_kind}: XLA (the model's form) vs jax's Mosaic GPU Hopper GEMM (bf16, "
         "device time by CUPTI, median of --iterations)\n")
   print("| GEMM | rows x K -> N | act | XLA us (kernels) | XLA GEMM us | its TFLOP/s | XLA GEMM kernel | best Mosaic "
         "GEMM us | its TFLOP/s | Mosaic / XLA GEMM | fused-epilogue bound / XLA form | Mosaic config | fused_matmul "
-        "GEMM us | fused_matmul with the activation us | that / XLA form |")
-  print("|---|---|---|---:|---:|---:|---|---:|---:|---:|---:|---|---:|---:|---:|")
+        "GEMM us | fused_matmul with the activation us | that / XLA form | best of all: GB/s of HBM |")
+  print("|---|---|---|---:|---:|---:|---|---:|---:|---:|---:|---|---:|---:|---:|---:|")
   for r in rows:
     tflops = lambda us, r=r: r["flops"] / (us * 1e-6) / 1e12  # noqa: E731
     mos = r.get("mosaic_us")
@@ -239,7 +278,7 @@ def main(argv=None) -> None:
     print(f"| {r['gemm']} | {r['shape']} | {r['act']} | {r['xla_total_us']:.1f} ({r['xla_kernels']}) | "
           f"{r['xla_gemm_us']:.1f} | {tflops(r['xla_gemm_us']):.0f} | {r['xla_gemm_kernel']} | "
           f"{' | '.join(mosaic)} | {r.get('mosaic_config', '-')} | {us_cell(r.get('own_us'))} | "
-          f"{us_cell(r.get('own_fused_us'))} | {fused_ratio} |")
+          f"{us_cell(r.get('own_fused_us'))} | {fused_ratio} | {r['hbm_bytes'] / (best_us(r) * 1e-6) / 1e9:.0f} |")
 
 
 if __name__ == "__main__":

@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import latency as L  # noqa: E402
-from command_buffers import fusion_descriptions  # noqa: E402
+from command_buffers import described_kernels  # noqa: E402
 
 from endovla_jax.model import processor as proc  # noqa: E402
 from endovla_jax.model.config import (BATCHED_DECODE_ATTENTION, DECODE_KERNELS, PREFILL_KERNELS,  # noqa: E402
@@ -142,7 +142,7 @@ def summarise(kernels: list[dict], calls: list[tuple[float, float]], top: int, t
   print("|---|---:|---:|---:|" + ("---|" if what is not None else ""))
   for name, durs in sorted(by_name.items(), key=lambda kv: -sum(kv[1]))[:top]:
     row = f"| {name[:90]} | {len(durs) / len(calls):.1f} | {np.mean(durs):.1f} | {sum(durs) / total:.1%} |"
-    print(row + ("" if what is None else f" {what.get(name.replace('.', '_'), '-')[:120]} |"))
+    print(row + ("" if what is None else f" {what.get(name.replace('.', '_'), '-')[:240]} |"))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -197,10 +197,7 @@ def main(argv: list[str] | None = None) -> None:
         jax.block_until_ready(fn())
   what = None
   if dump_dir is not None:
-    what = {}
-    for path in glob.glob(os.path.join(dump_dir, "*after_optimizations.txt")):
-      for name, description in fusion_descriptions(open(path).read()).items():
-        what.setdefault(name, description)
+    what = described_kernels(glob.glob(os.path.join(dump_dir, "*after_optimizations.txt")))
   print(f"{jax.devices()[0].device_kind}: {args.size if not args.tiny else 'tiny'} B={args.batch} "
         f"N={args.new_tokens} attention={args.attention} exit check {args.exit_check_interval} single-row "
         f"{args.single_row_matmul} decode kernels {args.decode_kernels} prefill kernels {args.prefill_kernels} "

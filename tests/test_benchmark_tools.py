@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks"))
-from command_buffers import fusion_descriptions, hlo_census  # noqa: E402
+from command_buffers import described_kernels, fusion_descriptions, hlo_census  # noqa: E402
 
 
 def test_fusion_descriptions_name_each_fusion_by_its_main_ops():
@@ -22,3 +22,18 @@ def test_fusion_descriptions_name_each_fusion_by_its_main_ops():
   assert any("exponential" in d and "f32[8,16]" in d for d in what.values()), what
   (body, counts, _), *_ = hlo_census(text)
   assert sum(counts.values()) > 0 and body
+
+
+def test_described_kernels_names_every_module_that_shares_a_fusion_name(tmp_path):
+  """Two compiled modules name their fusions alike: a kernel name with different bodies in the two gets both
+  descriptions (not the first module's alone); the same body in both, one."""
+  text = jax.jit(lambda x: jnp.exp(x) * 2.0 + 1.0).lower(jnp.ones((8, 16))).compile().as_text()
+  other = text.replace("exponential(", "tanh(")
+  assert other != text
+  (tmp_path / "a.txt").write_text(text)
+  (tmp_path / "b.txt").write_text(other)
+  (tmp_path / "c.txt").write_text(text)
+  name, = (n for n, d in fusion_descriptions(text).items() if "exponential" in d)
+  both = described_kernels([str(tmp_path / "a.txt"), str(tmp_path / "b.txt")])[name]
+  assert both.startswith("one of: ") and "exponential" in both and "tanh" in both, both
+  assert described_kernels([str(tmp_path / "a.txt"), str(tmp_path / "c.txt")])[name] == fusion_descriptions(text)[name]

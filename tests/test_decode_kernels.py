@@ -537,6 +537,10 @@ def test_switched_sets_the_named_switches_for_its_block_only():
     assert (dk.FUSE_ATTENTION_BLOCK, dk.XLA_MLP_ROWS, dk.EARLY_LOADS, dk.TARGET_PROGRAMS) == (True, "one", False, 64)
     assert dk.switch_state() != before  # a sampler made here gets its own jitted function
   assert dk.switch_state() == before
+  from endovla_jax.model import vision_kernels
+  with dk.switched("vitpallas"):  # another module's switch
+    assert vision_kernels.FRAME_ATTENTION and dk.switch_state() != before
+  assert not vision_kernels.FRAME_ATTENTION and dk.switch_state() == before
   with pytest.raises(ValueError, match=r"switches \['fast'\]"):
     with dk.switched("block", "fast"):
       pass

@@ -167,6 +167,33 @@ def test_decoder_mlp_takes_the_fused_swiglu_from_min_rows(monkeypatch):
   assert calls == [(140, 64)]
 
 
+def test_batched_decode_step_mlp_takes_the_fused_swiglu(monkeypatch):
+  """decode_kernels.MOSAIC_STEP_MLP (on; switch stepmlpxla: off): a batched decode step's 16 rows (a tile's 64
+  after padding, with STEP_TILES) through the kernel equal XLA's form; at 4 rows (batch 1's step), or switched
+  off, XLA's form."""
+  import dataclasses
+
+  from flax import nnx
+
+  from endovla_jax.model import decode_kernels, text
+  from endovla_jax.model.config import TextConfig
+
+  cfg = TextConfig(hidden_size=64, intermediate_size=128, num_layers=1, num_heads=4, num_kv_heads=2,
+                   mrope_section=(2, 3, 3))
+  fused = text.Mlp(cfg, dtype=jnp.bfloat16, param_dtype=jnp.float32, rngs=nnx.Rngs(0), kernels="mosaic")
+  for p in (fused.gate_proj, fused.up_proj):
+    p.kernel[...] = p.kernel[...] * 8.0
+  x = jax.random.normal(jax.random.key(3), (16, 1, 64), jnp.float32).astype(jnp.bfloat16)
+  monkeypatch.setattr(PK, "STEP_TILES", dataclasses.replace(TILES, tile_n=128))  # one tile: 128 gate columns
+  _, _, calls = fused_and_xla(monkeypatch, fused, x)
+  assert calls == [(16, 64)]
+  fused(x[:4])
+  assert len(calls) == 1
+  with decode_kernels.switched("stepmlpxla"):
+    fused(x)
+  assert len(calls) == 1
+
+
 @pytest.mark.parametrize("epilogue", ["quick_gelu", "swiglu"])
 def test_fused_linear_pads_rows_and_differentiates_as_its_reference(operands, monkeypatch, epilogue):
   """Any row count (here 100: padded to 104 and sliced back), and gradients through the custom VJP (for every

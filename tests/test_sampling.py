@@ -212,6 +212,9 @@ def test_vision_call_ahead_samples_the_same(model, processor):
   state = jax.tree.map(lambda x: x * 0.5 if jnp.issubdtype(x.dtype, jnp.floating) else x, nnx.state(model))
   np.testing.assert_array_equal(np.asarray(ahead(batches[0], jax.random.key(5), state=state).logprobs_bn),
                                 np.asarray(joint(batches[0], jax.random.key(5), state=state).logprobs_bn))
+  with decode_kernels.switched("vitpallas"):  # a trace-time switch the tower reads: a tower function of its own
+    switched = sampling.Sampler(model, config)
+  assert switched._vision[0] is not ahead._vision[0] and sampling.Sampler(model, config)._vision[0] is ahead._vision[0]
   with pytest.raises(ValueError, match="vision_call='later'"):
     sampling.Sampler(model, config, vision_call="later")
 

@@ -124,7 +124,8 @@ class Qwen2VLConfig:
   # The ViT MLP's fc1 + quick_gelu and the decoder MLP's gate/up + SwiGLU over many rows (batched prefill): "xla"
   # (cuBLAS, then the activation as its own pass) or "mosaic" (one Mosaic GPU kernel with the activation in its
   # epilogue, endovla_jax/model/prefill_kernels.py) where it applies: a Hopper GPU, bf16/fp16, one device, from
-  # prefill_kernels.MIN_ROWS rows, LoRA-free layers; elsewhere XLA's form. Experimental; H100: 2B batch 64 +3-5%
+  # prefill_kernels.MIN_ROWS rows (and a batched decode step's gate/up: 8 to 64 rows), LoRA-free layers; elsewhere
+  # XLA's form. Experimental; H100: 2B batch 64 +3-5%
   # frames/s, 7B batch 64 none, first call +32-49 s (session 44; ~20 s of it per-layer lowering, once per shape
   # since session 45, untimed on a GPU: benchmarks/RESULTS.md).
   prefill_kernels: str = "xla"

@@ -59,6 +59,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import importlib
 import itertools
 import math
 
@@ -78,12 +79,23 @@ TARGET_PROGRAMS = 256
 _MAX_SPLITS = 16
 # Programs `attend_rows` aims for by default (`attend_splits`): B x KV heads alone is 128 at 2B batch 64.
 ATTEND_PROGRAMS = 512
-# How TextModel's batched decode steps use `attend_rows_update` (read at trace time; untimed, so off): the new
-# token's k / v written into the cache by the kernel instead of XLA's dynamic-update-slice fusions (two a layer
-# and step, 1.6-2.8 us each at 2B batch 64), and the splits' sums combined by the last split of each (row, head)
-# instead of XLA's fusions after the kernel (decode-kernel switches "rowswrite", "rowscombine").
+# How TextModel's batched decode steps use `attend_rows_update` (read at trace time): the new token's k / v
+# written into the cache by the kernel instead of XLA's dynamic-update-slice fusions (two a layer and step, 1.5
+# and 2.8 us at 2B batch 64 on an H200, session 51), and the splits' sums combined by the last split of each
+# (row, head) instead of XLA's fusions after the kernel (1.9 + 1.3 us) (decode-kernel switches "rowswrite",
+# "rowscombine"). Off: no gain end to end (H200, session 51, same tokens: 2B 64 x 20 236.9 / 236.1 / 236.3 /
+# 236.2 frames/s for neither / write / combine / both, 16 x 20 177.0 / 174.8 / 174.2 / 172.8; 7B 64 x 20 96.0 vs
+# 96.6 with both). The XLA fusions they remove also do the rotary and the q/k/v split-K sum, which stay.
 ROWS_WRITE_CACHE = False
 ROWS_COMBINE = False
+# The batched decode step's gate/up + SwiGLU (a model with prefill_kernels="mosaic") through
+# prefill_kernels.fused_matmul with one 64-row tile (prefill_kernels.STEP_TILES, rows padded up to 64) instead of
+# XLA's GEMM + activation pass. Alone at 64 rows on an H200 (prefill_gemm.py --rows 64, session 51): the 2B's
+# 15.3 vs 18.8 us, the 7B's 64.6 vs 70.8 (at 16 rows 15.3 vs 16.7 and 64.6 vs 64.3). End to end on an H200, in
+# process (latency.py, same tokens): 2B 64 x 20 236.8 -> 237.8 and 236.6 -> 241.5 / 237.8 frames/s, 7B 64 x 20
+# 95.8 -> 96.6 / 97.0 (97.4 -> 97.5 with its tiles unchained), 2B 16 x 20 176.1 -> 174.5. Read at trace time
+# (switch stepmlpxla: XLA's form).
+MOSAIC_STEP_MLP = True
 # Fold the input RMSNorm into the q/k/v GEMV when it sums at most two partials (XLA's MLP output, or none before
 # the first layer): one launch less per layer. Read at trace time (decode_step.py NAME+norm sets it False).
 FOLD_INPUT_NORM = True
@@ -149,9 +161,19 @@ SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows1": ("XLA_MLP_ROWS", "one")
             # attend_rows' default slot splits aimed at fewer / more programs (attend1: never split)
             "attend1": ("ATTEND_PROGRAMS", 1), "attend256": ("ATTEND_PROGRAMS", 256),
             "attend1024": ("ATTEND_PROGRAMS", 1024), "rowswrite": ("ROWS_WRITE_CACHE", True),
-            "rowscombine": ("ROWS_COMBINE", True)}
+            "rowscombine": ("ROWS_COMBINE", True), "stepmlpxla": ("MOSAIC_STEP_MLP", False),
+            # (another module's switch: "module.NAME", a module of endovla_jax.model)
+            "vitpallas": ("vision_kernels.FRAME_ATTENTION", True)}
 # what `switched` sets and `switch_state` reports
 _SWITCHED = tuple(sorted({attr for attr, _ in SWITCHES.values()})) + ("TARGET_PROGRAMS", "BLOCK_PROGRAMS")
+
+
+def _namespace(attr: str) -> tuple[dict, str]:
+  """(the namespace that holds a switch, its name there): this module's, or endovla_jax.model.<module>'s."""
+  if "." not in attr:
+    return globals(), attr
+  module, name = attr.split(".")
+  return vars(importlib.import_module(f"endovla_jax.model.{module}")), name
 
 
 @contextlib.contextmanager
@@ -161,21 +183,24 @@ def switched(*names: str, target: int | None = None):
   unknown = set(names) - set(SWITCHES)
   if unknown:
     raise ValueError(f"decode kernel switches {sorted(unknown)}: expected some of {sorted(SWITCHES)}")
-  saved = {attr: globals()[attr] for attr in _SWITCHED}
+  saved = {attr: _namespace(attr)[0][_namespace(attr)[1]] for attr in _SWITCHED}
   try:
     for name in names:
       attr, value = SWITCHES[name]
-      globals()[attr] = value
+      namespace, key = _namespace(attr)
+      namespace[key] = value
     if target is not None:
       globals()["TARGET_PROGRAMS"] = target
     yield
   finally:
-    globals().update(saved)
+    for attr, value in saved.items():
+      namespace, key = _namespace(attr)
+      namespace[key] = value
 
 
 def switch_state() -> tuple:
   """The switches' current values (and TARGET_PROGRAMS): a cache key for functions that trace a decode step."""
-  return tuple(globals()[attr] for attr in _SWITCHED)
+  return tuple(namespace[key] for namespace, key in map(_namespace, _SWITCHED))
 
 
 # None: Pallas' interpreter unless the default backend is a GPU. False forces the Triton lowering (to lower for a

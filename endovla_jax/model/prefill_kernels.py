@@ -28,7 +28,9 @@ With `Qwen2VLConfig.prefill_kernels="mosaic"` the model runs the ViT's fc1 + qui
 SwiGLU through it (H100, session 44: alone 0.76 and 0.83 of XLA's GEMM + pass at batch 64; end to end 2B 64 x 20
 +3-5% frames/s, 7B 64 x 20 none, first call +32-49 s; ~20 s of that was tracing and lowering the kernel once a layer,
 once a shape since session 45, untimed on a GPU). Off by default for that compile time and the 7B's null result:
-`latency.py --prefill-kernels xla,mosaic`.
+`latency.py --prefill-kernels xla,mosaic`. Such a model also runs a batched decode step's gate/up + SwiGLU (8 to
+64 rows) through it with one 64-row tile (STEP_TILES; decode_kernels.MOSAIC_STEP_MLP): the weights are streamed
+once and no activation pass follows (H200, session 51: +0.4 to +2.1% at 2B 64 x 20, +0.1 to +1.3% at 7B 64 x 20).
 """
 
 from __future__ import annotations
@@ -75,16 +77,31 @@ class GemmTiles:
 # the kernel and the decoder's 5232 do not: +1.3% end to end (H100, session 44).
 MIN_ROWS = 8192
 MODEL_TILES = GemmTiles()
+# The batched decode step's GEMM (at most tile_m rows, weight-bound) with decode_kernels.MOSAIC_STEP_MLP on: one row
+# tile (wgmma's 64 rows), the weight streamed once.
+STEP_TILES = GemmTiles(tile_m=64, tile_n=128, tile_k=64, stages=4)
 # Mosaic GPU interpret-mode parameters for the model's calls off a GPU (tests set them); None: only on a GPU.
 INTERPRET: Any = None
 
 
+def tiles_for(rows: int, epilogue: str) -> GemmTiles | None:
+  """The tiles `fused_linear` runs an (rows, K) GEMM with: MODEL_TILES from MIN_ROWS rows; STEP_TILES for the
+  decoder's gate/up + SwiGLU at a batched decode step's 8 to 64 rows while decode_kernels.MOSAIC_STEP_MLP is on
+  (batch 1's step has 2 rows: XLA's GEMVs); else None (XLA's form)."""
+  from endovla_jax.model import decode_kernels
+  if rows >= MIN_ROWS:
+    return MODEL_TILES
+  step = epilogue == "swiglu" and decode_kernels.MOSAIC_STEP_MLP and 8 <= rows <= STEP_TILES.tile_m
+  return STEP_TILES if step else None
+
+
 def applies(rows: int, k: int, n: int, dtype, *, epilogue: str) -> bool:
-  """Whether `fused_linear` takes an (rows, k) x (k, n) GEMM (n: gate columns for swiglu) here: enough rows,
-  widths that fit MODEL_TILES, a 16-bit dtype, no sharding plan active, and a Hopper GPU (or interpret mode)."""
+  """Whether `fused_linear` takes an (rows, k) x (k, n) GEMM (n: gate columns for swiglu) here: enough rows
+  (`tiles_for`), widths that fit those tiles, a 16-bit dtype, no sharding plan active, and a Hopper GPU (or
+  interpret mode)."""
   from endovla_jax.sharding import active_plan  # a kernel call is one device's: not under a sharding plan
-  t = MODEL_TILES
-  return (rows >= MIN_ROWS and k % t.tile_k == 0 and n % (t.tile_n if epilogue == "swiglu" else 2 * t.tile_n) == 0
+  t = tiles_for(rows, epilogue)
+  return (t is not None and k % t.tile_k == 0 and n % (t.tile_n if epilogue == "swiglu" else 2 * t.tile_n) == 0
           and jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)) and active_plan() is None
           and (INTERPRET is not None or on_hopper()))
 
@@ -112,8 +129,8 @@ def fused_activation(x: jax.Array, linear: Any, *, epilogue: str, up: Any = None
 
 def fused_linear(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = None, *,
                  up_kn: jax.Array | None = None, epilogue: str) -> jax.Array:
-  """`fused_matmul` with MODEL_TILES for any row count (rows zero-padded, and the padding sliced off, only when
-  they are not a multiple of 8 or fewer than tile_m).
+  """`fused_matmul` with `tiles_for(rows, epilogue)` (MODEL_TILES where that is None) for any row count (rows
+  zero-padded, and the padding sliced off, only when they are not a multiple of 8 or fewer than tile_m).
   Differentiable: the backward pass is that of `reference` (XLA's ops), so a training step may run through it."""
   return _fused_linear(x_mk, w_kn, bias_n, up_kn, epilogue)
 
@@ -139,12 +156,13 @@ def row_padding(m: int, tile_m: int) -> int:
 @functools.partial(jax.custom_vjp, nondiff_argnums=(4,))
 def _fused_linear(x_mk, w_kn, bias_n, up_kn, epilogue):
   m = x_mk.shape[0]
-  pad = row_padding(m, MODEL_TILES.tile_m)
+  tiles = tiles_for(m, epilogue) or MODEL_TILES
+  pad = row_padding(m, tiles.tile_m)
   # Interpret mode (tests) calls it unwrapped: its kernel's io_callbacks, run from inside another executable, can
   # deadlock the CPU client (2 hangs in 10 runs of tests/test_prefill_kernels.py on 2 cores; 0 in 8 unwrapped).
   matmul = fused_matmul if INTERPRET is not None else _fused_matmul_jit
   out = matmul(jnp.pad(x_mk, ((0, pad), (0, 0))) if pad else x_mk, w_kn, bias_n, up_kn=up_kn,
-               epilogue=epilogue, tiles=MODEL_TILES, interpret=INTERPRET)
+               epilogue=epilogue, tiles=tiles, interpret=INTERPRET)
   return out[:m] if pad else out
 
 
@@ -220,7 +238,11 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
   # bias staged in SMEM: with that scope's extra barrier a chained pipeline deadlocks in interpret mode (the TMA
   # itself is not the cause: a bias read from GMEM with the barrier still allocated hangs too).
   smem_bias = bias_n is not None and tiles.bias_via_smem
-  chained = tiles.chain_tiles and k_iters % tiles.stages == 0 and m_iters * n_iters >= 2 and not smem_bias
+  # Only where there are more tiles than programs: otherwise chaining (two tiles a program or more) halves the
+  # programs that stream the weights (a 64-row step's 2B gate/up, 70 tiles: 22.4 us chained, 15.3 not; the 7B's
+  # 148 tiles on 132 SMs: 64.6 chained, 76.9 not; H200, session 51).
+  chained = (tiles.chain_tiles and k_iters % tiles.stages == 0 and m_iters * n_iters > num_programs
+             and not smem_bias)
   num_programs = min(num_programs, m_iters * n_iters // 2 if chained else m_iters * n_iters)
   n_weights = 2 if swiglu else 1
 

@@ -363,7 +363,8 @@ class Sampler:
     (vision_leaves, vision_treedef), (rest_leaves, rest_treedef) = (
         jax.tree.flatten(part) for part in nnx.split_state(state, nnx.PathContains("visual"), ...))
     stacks, packing = pack(vision_leaves)
-    self._vision = (_vision_fn(graphdef, vision_treedef, packing, abstract(rest_treedef, rest_leaves)), stacks)
+    self._vision = (_vision_fn(graphdef, vision_treedef, packing, abstract(rest_treedef, rest_leaves), switches),
+                    stacks)
     stacks, packing = pack(rest_leaves)
     self._bound = (_generate_fn(graphdef, rest_treedef, config, None, packing, switches,
                                 abstract(vision_treedef, vision_leaves)), stacks)
@@ -533,8 +534,9 @@ def _merged(graphdef: nnx.GraphDef, treedef: Any, leaves: Sequence[Array], packi
 
 
 @functools.cache
-def _vision_fn(graphdef: nnx.GraphDef, treedef: Any, packing: Packing | None, absent: tuple):
-  """The jitted vision tower (`Sampler(vision_call="ahead")`): its weights and the batch's patches -> (M, D)."""
+def _vision_fn(graphdef: nnx.GraphDef, treedef: Any, packing: Packing | None, absent: tuple, switches: tuple = ()):
+  """The jitted vision tower (`Sampler(vision_call="ahead")`): its weights and the batch's patches -> (M, D).
+  `switches` keys the cache as `_generate_fn`'s does (the ViT's attention reads one: switch vitpallas)."""
 
   def run(leaves, images, n_images):
     return encode_images(_merged(graphdef, treedef, leaves, packing, absent), images, n_images)

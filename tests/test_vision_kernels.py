@@ -1,0 +1,108 @@
+"""vision_kernels.frame_attention (Pallas Triton, run in Pallas' interpreter on the CPU) against numpy's attention."""
+
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+from endovla_jax.model import vision_kernels as VK
+from endovla_jax.model.layers import dot_product_attention
+
+
+def numpy_attention(q, k, v):
+  """Per frame and head, softmax(q k^T / sqrt(D)) v in float64."""
+  q, k, v = (np.asarray(t, np.float64) for t in (q, k, v))
+  scores = np.einsum("iphd,ishd->ihps", q, k) / np.sqrt(q.shape[-1])
+  p = np.exp(scores - scores.max(-1, keepdims=True))
+  return np.einsum("ihps,ishd->iphd", p / p.sum(-1, keepdims=True), v)
+
+
+def operands(shape, dtype, seed=0):
+  keys = jax.random.split(jax.random.key(seed), 3)
+  return [(2.0 * jax.random.normal(key, shape, jnp.float32)).astype(dtype) for key in keys]
+
+
+def test_head_parts_are_powers_of_two_from_16():
+  assert VK.head_parts(80) == ((0, 64), (64, 16))
+  assert VK.head_parts(128) == ((0, 128),)
+  assert VK.head_parts(112) == ((0, 64), (64, 32), (96, 16))
+  with pytest.raises(ValueError, match="multiple of 16"):
+    VK.head_parts(72)
+
+
+@pytest.mark.parametrize("shape,block_q,block_k", [
+    ((2, 40, 2, 80), 16, 16),   # the ViT's head_dim in two parts; 40 patches: both last blocks moved back
+    ((1, 48, 3, 48), 32, 16),   # three query blocks' worth with overlap, three parts
+    ((1, 32, 1, 64), 32, 32),   # one block each way, one part
+])
+def test_frame_attention_matches_numpy_in_float32(shape, block_q, block_k):
+  q, k, v = operands(shape, jnp.float32)
+  out = VK.frame_attention(q, k, v, block_q=block_q, block_k=block_k)
+  assert out.shape == shape and out.dtype == jnp.float32
+  np.testing.assert_allclose(np.asarray(out), numpy_attention(q, k, v), atol=2e-5, rtol=2e-5)
+
+
+def test_frame_attention_in_bfloat16_is_as_close_as_xla_form():
+  """bf16 inputs: within twice the error of the model's XLA attention (fp32 scores, bf16 probabilities)."""
+  q, k, v = operands((2, 40, 2, 80), jnp.bfloat16, seed=1)
+  ref = numpy_attention(q, k, v)
+  out = VK.frame_attention(q, k, v, block_q=16, block_k=16)
+  assert out.dtype == jnp.bfloat16
+  kernel_err = np.abs(np.asarray(out, np.float64) - ref).max()
+  xla_err = np.abs(np.asarray(dot_product_attention(q, k, v, None, impl="xla"), np.float64) - ref).max()
+  assert kernel_err <= 2 * xla_err + 1e-3, (kernel_err, xla_err)
+
+
+def test_bad_inputs_are_named():
+  q, k, v = operands((1, 32, 1, 80), jnp.float32)
+  with pytest.raises(ValueError, match="of one shape"):
+    VK.frame_attention(q, k[:, :16], v)
+  with pytest.raises(ValueError, match="dtypes"):
+    VK.frame_attention(q, k.astype(jnp.bfloat16), v)
+  with pytest.raises(ValueError, match="block_q=48"):
+    VK.frame_attention(q, k, v, block_q=48)
+  with pytest.raises(ValueError, match="block_k=64, expected a power of two from 16 to the 32 patches"):
+    VK.frame_attention(q, k, v, block_q=32, block_k=64)
+
+
+def test_frame_attention_lowers_to_one_triton_kernel_at_the_vits_shape():
+  """At the 2B's 64 frames x 784 patches x 16 heads x 80 (lowered for CUDA here, no GPU needed)."""
+  s = jax.ShapeDtypeStruct((64, 784, 16, 80), jnp.bfloat16)
+  text = jax.jit(lambda q, k, v: VK.frame_attention(q, k, v, interpret=False)).trace(s, s, s).lower(
+      lowering_platforms=("cuda",)).as_text()
+  assert text.count("__gpu$xla.gpu.triton") == 1, text[:3000]
+
+
+def test_vision_attention_takes_the_kernel_with_its_switch_values_and_gradients():
+  """A stacked ViT attention (attention="cudnn") under switch vitpallas equals the XLA form's output with the same
+  weights, and its gradient (the kernel's backward is XLA's reference); without the switch it would call cuDNN."""
+  from flax import nnx
+
+  from endovla_jax.model import decode_kernels, vision
+  from endovla_jax.model.config import VisionConfig
+  from endovla_jax.model.rope import vision_cos_sin
+
+  cfg = VisionConfig(depth=1, embed_dim=64, num_heads=4, mlp_ratio=4)
+  fused = vision.VisionAttention(cfg, dtype=jnp.float32, param_dtype=jnp.float32, rngs=nnx.Rngs(0),
+                                 attention="cudnn")
+  graphdef, state = nnx.split(fused)
+  plain = nnx.merge(graphdef, state)
+  plain.attention = "xla"
+  frames, patches = 2, 24
+  x = jax.random.normal(jax.random.key(4), (frames, patches, 64), jnp.float32)
+  pos = np.stack(np.meshgrid(np.arange(4), np.arange(6), indexing="ij"), -1).reshape(-1, 2)
+  cos, sin = vision_cos_sin(jnp.asarray(np.tile(pos[None], (frames, 1, 1))), 64 // 4, 10000.0)
+  allowed = jnp.ones((frames, patches, patches), bool)
+  calls = []
+  real = VK.frame_attention
+  loss = lambda module, x: jnp.sum(module(x, cos, sin, allowed) ** 2)  # noqa: E731
+  with decode_kernels.switched("vitpallas"), pytest.MonkeyPatch.context() as mp:
+    mp.setattr(VK, "frame_attention", lambda *a, **kw: calls.append(kw) or real(*a, **kw))
+    out = fused(x, cos, sin, allowed)
+    grad = jax.grad(lambda x: loss(fused, x))(x)
+  assert calls and calls[0]["block_q"] == calls[0]["block_k"] == 16  # 24 patches: blocks of 16, the last moved back
+  assert not VK.FRAME_ATTENTION  # the switch is back off
+  np.testing.assert_allclose(np.asarray(out), np.asarray(plain(x, cos, sin, allowed)), atol=2e-5, rtol=2e-5)
+  np.testing.assert_allclose(np.asarray(grad), np.asarray(jax.grad(lambda x: loss(plain, x))(x)), atol=1e-4,
+                             rtol=1e-4)
