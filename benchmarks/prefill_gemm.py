@@ -255,10 +255,12 @@ def main(argv=None) -> None:
   dev = jax.devices()[0]
   print(f"device: {dev.device_kind} ({dev.platform}); jax {jax.__version__}")
   keys = iter(jax.random.split(jax.random.key(0), 1024))
-  row_counts = ([int(r) for r in args.rows.split(",")] if args.rows else None)
-  calls = [(GEMMS[name], int(f) * ROWS_PER_FRAME[GEMMS[name].tower]) for f in args.frames.split(",")
-           for name in args.gemms.split(",")] if row_counts is None else [
-      (GEMMS[name], m) for m in row_counts for name in args.gemms.split(",")]
+  names = args.gemms.split(",")
+  if args.rows:
+    calls = [(GEMMS[name], int(m)) for m in args.rows.split(",") for name in names]
+  else:
+    calls = [(GEMMS[name], int(f) * ROWS_PER_FRAME[GEMMS[name].tower]) for f in args.frames.split(",")
+             for name in names]
   rows = [time_gemm(g, m, args.sweep, args.iterations, keys, own_tiles) for g, m in calls]
 
   print(f"\n### Prefill GEMMs on {dev.device_kind}: XLA (the model's form) vs jax's Mosaic GPU Hopper GEMM (bf16, "

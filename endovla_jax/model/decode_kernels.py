@@ -176,6 +176,16 @@ def _namespace(attr: str) -> tuple[dict, str]:
   return vars(importlib.import_module(f"endovla_jax.model.{module}")), name
 
 
+def _switch_value(attr: str):
+  namespace, name = _namespace(attr)
+  return namespace[name]
+
+
+def _set_switch(attr: str, value) -> None:
+  namespace, name = _namespace(attr)
+  namespace[name] = value
+
+
 @contextlib.contextmanager
 def switched(*names: str, target: int | None = None):
   """The trace-time switches named (`SWITCHES`) on, and TARGET_PROGRAMS = target if given, until the block ends
@@ -183,24 +193,21 @@ def switched(*names: str, target: int | None = None):
   unknown = set(names) - set(SWITCHES)
   if unknown:
     raise ValueError(f"decode kernel switches {sorted(unknown)}: expected some of {sorted(SWITCHES)}")
-  saved = {attr: _namespace(attr)[0][_namespace(attr)[1]] for attr in _SWITCHED}
+  saved = {attr: _switch_value(attr) for attr in _SWITCHED}
   try:
     for name in names:
-      attr, value = SWITCHES[name]
-      namespace, key = _namespace(attr)
-      namespace[key] = value
+      _set_switch(*SWITCHES[name])
     if target is not None:
       globals()["TARGET_PROGRAMS"] = target
     yield
   finally:
     for attr, value in saved.items():
-      namespace, key = _namespace(attr)
-      namespace[key] = value
+      _set_switch(attr, value)
 
 
 def switch_state() -> tuple:
   """The switches' current values (and TARGET_PROGRAMS): a cache key for functions that trace a decode step."""
-  return tuple(namespace[key] for namespace, key in map(_namespace, _SWITCHED))
+  return tuple(map(_switch_value, _SWITCHED))
 
 
 # None: Pallas' interpreter unless the default backend is a GPU. False forces the Triton lowering (to lower for a

@@ -57,8 +57,7 @@ def _kernel(q_ref, k_ref, v_ref, o_ref, *, block_q: int, block_k: int, parts, sc
   i, h, qb = pl.program_id(0), pl.program_id(1), pl.program_id(2)
   length = q_ref.shape[1]
   q_rows = pl.ds(jnp.minimum(qb * block_q, length - block_q), block_q)  # the last block ends at the end
-  # the scale and log2(e) folded into q once (exp2 below), in float32, then back to the inputs' dtype for the dot
-  qs = [(q_ref[i, q_rows, h, pl.ds(c, w)].astype(F32) * (scale * _LOG2E)).astype(q_ref.dtype) for c, w in parts]
+  qs = [q_ref[i, q_rows, h, pl.ds(c, w)] for c, w in parts]
   exact = dict(allow_tf32=False) if q_ref.dtype == F32 else {}  # float32 inputs: float32 products, not TF32
 
   def step(j, carry):
@@ -68,7 +67,8 @@ def _kernel(q_ref, k_ref, v_ref, o_ref, *, block_q: int, block_k: int, parts, sc
     fresh = start + jnp.arange(block_k) >= j * block_k  # the last block's keys that the one before it did not cover
     scores = sum(pl_triton.dot(qp, k_ref[i, keys, h, pl.ds(c, w)], trans_b=True, **exact)
                  for qp, (c, w) in zip(qs, parts))
-    scores = jnp.where(fresh[None, :], scores, -jnp.inf)
+    # the scale and log2(e) on the float32 scores (exp2 below; q scaled in bf16 would round once more)
+    scores = jnp.where(fresh[None, :], scores * (scale * _LOG2E), -jnp.inf)
     new_top = jnp.maximum(top, jnp.max(scores, axis=1))
     p = jnp.exp2(scores - new_top[:, None])
     rescale = jnp.exp2(top - new_top)
