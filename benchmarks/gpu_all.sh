@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|34  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|35  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -54,6 +54,7 @@
 #           34: the ViT attention (64 x 784 x 16 x 80) in vision_kernels.frame_attention (Pallas Triton, head_dim as
 #               64 + 16) against cuDNN, over its block sizes and warps; then 2B batch 64 / 16 end to end with it
 #               (switch vitpallas)
+#           35: the Sampler's DeviceCopies (small host arrays not copied again) at 2B batch 1, and host_overhead.py
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -405,7 +406,15 @@ pallas_q128_k64_w4
     run latency_vit_pallas 200 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 3 --cases 64x20,16x20 --prefill-kernels mosaic \
       --decode-kernels auto,auto+vitpallas --tokenizer "$tok" ;;
-  *) echo "part must be 1 to 34"; exit 2 ;;
+  35)
+    # Needs no .whl (~260 s). At batch 1 the device idles until the batch is placed (the 1 x 6 profile, session
+    # 51: ~1 ms before the first kernel, 0.9 ms of it the host's device_put). Since session 51 the Sampler places
+    # small host arrays it has placed lately from its own copies (sampling.DeviceCopies; switch nocopies: off).
+    run latency_device_copies 200 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 5 --cases 1x20,1x6 --decode-kernels auto,auto+nocopies \
+      --tokenizer "$tok"
+    run host_overhead 60 python benchmarks/host_overhead.py ;;
+  *) echo "part must be 1 to 35"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

@@ -9,12 +9,13 @@ shows, with latency.py's frame (784 patches) and prompt layout:
   python benchmarks/host_overhead.py            # any backend; prints a markdown table last
   python benchmarks/host_overhead.py --real-2b  # the real 2B shapes (bf16 weights; GPU)
 
-Rows: placing the batch (`sampling._device_arrays`) with latency.py's mix of device and numpy arrays, with all
-numpy, with all on the device; a trivial jitted function of the weight leaves alone (dispatch cost of N
-arguments); the sampler's jitted call given placed arrays, given numpy straight (jit transfers them itself); the
-whole `Sampler.__call__` until it returns (the device runs on), and until its result is ready; the same with
-`pack_weights="vectors"` / `"all"` (1-D / all weights stacked by shape, sliced apart inside the jit), and the
-default sampler (`"vectors"`, the vision tower as a call of its own ahead of the decoder's).
+Rows: placing the batch (`sampling._device_arrays`) with latency.py's mix of device and numpy arrays (also with
+the Sampler's `DeviceCopies` holding the small ones' copies already), with all numpy, with all on the device; a
+trivial jitted function of the weight leaves alone (dispatch cost of N arguments); the sampler's jitted call
+given placed arrays, given numpy straight (jit transfers them itself); the whole `Sampler.__call__` until it
+returns (the device runs on), and until its result is ready; the same with `pack_weights="vectors"` / `"all"`
+(1-D / all weights stacked by shape, sliced apart inside the jit), and the default sampler (`"vectors"`, the
+vision tower as a call of its own ahead of the decoder's).
 """
 
 from __future__ import annotations
@@ -85,6 +86,8 @@ def main(argv: list[str] | None = None) -> None:
   trivial = jax.jit(lambda ls: ls[0].ravel()[0])
   jax.block_until_ready(trivial(leaves))
   placed = sampling._device_arrays(mixed)
+  copies = sampling.DeviceCopies()
+  sampling._device_arrays(mixed, copies=copies)  # placed once: the timed calls find the copies
   numpy_args = {k: batch_np[k] for k in placed}
 
   def returns_ms(fn) -> float:
@@ -100,6 +103,8 @@ def main(argv: list[str] | None = None) -> None:
   rows = [
       ("place batch: latency.py mix (device pixels/ids/positions)", median_ms(lambda: sampling._device_arrays(mixed),
                                                                               args.repeats)),
+      ("place batch: latency.py mix, its small host arrays' copies found again (the Sampler's DeviceCopies)",
+       median_ms(lambda: sampling._device_arrays(mixed, copies=copies), args.repeats)),
       ("place batch: all numpy", median_ms(lambda: sampling._device_arrays(batch_np), args.repeats)),
       ("place batch: all on device", median_ms(lambda: sampling._device_arrays(on_device), args.repeats)),
       (f"jit dispatch, trivial fn of {len(leaves)} arrays", returns_ms(lambda: trivial(leaves))),

@@ -215,6 +215,11 @@ def test_vision_call_ahead_samples_the_same(model, processor):
   with decode_kernels.switched("vitpallas"):  # a trace-time switch the tower reads: a tower function of its own
     switched = sampling.Sampler(model, config)
   assert switched._vision[0] is not ahead._vision[0] and sampling.Sampler(model, config)._vision[0] is ahead._vision[0]
+  with decode_kernels.switched("nocopies"):  # batches placed whole every call (sharding.put_batch), same samples
+    uncached = sampling.Sampler(model, config)
+  assert ahead._copies is not None and uncached._copies is None
+  np.testing.assert_array_equal(np.asarray(uncached(batches[1], jax.random.key(5)).tokens_bn),
+                                np.asarray(ahead(batches[1], jax.random.key(5)).tokens_bn))
   with pytest.raises(ValueError, match="vision_call='later'"):
     sampling.Sampler(model, config, vision_call="later")
 
@@ -573,3 +578,24 @@ def test_policy_act(checkpoint):
     policy.act(frames, "ix", "sphere polyp")
   with pytest.raises(TypeError, match="uint8"):
     policy.act(frames.astype(np.float32), "ia", "sphere polyp")
+
+
+def test_device_copies_reuse_a_small_host_array_only_while_its_contents_are_the_same():
+  """`DeviceCopies` (the Sampler's batch placement on one device): the same contents -> the same device copy;
+  contents changed in place -> a new copy with the new values; large arrays and device arrays are placed every
+  time; only the latest `max_entries` copies are kept."""
+  copies = sampling.DeviceCopies(max_bytes=1024, max_entries=2)
+  mask = np.ones((2, 8), np.int32)
+  pixels = np.zeros((64, 8), np.float32)  # 2 KiB: over max_bytes
+  ids = jnp.arange(16).reshape(2, 8)
+  first = copies.put({"mask": mask, "pixels": pixels, "ids": ids})
+  again = copies.put({"mask": mask.copy(), "pixels": pixels, "ids": ids})
+  assert list(again) == ["mask", "pixels", "ids"] and isinstance(again["mask"], jax.Array)
+  assert again["mask"] is first["mask"] and again["pixels"] is not first["pixels"]
+  assert (copies.hits, copies.misses) == (1, 1)
+  mask[0, 0] = 0  # the caller's array changed in place: its old copy must not be handed back
+  changed = copies.put({"mask": mask})
+  assert changed["mask"] is not first["mask"] and int(changed["mask"][0, 0]) == 0
+  np.testing.assert_array_equal(np.asarray(first["mask"]), np.ones((2, 8)))  # the old copy is untouched
+  copies.put({"mask": np.zeros((3,), np.int32)})  # a third small array: the oldest copy (all ones) goes
+  assert copies.put({"mask": np.ones((2, 8), np.int32)})["mask"] is not first["mask"] and copies.misses == 4

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
@@ -321,6 +322,10 @@ class Sampler:
   other weights) while the device runs the tower: the device starts on a frame sooner (same values). The default
   `"auto"` is `"ahead"` on one device and `"joint"` with a plan: on an H200, 2B batch 1 went from 27.0 to 28.3
   frames/s at 20 tokens and from 59.4 to 64.7 at 6 (benchmarks/RESULTS.md, session 48).
+
+  On one device the batch's small host (numpy) arrays are placed through `DeviceCopies`: an array whose contents
+  the sampler placed lately is not copied to the device again (a closed loop sends the same prompt, mask and
+  image layout every step; only the pixels change, and they are large, so they are always copied).
   """
 
   def __init__(self, model: nnx.Module | tuple[nnx.GraphDef, nnx.State], config: SamplingConfig,
@@ -334,6 +339,7 @@ class Sampler:
     self._fn = _generate_fn(graphdef, self._treedef, config, plan, None, switches)
     self._bound = (self._fn, leaves)  # what a call without `state=` runs: the function and its weights
     self._vision = None  # with vision_call="ahead": the tower's function and weights
+    self._copies = DeviceCopies() if plan is None and DEVICE_COPIES else None
     if pack_weights not in PACK_WEIGHTS:
       raise ValueError(f"Sampler: pack_weights={pack_weights!r}, expected one of {PACK_WEIGHTS}")
     if vision_call not in VISION_CALLS:
@@ -384,7 +390,7 @@ class Sampler:
     optionally the host `image_grid_thw`; other keys are ignored. Host (numpy) masks are checked for left padding.
     """
     fn, leaves = self._bound
-    arrays, n_images = _device_arrays(batch, self.plan), uniform_image_count(batch)
+    arrays, n_images = _device_arrays(batch, self.plan, self._copies), uniform_image_count(batch)
     if state is not None:  # new weights run unpacked (and joint): stacking them on every call would copy them all
       fn, (leaves, treedef) = self._fn, jax.tree.flatten(state)
       if treedef != self._treedef:
@@ -402,7 +408,54 @@ def generate(model: nnx.Module | tuple[nnx.GraphDef, nnx.State], batch: dict[str
   return Sampler(model, config)(batch, key, constraint=constraint)
 
 
-def _device_arrays(batch: dict[str, Any], plan: sharding.ShardingPlan | None = None) -> dict[str, Array]:
+# Whether a Sampler on one device places its batches through `DeviceCopies` (read when a Sampler is made;
+# decode-kernel switch "nocopies" turns it off, e.g. `latency.py --decode-kernels auto,auto+nocopies`).
+DEVICE_COPIES = True
+
+
+class DeviceCopies:
+  """Device copies of small host arrays, found again by their contents: `put(arrays)` places the numpy arrays of
+  at most `max_bytes` that it has not placed lately (one `jax.device_put` for them and every other array, as
+  `sharding.put_batch` does) and hands back the copies of those it has. Each host-to-device copy costs the host
+  ~0.1-0.3 ms before the sampler's call is dispatched, and at batch 1 the device idles until then (H100, session
+  18: placing latency.py's batch 0.48 ms against 0.12 with every array already on the device). Contents are
+  compared by a 128-bit BLAKE2 digest with the key, shape and dtype; the `max_entries` latest are kept. The
+  digest costs the host ~11 us for a batch-1 frame's 6 KB of patch positions and ~0.6 ms for batch 64's 400 KB
+  (this CPU), more than that copy: hence `max_bytes` (a batch-1 call's arrays other than the pixels are 1-7 KB
+  each). The copies are never donated or written to, so reusing one is safe."""
+
+  def __init__(self, max_bytes: int = 64 << 10, max_entries: int = 64):
+    self.max_bytes, self.max_entries = max_bytes, max_entries
+    self._copies: dict[tuple, Array] = {}  # oldest first (dicts keep insertion order)
+    self.hits = self.misses = 0
+
+  def put(self, arrays: dict[str, Any]) -> dict[str, Any]:
+    placed, fresh = {}, {}
+    for name, x in arrays.items():
+      if not isinstance(x, np.ndarray) or x.nbytes > self.max_bytes:  # device arrays: device_put as before
+        fresh[name] = (None, x)
+      else:
+        key = (name, x.shape, x.dtype.str, hashlib.blake2b(np.ascontiguousarray(x).data, digest_size=16).digest())
+        copy = self._copies.pop(key, None)
+        if copy is None:
+          fresh[name] = (key, x)
+          self.misses += 1
+        else:
+          placed[name] = self._copies[key] = copy  # back in as the latest
+          self.hits += 1
+    if fresh:
+      copies = jax.device_put({name: x for name, (_, x) in fresh.items()})
+      for name, (key, _) in fresh.items():
+        placed[name] = copies[name]
+        if key is not None:
+          self._copies[key] = copies[name]
+      while len(self._copies) > self.max_entries:
+        del self._copies[next(iter(self._copies))]
+    return {name: placed[name] for name in arrays}
+
+
+def _device_arrays(batch: dict[str, Any], plan: sharding.ShardingPlan | None = None,
+                   copies: DeviceCopies | None = None) -> dict[str, Array]:
   for k in _BATCH_KEYS[:2]:
     if batch.get(k) is None:
       raise ValueError(f"sampler: batch needs {k!r}, got keys {sorted(batch)}")
@@ -412,7 +465,8 @@ def _device_arrays(batch: dict[str, Any], plan: sharding.ShardingPlan | None = N
   if isinstance(mask, np.ndarray) and not mask[:, -1].all():
     bad = np.flatnonzero(mask[:, -1] == 0).tolist()
     raise ValueError(f"sampler: prompts must be left-padded; rows {bad} have attention_mask_bt[:, -1] == 0")
-  return sharding.put_batch({k: batch[k] for k in _BATCH_KEYS if batch.get(k) is not None}, plan)
+  arrays = {k: batch[k] for k in _BATCH_KEYS if batch.get(k) is not None}
+  return copies.put(arrays) if copies is not None and plan is None else sharding.put_batch(arrays, plan)
 
 
 def is_unpadded(batch: dict[str, Any]) -> bool:
