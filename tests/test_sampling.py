@@ -599,3 +599,9 @@ def test_device_copies_reuse_a_small_host_array_only_while_its_contents_are_the_
   np.testing.assert_array_equal(np.asarray(first["mask"]), np.ones((2, 8)))  # the old copy is untouched
   copies.put({"mask": np.zeros((3,), np.int32)})  # a third small array: the oldest copy (all ones) goes
   assert copies.put({"mask": np.ones((2, 8), np.int32)})["mask"] is not first["mask"] and copies.misses == 4
+  copies = sampling.DeviceCopies()
+  for _ in range(16):  # on a CPU device_put aliases an aligned numpy buffer (~half of them): a kept copy must not
+    host = np.ones((64, 16), np.int32)  # follow the caller's later writes
+    kept = copies.put({"m": host})["m"]
+    host[0, 0] = 7
+    assert int(copies.put({"m": np.ones((64, 16), np.int32)})["m"][0, 0]) == 1 and int(kept[0, 0]) == 1

@@ -444,7 +444,9 @@ class DeviceCopies:
           placed[name] = self._copies[key] = copy  # back in as the latest
           self.hits += 1
     if fresh:
-      copies = jax.device_put({name: x for name, (_, x) in fresh.items()})
+      # A kept copy is made from a private host copy: on a CPU, device_put may alias an aligned numpy buffer, and
+      # the caller may write to its array after this call (the kept copy must keep the contents it is found by).
+      copies = jax.device_put({name: x if key is None else np.array(x) for name, (key, x) in fresh.items()})
       for name, (key, _) in fresh.items():
         placed[name] = copies[name]
         if key is not None:
