@@ -18,7 +18,7 @@ Pallas' interpreter alike.
 Untimed on a GPU; `benchmarks/prefill_forms.py --parts attention --attention-forms cudnn,pallas,...` times it
 against cuDNN, and `latency.py --decode-kernels auto,auto+vitpallas` end to end (`gpu_all.sh` part 34): with
 FRAME_ATTENTION on (the switch), a model with attention="cudnn" runs its ViT's stacked attention through it
-(`vision.VisionAttention`). Its backward pass is XLA's reference attention. Tests: tests/test_vision_kernels.py
+(`vision.VisionAttention`). Its backward pass is the model's XLA attention. Tests: tests/test_vision_kernels.py
 (interpreted, against numpy and the model's XLA form).
 """
 
@@ -95,20 +95,12 @@ def model_attention(q_iphd: jax.Array, k_iphd: jax.Array, v_iphd: jax.Array) -> 
   return frame_attention(q_iphd, k_iphd, v_iphd, block_q=min(128, fit), block_k=min(64, fit))
 
 
-def reference(q_iphd: jax.Array, k_iphd: jax.Array, v_iphd: jax.Array) -> jax.Array:
-  """What `frame_attention` computes, in XLA's ops (float32 scores and softmax): its backward pass."""
-  scale = q_iphd.shape[-1] ** -0.5
-  scores = jnp.einsum("iphd,ishd->ihps", q_iphd, k_iphd, preferred_element_type=F32) * scale
-  probs = jax.nn.softmax(scores, axis=-1)
-  return jnp.einsum("ihps,ishd->iphd", probs, v_iphd.astype(F32)).astype(q_iphd.dtype)
-
-
 def frame_attention(q_iphd: jax.Array, k_iphd: jax.Array, v_iphd: jax.Array, *, block_q: int = 128,
                     block_k: int = 64, warps: int = 8, stages: int = 3, interpret: bool | None = None) -> jax.Array:
   """(I, P, H, D) softmax attention of each frame's P patches over themselves, per head, no mask (the ViT's
   stacked layout): (I, P, H, D) in the inputs' dtype, float32 sums. block_q / block_k: powers of two, at least 16
   and at most P. interpret: Pallas' interpreter (None: where the default backend is not a GPU).
-  Differentiable: the backward pass is that of `reference` (XLA's ops), so a training step may run through it."""
+  Differentiable: the backward pass is that of `layers.dot_product_attention`'s XLA form, so a training step may run through it."""
   return _frame_attention(q_iphd, k_iphd, v_iphd, block_q, block_k, warps, stages, interpret)
 
 
@@ -124,7 +116,9 @@ def _frame_attention_fwd(q_iphd, k_iphd, v_iphd, block_q, block_k, warps, stages
 
 
 def _frame_attention_bwd(block_q, block_k, warps, stages, interpret, operands, cotangent):
-  return jax.vjp(reference, *operands)[1](cotangent)
+  # the model's own XLA attention (layers.dot_product_attention), so gradients are those of the XLA form
+  from endovla_jax.model.layers import dot_product_attention
+  return jax.vjp(lambda q, k, v: dot_product_attention(q, k, v, None, impl="xla"), *operands)[1](cotangent)
 
 
 _frame_attention.defvjp(_frame_attention_fwd, _frame_attention_bwd)
