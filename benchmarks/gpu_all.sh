@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|35  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|36  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -55,6 +55,8 @@
 #               64 + 16) against cuDNN, over its block sizes and warps; then 2B batch 64 / 16 end to end with it
 #               (switch vitpallas)
 #           35: the Sampler's DeviceCopies (small host arrays not copied again) at 2B batch 1, and host_overhead.py
+#           36: 34 and 35 cut to one call (~410 s): frame_attention's default and two other forms alone, 2B 64 x 20
+#               with and without it, 2B 1 x 6 with and without DeviceCopies
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -414,7 +416,16 @@ pallas_q128_k64_w4
       --exit-check-interval 0 --repeats 5 --cases 1x20,1x6 --decode-kernels auto,auto+nocopies \
       --tokenizer "$tok"
     run host_overhead 60 python benchmarks/host_overhead.py ;;
-  *) echo "part must be 1 to 35"; exit 2 ;;
+  36)
+    # Needs no .whl (~410 s): parts 34 and 35's questions where the budget left allows only one call.
+    run vit_frame_attention 130 python benchmarks/prefill_forms.py --parts attention --images 64,1 \
+      --attention-forms cudnn,pallas,pallas_q64_k64_w4,pallas_q128_k128_w8
+    run latency_vit_pallas 170 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 3 --cases 64x20 --prefill-kernels mosaic \
+      --decode-kernels auto,auto+vitpallas --tokenizer "$tok"
+    run latency_device_copies 110 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 5 --cases 1x6 --decode-kernels auto,auto+nocopies --tokenizer "$tok" ;;
+  *) echo "part must be 1 to 36"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14
