@@ -541,9 +541,6 @@ def test_switched_sets_the_named_switches_for_its_block_only():
   with dk.switched("vitpallas"):  # another module's switch
     assert vision_kernels.FRAME_ATTENTION and dk.switch_state() != before
   assert not vision_kernels.FRAME_ATTENTION and dk.switch_state() == before
-  with dk.switched("vitpallas", "vitq64k32w4s4"):  # a switch whose value is a tuple: the frame kernel's blocks
-    assert vision_kernels.FRAME_BLOCKS == (64, 32, 4, 4) and dk.switch_state() != before
-  assert vision_kernels.FRAME_BLOCKS == (128, 64, 8, 3) and dk.switch_state() == before
   with pytest.raises(ValueError, match=r"switches \['fast'\]"):
     with dk.switched("block", "fast"):
       pass

@@ -163,11 +163,7 @@ SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows1": ("XLA_MLP_ROWS", "one")
             "attend1024": ("ATTEND_PROGRAMS", 1024), "rowswrite": ("ROWS_WRITE_CACHE", True),
             "rowscombine": ("ROWS_COMBINE", True), "stepmlpxla": ("MOSAIC_STEP_MLP", False),
             # (another module's switch: "module.NAME", a module of endovla_jax.model)
-            "vitpallas": ("vision_kernels.FRAME_ATTENTION", True), "nocopies": ("sampling.DEVICE_COPIES", False),
-            # frame_attention's (block_q, block_k, warps, stages) in the model (with vitpallas)
-            **{f"vitq{q}k{k}w{w}" + (f"s{s}" if s != 3 else ""): ("vision_kernels.FRAME_BLOCKS", (q, k, w, s))
-               for q, k, w, s in ((64, 64, 4, 3), (128, 128, 8, 3), (128, 32, 4, 3), (64, 32, 4, 4), (128, 64, 4, 3),
-                                  (64, 64, 8, 3), (64, 32, 4, 3))}}
+            "vitpallas": ("vision_kernels.FRAME_ATTENTION", True), "nocopies": ("sampling.DEVICE_COPIES", False)}
 # what `switched` sets and `switch_state` reports
 _SWITCHED = tuple(sorted({attr for attr, _ in SWITCHES.values()})) + ("TARGET_PROGRAMS", "BLOCK_PROGRAMS")
 

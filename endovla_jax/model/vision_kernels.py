@@ -37,9 +37,6 @@ _LOG2E = math.log2(math.e)
 # Whether a model with attention="cudnn" runs its ViT's stacked attention (frames of one size, no mask) through
 # `model_attention` instead of cuDNN. Read at trace time (decode-kernel switch "vitpallas"); untimed, so off.
 FRAME_ATTENTION = False
-# The model's (block_q, block_k, warps, stages), read at trace time like FRAME_ATTENTION (switches "vitq64k64w4"
-# and the like set it; `benchmarks/prefill_forms.py --parts attention` times the forms alone).
-FRAME_BLOCKS = (128, 64, 8, 3)
 
 
 def head_parts(head_dim: int) -> tuple[tuple[int, int], ...]:
@@ -88,16 +85,14 @@ def _kernel(q_ref, k_ref, v_ref, o_ref, *, block_q: int, block_k: int, parts, sc
 
 
 def model_attention(q_iphd: jax.Array, k_iphd: jax.Array, v_iphd: jax.Array) -> jax.Array | None:
-  """`frame_attention` with FRAME_BLOCKS' blocks, or the largest power of two within P where P is shorter; None
+  """`frame_attention` with its default blocks, or the largest power of two within P where P is shorter; None
   for fewer than 16 patches or under a sharding plan (a kernel call is one device's): the caller's form runs."""
   from endovla_jax.sharding import active_plan
   length = q_iphd.shape[1]
   if length < 16 or active_plan() is not None:
     return None
   fit = 1 << (length.bit_length() - 1)
-  block_q, block_k, warps, stages = FRAME_BLOCKS
-  return frame_attention(q_iphd, k_iphd, v_iphd, block_q=min(block_q, fit), block_k=min(block_k, fit), warps=warps,
-                         stages=stages)
+  return frame_attention(q_iphd, k_iphd, v_iphd, block_q=min(128, fit), block_k=min(64, fit))
 
 
 def frame_attention(q_iphd: jax.Array, k_iphd: jax.Array, v_iphd: jax.Array, *, block_q: int = 128,
