@@ -401,7 +401,8 @@ pallas_attention+block,pallas_attention+block+rows1 --out /tmp/rows_trace
     # Needs no .whl (~380 s). cuDNN runs the ViT's attention at ~250 TFLOP/s (0.81 ms a layer on an H100, ~26 ms
     # of the 2B batch-64 call): does a flash-attention kernel that splits head_dim 80 into 64 + 16 (no padding)
     # beat it? End to end the model takes it with switch vitpallas (its default blocks: 128 queries, 64 keys, 8
-    # warps); if a form wins there, it becomes a Qwen2VLConfig setting.
+    # warps); if a form wins there, it becomes a Qwen2VLConfig setting. (Session 52, part 36 on an H200: cuDNN
+    # 0.817 ms, the default form 0.922, the others slower; 2B 64 x 20 238.1 -> 233.5 frames/s with it.)
     run vit_frame_attention 200 python benchmarks/prefill_forms.py --parts attention --images 64,16,1 \
       --attention-forms cudnn,pallas,pallas_q64_k64_w4,pallas_q128_k128_w8,pallas_q128_k32_w4,pallas_q64_k32_w4_s4,\
 pallas_q128_k64_w4

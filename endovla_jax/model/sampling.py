@@ -409,7 +409,9 @@ def generate(model: nnx.Module | tuple[nnx.GraphDef, nnx.State], batch: dict[str
 
 
 # Whether a Sampler on one device places its batches through `DeviceCopies` (read when a Sampler is made;
-# decode-kernel switch "nocopies" turns it off, e.g. `latency.py --decode-kernels auto,auto+nocopies`).
+# decode-kernel switch "nocopies" turns it off, e.g. `latency.py --decode-kernels auto,auto+nocopies`). On an H200
+# (session 52, `host_overhead.py`): placing latency.py's batch 0.287 -> 0.098 ms; end to end at 2B 1 x 6 within the
+# noise (in process: 63.3 / 64.0 frames/s without, 63.0 / 64.9 with).
 DEVICE_COPIES = True
 
 

@@ -15,11 +15,15 @@ rows of the block before it, and writes the same values), and the last key block
 end with the keys that the block before it covered masked. So every load stays in bounds, on a GPU and in
 Pallas' interpreter alike.
 
-Untimed on a GPU; `benchmarks/prefill_forms.py --parts attention --attention-forms cudnn,pallas,...` times it
-against cuDNN, and `latency.py --decode-kernels auto,auto+vitpallas` end to end (`gpu_all.sh` part 34): with
-FRAME_ATTENTION on (the switch), a model with attention="cudnn" runs its ViT's stacked attention through it
-(`vision.VisionAttention`). Its backward pass is the model's XLA attention. Tests: tests/test_vision_kernels.py
-(interpreted, against numpy and the model's XLA form).
+Timed on an H200 (session 52, `gpu_all.sh` part 36): slower than cuDNN where it matters. Alone at 64 frames
+(`prefill_forms.py --parts attention`) 0.922 ms a layer at the default blocks (219 TFLOP/s) against cuDNN's 0.817
+(247); blocks 64 / 64 with 4 warps 1.098, 128 / 128 with 8 warps 1.146. At one frame 0.051-0.058 ms vs 0.060.
+End to end (`latency.py --decode-kernels auto,auto+vitpallas`, same tokens): 2B 64 x 20 238.1 -> 233.5
+frames/s; at batch 1 with blocks 128 / 128 and 8 warps (a switch then) 1 x 6 65.5 -> 65.2, 1 x 20 28.1-28.2
+either way. So it stays off (FRAME_ATTENTION, switch "vitpallas"):
+with it on, a model with attention="cudnn" runs its ViT's stacked attention through it (`vision.VisionAttention`).
+Kept as the starting point for a faster form (the 16-column dots are the likely cost). Its backward pass is the
+model's XLA attention. Tests: tests/test_vision_kernels.py (interpreted, against numpy and the model's XLA form).
 """
 
 from __future__ import annotations
@@ -35,7 +39,8 @@ from jax.experimental.pallas import triton as pl_triton
 F32 = jnp.float32
 _LOG2E = math.log2(math.e)
 # Whether a model with attention="cudnn" runs its ViT's stacked attention (frames of one size, no mask) through
-# `model_attention` instead of cuDNN. Read at trace time (decode-kernel switch "vitpallas"); untimed, so off.
+# `model_attention` instead of cuDNN. Read at trace time (decode-kernel switch "vitpallas"). Off: slower than
+# cuDNN on an H200 (session 52, the module's docstring).
 FRAME_ATTENTION = False
 
 
@@ -100,7 +105,8 @@ def frame_attention(q_iphd: jax.Array, k_iphd: jax.Array, v_iphd: jax.Array, *, 
   """(I, P, H, D) softmax attention of each frame's P patches over themselves, per head, no mask (the ViT's
   stacked layout): (I, P, H, D) in the inputs' dtype, float32 sums. block_q / block_k: powers of two, at least 16
   and at most P. interpret: Pallas' interpreter (None: where the default backend is not a GPU).
-  Differentiable: the backward pass is that of `layers.dot_product_attention`'s XLA form, so a training step may run through it."""
+  Differentiable: the backward pass is that of `layers.dot_product_attention`'s XLA form, so a training step may
+  run through it."""
   return _frame_attention(q_iphd, k_iphd, v_iphd, block_q, block_k, warps, stages, interpret)
 
 
