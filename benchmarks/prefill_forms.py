@@ -48,8 +48,10 @@ from endovla_jax.model.vision import quick_gelu  # noqa: E402
 
 def attention(q, k, v, form: str):
   """(I, P, H, K) self-attention, no mask. Forms: the model's xla (fp32 scores and softmax) and cudnn
-  (`layers.dot_product_attention`), cudnn_pad<N>, and pallas (`vision_kernels.frame_attention`; pallas_q<BQ>_k<BK>_w<W>
-  with its query / key blocks and warps, e.g. pallas_q64_k64_w4, otherwise 128 / 64 / 8)."""
+  (`layers.dot_product_attention`), cudnn_pad<N> (head_dim zero-padded to N), cudnn_seq<N> (the patches padded to
+  N, the padding masked through cuDNN's query / key lengths: does cuDNN lose at 784 patches on ragged blocks?), and
+  pallas (`vision_kernels.frame_attention`; pallas_q<BQ>_k<BK>_w<W> with its query / key blocks and warps, e.g.
+  pallas_q64_k64_w4, otherwise 128 / 64 / 8)."""
   hd = q.shape[-1]
   if form in ("xla", "cudnn"):
     return dot_product_attention(q, k, v, None, impl=form)
@@ -62,6 +64,16 @@ def attention(q, k, v, form: str):
         raise ValueError(f"attention form {form!r}: expected pallas_q<N>_k<N>_w<N>_s<N> (any of them)")
       sizes[name] = int(spec[1:])
     return frame_attention(q, k, v, **sizes)
+  if form.startswith("cudnn_seq"):
+    frames, length = q.shape[:2]
+    padded = int(form[len("cudnn_seq"):])
+    if padded < length:
+      raise ValueError(f"attention form {form!r}: {padded} < the {length} patches")
+    pad = lambda x: jnp.pad(x, ((0, 0), (0, padded - length), (0, 0), (0, 0)))  # noqa: E731
+    lengths = jnp.full((frames,), length, jnp.int32)
+    out = jax.nn.dot_product_attention(pad(q), pad(k), pad(v), scale=hd ** -0.5, query_seq_lengths=lengths,
+                                       key_value_seq_lengths=lengths, implementation="cudnn")
+    return out[:, :length]
   if form.startswith("cudnn_pad"):
     width = int(form[len("cudnn_pad"):])
     pad = lambda x: jnp.pad(x, ((0, 0), (0, 0), (0, 0), (0, width - hd)))  # noqa: E731
