@@ -15,15 +15,15 @@ rows of the block before it, and writes the same values), and the last key block
 end with the keys that the block before it covered masked. So every load stays in bounds, on a GPU and in
 Pallas' interpreter alike.
 
-Timed on an H200 (session 52, `gpu_all.sh` part 36): slower than cuDNN where it matters. Alone at 64 frames
-(`prefill_forms.py --parts attention`) 0.922 ms a layer at the default blocks (219 TFLOP/s) against cuDNN's 0.817
-(247); blocks 64 / 64 with 4 warps 1.098, 128 / 128 with 8 warps 1.146. At one frame 0.051-0.058 ms vs 0.060.
-End to end (`latency.py --decode-kernels auto,auto+vitpallas`, same tokens): 2B 64 x 20 238.1 -> 233.5
-frames/s; at batch 1 with blocks 128 / 128 and 8 warps (a switch then) 1 x 6 65.5 -> 65.2, 1 x 20 28.1-28.2
-either way. So it stays off (FRAME_ATTENTION, switch "vitpallas"):
-with it on, a model with attention="cudnn" runs its ViT's stacked attention through it (`vision.VisionAttention`).
-Kept as the starting point for a faster form (the 16-column dots are the likely cost). Its backward pass is the
-model's XLA attention. Tests: tests/test_vision_kernels.py (interpreted, against numpy and the model's XLA form).
+Timed on an H200 (session 52, `gpu_all.sh` part 36), it is slower than cuDNN where it matters. Alone at 64
+frames (`prefill_forms.py --parts attention`): 0.922 ms a layer at the default blocks (219 TFLOP/s) against
+cuDNN's 0.817 (247); blocks 64 / 64 with 4 warps 1.098, 128 / 128 with 8 warps 1.146. At one frame 0.051-0.058 ms
+against 0.060. End to end (`latency.py --decode-kernels auto,auto+vitpallas`, same tokens): 2B 64 x 20 238.1 ->
+233.5 frames/s; at batch 1 with blocks 128 / 128 and 8 warps, 1 x 6 65.5 -> 65.2 and 1 x 20 28.1-28.2 either way.
+So FRAME_ATTENTION (switch "vitpallas") is off; on, a model with attention="cudnn" runs its ViT's stacked attention
+through it (`vision.VisionAttention`). Kept as the starting point for a faster form (its 16-column dots are the
+likely cost). Its backward pass is the model's XLA attention. Tests: tests/test_vision_kernels.py (interpreted,
+against numpy and the model's XLA form).
 """
 
 from __future__ import annotations
