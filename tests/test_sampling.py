@@ -23,6 +23,7 @@ from endovla_jax.model.config import SIBLING_PROJECTIONS, SINGLE_ROW_MATMULS, Qw
 from endovla_jax.model.hf_io import load_pretrained
 from endovla_jax.model.layers import SEPARATE_SIBLINGS_MIN_ROWS, sibling_inputs, single_row_matmul
 from endovla_jax.model.qwen2vl import graph_def
+from endovla_jax.model.rope import text_position_ids
 from endovla_jax.model.text import init_cache
 from endovla_jax.model.tokenizer import TINY_VOCAB_SIZE, build_tiny_tokenizer, save_tiny_tokenizer
 from endovla_jax.policy import Policy
@@ -386,6 +387,28 @@ def test_unpadded_prefill_matches_the_masked_form(model, processor):
     cache = init_cache(model.cfg.text, 1, 8)
     m(jnp.zeros((1, 1, model.cfg.text.hidden_size)), jnp.zeros((3, 1, 1), jnp.int32), jnp.ones((1, 1)), cache, 2,
       unpadded=True)
+
+
+def test_last_only_decoder_call_equals_the_full_call_at_the_last_token(model):
+  """`last_only` (the sampler's prefill): the last layer runs the last token alone after writing every token's
+  keys / values, so its (B, 1, D) hidden state and the cache equal the full call's, left-padded or unpadded, with a
+  cache or without."""
+  text = model.language_model
+  b, t, d = 2, 7, model.cfg.text.hidden_size
+  x = jax.random.normal(jax.random.key(3), (b, t, d), jnp.float32)
+  padded = jnp.asarray([[0, 0, 1, 1, 1, 1, 1], [1] * t], jnp.int32)
+  for mask, unpadded in ((padded, False), (jnp.ones((b, t), jnp.int32), True), (jnp.ones((b, t), jnp.int32), False)):
+    pos = text_position_ids(mask)
+    for with_cache in (True, False):
+      cache = init_cache(model.cfg.text, b, t + 3) if with_cache else None
+      call = lambda last_only: text(x, pos, mask, cache, 0 if with_cache else None,  # noqa: E731
+                                    unpadded=unpadded, last_only=last_only)
+      (full, full_cache), (last, last_cache) = call(False), call(True)
+      assert full.shape == (b, t, d) and last.shape == (b, 1, d)
+      np.testing.assert_allclose(np.asarray(last[:, 0]), np.asarray(full[:, -1]), atol=2e-5, rtol=2e-5)
+      if with_cache:
+        for a, c in zip(jax.tree.leaves(full_cache), jax.tree.leaves(last_cache)):
+          np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
 
 
 def test_alphabet_constraint_matches_the_vocabulary_constraint_and_the_full_forward(checkpoint, model, processor,

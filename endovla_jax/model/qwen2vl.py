@@ -99,15 +99,16 @@ class Qwen2VL(nnx.Module):
     return jnp.where(is_image_bt[..., None], gathered_btd.astype(x_btd.dtype), x_btd)
 
   def decode(self, inputs_embeds_btd: Array, attention_mask_bt: Array, position_ids_3bt: Array | None = None,
-             kv_cache: KVCache | None = None, cache_index: Array | int | None = None, *, unpadded: bool = False
-             ) -> tuple[Array, KVCache | None]:
+             kv_cache: KVCache | None = None, cache_index: Array | int | None = None, *, unpadded: bool = False,
+             last_only: bool = False) -> tuple[Array, KVCache | None]:
     """The decoder on input embeddings -> (hidden states after the final norm, updated cache or None).
-    `unpadded`: no padding and an empty cache, known on the host (`text.TextModel`: the causal-only form)."""
+    `unpadded`: no padding and an empty cache, known on the host (`text.TextModel`: the causal-only form);
+    `last_only`: the last token's hidden state only, (B, 1, D) (`text.TextModel`)."""
     if position_ids_3bt is None:
       offset_b = None if kv_cache is None else kv_cache.valid_bs.sum(axis=1) + kv_cache.rope_delta_b
       position_ids_3bt = text_position_ids(attention_mask_bt, offset_b)
     return self.language_model(inputs_embeds_btd, position_ids_3bt, attention_mask_bt, kv_cache, cache_index,
-                               unpadded=unpadded)
+                               unpadded=unpadded, last_only=last_only)
 
   def logits(self, hidden_btd: Array) -> Array:
     """(..., D) -> (..., V); under a sharding plan split by rows (vocabulary by the `act_vocab` rule)."""

@@ -629,7 +629,8 @@ def _generate_fn(graphdef: nnx.GraphDef, treedef: Any, config: SamplingConfig,
     if "pixel_values_np" in arrays:
       image_embeds_md = encode_images(model, arrays, n_images)
     x_btd = model.embed(ids_bt, image_embeds_md)
-    hidden_btd, cache = model.decode(x_btd, mask_bt, pos_3bt, kv_cache=cache, cache_index=0, unpadded=unpadded)
+    hidden_btd, cache = model.decode(x_btd, mask_bt, pos_3bt, kv_cache=cache, cache_index=0, unpadded=unpadded,
+                                     last_only=True)
     ones_b1 = jnp.ones((b, 1), jnp.int32)
 
     def step_fn(cache, tokens_b, i):

@@ -162,12 +162,15 @@ class TextModel(nnx.Module):
 
   def __call__(self, x_btd: Array, position_ids_3bt: Array, attention_mask_bt: Array,
                kv_cache: KVCache | None = None, cache_index: Array | int | None = None, *,
-               unpadded: bool = False) -> tuple[Array, KVCache | None]:
+               unpadded: bool = False, last_only: bool = False) -> tuple[Array, KVCache | None]:
     """Decoder on input embeddings -> (final-normed hidden states (B, T, D), updated cache or None).
 
     `unpadded` (static): the caller knows `attention_mask_bt` is all ones and the cache (if any) is empty, so the
     tokens attend causally to each other alone: no mask over the cache's slots (with cuDNN its causal kernel with
-    no bias, and no padding of odd lengths). Same result as the masked form."""
+    no bias, and no padding of odd lengths). Same result as the masked form.
+    `last_only` (static): only the last token's hidden state is wanted, (B, 1, D) (a prefill before sampling): the
+    last layer writes every token's keys / values to the cache, then runs its attention, MLP and the final norm on
+    the last token alone (XLA cannot drop the other rows itself: they pass through the attention kernel)."""
     cfg = self.cfg
     b, t, _ = x_btd.shape
     if unpadded and kv_cache is not None and not (isinstance(cache_index, int) and cache_index == 0):
@@ -206,6 +209,7 @@ class TextModel(nnx.Module):
       slot_s = jnp.arange(kv_cache.max_len)
       query_t = cache_index + jnp.arange(t)
       allowed_bts = (slot_s[None, :] <= query_t[:, None])[None] & valid_bs[:, None, :]
+    trim_at = len(self.layers) - 1 if last_only and t > 1 else None
     for i, layer in enumerate(self.layers):
       h = layer.input_layernorm(x_btd)
       q, k, v = layer.self_attn.project_qkv(h, cos, sin)
@@ -234,6 +238,9 @@ class TextModel(nnx.Module):
         else:
           attended = pallas_decode.attend_rows(q[:, 0], k_cache, v_cache, allowed_bts[:, 0], layer=stack_index)
         x_btd = x_btd + layer.self_attn.o_proj(attended.reshape(b, 1, -1))
+      elif i == trim_at:  # the last token's query over every key (all earlier tokens: no causal cut)
+        allowed_last = None if allowed_bts is None else allowed_bts[:, -1:]
+        x_btd = x_btd[:, -1:] + layer.self_attn(q[:, -1:], k, v, allowed_last)
       else:
         x_btd = x_btd + layer.self_attn(q, k, v, allowed_bts, causal=unpadded)
       x_btd = x_btd + layer.mlp(layer.post_attention_layernorm(x_btd))
