@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|37  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|38  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -58,6 +58,8 @@
 #           36: 34 and 35 cut to one call (~410 s): frame_attention's default and two other forms alone, 2B 64 x 20
 #               with and without it, 2B 1 x 6 with and without DeviceCopies
 #           37: cuDNN's ViT attention with the 784 patches padded to 832 / 896 and masked by its sequence lengths
+#           38: the prefill's last decoder layer on the last token only (session 52's default; switch prefillall: every
+#               token) at 2B and 7B batch 64, then 2B batch 1
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -433,7 +435,16 @@ pallas_q128_k64_w4
     # the model it could be written by the fusion that makes q / k / v.
     run vit_attention_seq_pad 120 python benchmarks/prefill_forms.py --parts attention --images 64,1 \
       --attention-forms cudnn,cudnn_seq832,cudnn_seq896 ;;
-  *) echo "part must be 1 to 37"; exit 2 ;;
+  38)
+    # Needs no .whl (~420 s). Since session 52 the sampler's prefill runs its last layer's attention, MLP and norm
+    # on the last token alone (sampling.PREFILL_LAST_ONLY): ~1/28 of the decoder prefill's FLOPs, expected ~1% of
+    # the 2B batch-64 call and ~2% of the 7B's (their prefills are ~30% / ~65% of the call).
+    run latency_last_only_64 300 python benchmarks/latency.py --sizes 2b,7b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 3 --cases 64x20 --prefill-kernels mosaic \
+      --decode-kernels auto,auto+prefillall,auto --tokenizer "$tok"
+    run latency_last_only_1 110 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 5 --cases 1x6 --decode-kernels auto,auto+prefillall --tokenizer "$tok" ;;
+  *) echo "part must be 1 to 38"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

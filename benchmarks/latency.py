@@ -227,7 +227,7 @@ def phase_fns(model, batch_np: dict) -> tuple[dict, object]:
 def decoder_prefill(model, arrays: dict, embeds, unpadded: bool):
   """The decoder over the whole prompt with the visual tokens `embeds` in place (no cache): the last hidden state."""
   return model.decode(model.embed(arrays["input_ids_bt"], embeds), arrays["attention_mask_bt"],
-                      arrays["position_ids_3bt"], unpadded=unpadded, last_only=True)[0][:, -1]
+                      arrays["position_ids_3bt"], unpadded=unpadded, last_only=sampling.PREFILL_LAST_ONLY)[0][:, -1]
 
 
 def time_phases(model, batch_np: dict, repeats: int) -> dict[str, float]:

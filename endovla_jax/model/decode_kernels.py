@@ -163,7 +163,8 @@ SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows1": ("XLA_MLP_ROWS", "one")
             "attend1024": ("ATTEND_PROGRAMS", 1024), "rowswrite": ("ROWS_WRITE_CACHE", True),
             "rowscombine": ("ROWS_COMBINE", True), "stepmlpxla": ("MOSAIC_STEP_MLP", False),
             # (another module's switch: "module.NAME", a module of endovla_jax.model)
-            "vitpallas": ("vision_kernels.FRAME_ATTENTION", True), "nocopies": ("sampling.DEVICE_COPIES", False)}
+            "vitpallas": ("vision_kernels.FRAME_ATTENTION", True), "nocopies": ("sampling.DEVICE_COPIES", False),
+            "prefillall": ("sampling.PREFILL_LAST_ONLY", False)}
 # what `switched` sets and `switch_state` reports
 _SWITCHED = tuple(sorted({attr for attr, _ in SWITCHES.values()})) + ("TARGET_PROGRAMS", "BLOCK_PROGRAMS")
 

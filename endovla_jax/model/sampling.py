@@ -408,6 +408,13 @@ def generate(model: nnx.Module | tuple[nnx.GraphDef, nnx.State], batch: dict[str
   return Sampler(model, config)(batch, key, constraint=constraint)
 
 
+# Whether the prefill's last decoder layer runs past its cache write on the last token only (`TextModel`'s
+# last_only; the loop needs that token's hidden state alone). Expected: the decoder prefill's FLOPs less by ~1/28 at
+# 2B and 7B (28 layers); XLA's cost analysis of a 4-layer tiny model's prefill: 538 -> 430 MFLOP. Read at trace time
+# (decode-kernel switch "prefillall": every token through the last layer, as before session 52).
+PREFILL_LAST_ONLY = True
+
+
 # Whether a Sampler on one device places its batches through `DeviceCopies` (read when a Sampler is made;
 # decode-kernel switch "nocopies" turns it off, e.g. `latency.py --decode-kernels auto,auto+nocopies`). On an H200
 # (session 52, `host_overhead.py`): placing latency.py's batch 0.287 -> 0.098 ms; end to end at 2B 1 x 6 within the
@@ -630,7 +637,7 @@ def _generate_fn(graphdef: nnx.GraphDef, treedef: Any, config: SamplingConfig,
       image_embeds_md = encode_images(model, arrays, n_images)
     x_btd = model.embed(ids_bt, image_embeds_md)
     hidden_btd, cache = model.decode(x_btd, mask_bt, pos_3bt, kv_cache=cache, cache_index=0, unpadded=unpadded,
-                                     last_only=True)
+                                     last_only=PREFILL_LAST_ONLY)
     ones_b1 = jnp.ones((b, 1), jnp.int32)
 
     def step_fn(cache, tokens_b, i):
