@@ -437,8 +437,8 @@ pallas_q128_k64_w4
       --attention-forms cudnn,cudnn_seq832,cudnn_seq896 ;;
   38)
     # Needs no .whl (~420 s). Since session 52 the sampler's prefill runs its last layer's attention, MLP and norm
-    # on the last token alone (sampling.PREFILL_LAST_ONLY): ~1/28 of the decoder prefill's FLOPs, expected ~1% of
-    # the 2B batch-64 call and ~2% of the 7B's (their prefills are ~30% / ~65% of the call).
+    # on the last token alone (sampling.PREFILL_LAST_ONLY): ~1/28 of the decoder prefill's FLOPs (7B 64 x 20 on an
+    # H100: 95.2 -> 96.7 frames/s, session 52; the 2B and batch 1 untimed).
     run latency_last_only_64 300 python benchmarks/latency.py --sizes 2b,7b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 3 --cases 64x20 --prefill-kernels mosaic \
       --decode-kernels auto,auto+prefillall,auto --tokenizer "$tok"

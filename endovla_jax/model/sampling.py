@@ -409,8 +409,8 @@ def generate(model: nnx.Module | tuple[nnx.GraphDef, nnx.State], batch: dict[str
 
 
 # Whether the prefill's last decoder layer runs past its cache write on the last token only (`TextModel`'s
-# last_only; the loop needs that token's hidden state alone). Expected: the decoder prefill's FLOPs less by ~1/28 at
-# 2B and 7B (28 layers); XLA's cost analysis of a 4-layer tiny model's prefill: 538 -> 430 MFLOP. Read at trace time
+# last_only; the loop needs that token's hidden state alone): ~1/28 of the decoder prefill's FLOPs at 2B and 7B (28
+# layers). H100, session 52: 7B 64 x 20 95.2 -> 96.7 frames/s (latency.py, same tokens). Read at trace time
 # (decode-kernel switch "prefillall": every token through the last layer, as before session 52).
 PREFILL_LAST_ONLY = True
 
