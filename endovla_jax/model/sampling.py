@@ -423,15 +423,14 @@ DEVICE_COPIES = True
 
 
 class DeviceCopies:
-  """Device copies of small host arrays, found again by their contents: `put(arrays)` places the numpy arrays of
-  at most `max_bytes` that it has not placed lately (one `jax.device_put` for them and every other array, as
-  `sharding.put_batch` does) and hands back the copies of those it has. Each host-to-device copy costs the host
-  ~0.1-0.3 ms before the sampler's call is dispatched, and at batch 1 the device idles until then (H100, session
-  18: placing latency.py's batch 0.48 ms against 0.12 with every array already on the device). Contents are
-  compared by a 128-bit BLAKE2 digest with the key, shape and dtype; the `max_entries` latest are kept. The
-  digest costs the host ~11 us for a batch-1 frame's 6 KB of patch positions and ~0.6 ms for batch 64's 400 KB
-  (this CPU), more than that copy: hence `max_bytes` (a batch-1 call's arrays other than the pixels are 1-7 KB
-  each). The copies are never donated or written to, so reusing one is safe."""
+  """Device copies of small host arrays, found again by their contents: `put(arrays)` places the numpy arrays of at most
+  `max_bytes` that it has not placed lately (one `sharding.put_batch` for them and every other array) and hands back
+  the copies of those it has. Each host-to-device copy costs the host ~0.1-0.3 ms before the sampler's call is
+  dispatched, and at batch 1 the device idles until then (H100, session 18: placing latency.py's batch 0.48 ms against
+  0.12 with every array already on the device). Contents are compared by a 128-bit BLAKE2 digest with the key, shape
+  and dtype; the `max_entries` latest are kept. The digest costs the host ~11 us for a batch-1 frame's 6 KB of patch
+  positions and ~0.6 ms for batch 64's 400 KB (this CPU), more than that copy: hence `max_bytes` (a batch-1 call's
+  arrays other than the pixels are 1-7 KB each). The copies are never donated or written to, so reusing one is safe."""
 
   def __init__(self, max_bytes: int = 64 << 10, max_entries: int = 64):
     self.max_bytes, self.max_entries = max_bytes, max_entries
@@ -455,7 +454,7 @@ class DeviceCopies:
     if fresh:
       # A kept copy is made from a private host copy: on a CPU, device_put may alias an aligned numpy buffer, and
       # the caller may write to its array after this call (the kept copy must keep the contents it is found by).
-      copies = jax.device_put({name: x if key is None else np.array(x) for name, (key, x) in fresh.items()})
+      copies = sharding.put_batch({name: x if key is None else np.array(x) for name, (key, x) in fresh.items()}, None)
       for name, (key, _) in fresh.items():
         placed[name] = copies[name]
         if key is not None:
