@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|38  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|39  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -60,6 +60,7 @@
 #           37: cuDNN's ViT attention with the 784 patches padded to 832 / 896 and masked by its sequence lengths
 #           38: the prefill's last decoder layer on the last token only (session 52's default; switch prefillall: every
 #               token) at 2B and 7B batch 64, then 2B batch 1
+#           39: batch 1's prefill: each 2B GEMM alone at one frame (784 / 327 rows), the 1 x 6 call profiled by phase
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -444,6 +445,14 @@ pallas_q128_k64_w4
       --decode-kernels auto,auto+prefillall,auto --tokenizer "$tok"
     run latency_last_only_1 110 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 5 --cases 1x6 --decode-kernels auto,auto+prefillall --tokenizer "$tok" ;;
+  39)
+    # Needs no .whl (~330 s). Batch 1's prefill: the 1 x 6 call is ~7.7 ms before its first token (H200, session
+    # 52), the ViT ~2.7 ms of it at ~360 TFLOP/s and the decoder ~2.5 ms at ~340: at 784 / 327 rows the GEMMs have
+    # fewer output tiles than SMs (the decoder's down: 3 x 6 tiles of 128 x 256). Which GEMMs lose most, and to what?
+    run prefill_gemms_1_frame 150 python benchmarks/prefill_gemm.py --frames 1 --sweep none \
+      --own-tiles 128x128x64x4,64x128x64x4,64x128x64x4u
+    run profile_2b_b1_x6_phases 150 python benchmarks/profile_sampler.py --size 2b --batch 1 --new-tokens 6 \
+      --attention cudnn --calls 3 --top 50 --phases --hlo-what --tokenizer "$tok" --out /tmp/trace_2b_b1_x6 ;;
   *) echo "part must be 1 to 38"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
