@@ -453,7 +453,7 @@ pallas_q128_k64_w4
       --own-tiles 128x128x64x4,64x128x64x4,64x128x64x4u
     run profile_2b_b1_x6_phases 150 python benchmarks/profile_sampler.py --size 2b --batch 1 --new-tokens 6 \
       --attention cudnn --calls 3 --top 50 --phases --hlo-what --tokenizer "$tok" --out /tmp/trace_2b_b1_x6 ;;
-  *) echo "part must be 1 to 38"; exit 2 ;;
+  *) echo "part must be 1 to 39"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14
