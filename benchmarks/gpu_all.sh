@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|39  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|40  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -61,6 +61,7 @@
 #           38: the prefill's last decoder layer on the last token only (session 52's default; switch prefillall: every
 #               token) at 2B and 7B batch 64, then 2B batch 1
 #           39: batch 1's prefill: each 2B GEMM alone at one frame (784 / 327 rows), the 1 x 6 call profiled by phase
+#           40: batch 1's prefill MLPs through fused_matmul at 64-row tiles (switch smallprefill), 2B 1 x 6 and 1 x 20
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -453,7 +454,14 @@ pallas_q128_k64_w4
       --own-tiles 128x128x64x4,64x128x64x4,64x128x64x4u
     run profile_2b_b1_x6_phases 150 python benchmarks/profile_sampler.py --size 2b --batch 1 --new-tokens 6 \
       --attention cudnn --calls 3 --top 50 --phases --hlo-what --tokenizer "$tok" --out /tmp/trace_2b_b1_x6 ;;
-  *) echo "part must be 1 to 39"; exit 2 ;;
+  40)
+    # Needs no .whl (~250 s). Batch 1's fc1 + quick_gelu (784 rows) and gate/up + SwiGLU (~330 rows) through
+    # fused_matmul with 64-row tiles (prefill_kernels.SMALL_PREFILL, switch smallprefill; with prefill_kernels=mosaic
+    # and no switch batch 1 runs XLA's forms, as with xla).
+    run latency_small_prefill 240 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 5 --cases 1x6,1x20 --prefill-kernels mosaic \
+      --decode-kernels auto,auto+smallprefill,auto --tokenizer "$tok" ;;
+  *) echo "part must be 1 to 40"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

@@ -127,10 +127,11 @@ def fused_and_xla(monkeypatch, module, x):
 def test_vision_mlp_takes_the_fused_kernel_from_min_rows(monkeypatch):
   """The model's VisionMlp with kernels="mosaic": fc1 + bias + quick_gelu in the kernel over the stacked layout's
   rows (160: two full tiles and a last one moved back) equals the XLA form with the same weights; below MIN_ROWS, or with a
-  LoRA adapter on fc1, it stays on XLA's form."""
+  LoRA adapter on fc1, it stays on XLA's form, unless SMALL_PREFILL (switch smallprefill) takes rows from
+  SMALL_MIN_ROWS."""
   from flax import nnx
 
-  from endovla_jax.model import vision
+  from endovla_jax.model import decode_kernels, vision
   from endovla_jax.model.config import Qwen2VLConfig, VisionConfig
   from endovla_jax.model.layers import LoRA
 
@@ -142,9 +143,17 @@ def test_vision_mlp_takes_the_fused_kernel_from_min_rows(monkeypatch):
   assert calls == [(160, 64)] and out.shape == (2, 80, 64)
   fused(x[:1])  # 80 rows < MIN_ROWS: XLA's form
   assert len(calls) == 1
+  monkeypatch.setattr(PK, "SMALL_MIN_ROWS", 64)
+  monkeypatch.setattr(PK, "SMALL_PREFILL_TILES", TILES)
+  with decode_kernels.switched("smallprefill"):  # batch 1's rows from SMALL_MIN_ROWS: the kernel at small tiles
+    one_frame = fused(x[:1])
+  assert calls[1:] == [(80, 64)]
+  np.testing.assert_allclose(f32(one_frame), f32(out[:1]), rtol=1e-2, atol=1e-2 * float(np.abs(f32(out)).max()))
+  fused(x[:1])  # the switch is off again
+  assert len(calls) == 2
   fused.fc1.lora = LoRA(64, 256, rank=2, alpha=4.0, rngs=nnx.Rngs(3))
   fused(x)  # LoRA on fc1: XLA's form (its delta is added to fc1's output)
-  assert len(calls) == 1
+  assert len(calls) == 2
   with pytest.raises(ValueError, match="prefill_kernels='mosaic' needs a bfloat16"):
     Qwen2VLConfig(dtype="float32", prefill_kernels="mosaic")
 

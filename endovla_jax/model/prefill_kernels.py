@@ -80,17 +80,27 @@ MODEL_TILES = GemmTiles()
 # The batched decode step's GEMM (at most tile_m rows, weight-bound) with decode_kernels.MOSAIC_STEP_MLP on: one row
 # tile (wgmma's 64 rows), the weight streamed once.
 STEP_TILES = GemmTiles(tile_m=64, tile_n=128, tile_k=64, stages=4)
+# Batch 1's prefill (the ViT's 784 rows a frame, the decoder's ~330 prompt rows) with SMALL_PREFILL on (switch
+# smallprefill): fewer rows than MIN_ROWS but at least SMALL_MIN_ROWS through the kernel with 64-row tiles. With 128
+# x 256 output tiles fc1 at one frame has 7 x 20 = 140 tiles for 132 SMs (a second wave of 8), the decoder's gate/up
+# 3 x 70; with 64-row tiles 13 x 20 and 6 x 70. Off until timed (gpu_all.sh part 39).
+SMALL_PREFILL = False
+SMALL_MIN_ROWS = 256
+SMALL_PREFILL_TILES = GemmTiles(tile_m=64, tile_n=128, tile_k=64, stages=4)
 # Mosaic GPU interpret-mode parameters for the model's calls off a GPU (tests set them); None: only on a GPU.
 INTERPRET: Any = None
 
 
 def tiles_for(rows: int, epilogue: str) -> GemmTiles | None:
-  """The tiles `fused_linear` runs an (rows, K) GEMM with: MODEL_TILES from MIN_ROWS rows; STEP_TILES for the
-  decoder's gate/up + SwiGLU at a batched decode step's 8 to 64 rows while decode_kernels.MOSAIC_STEP_MLP is on
-  (batch 1's step has 2 rows: XLA's GEMVs); else None (XLA's form)."""
+  """The tiles `fused_linear` runs an (rows, K) GEMM with: MODEL_TILES from MIN_ROWS rows; SMALL_PREFILL_TILES
+  from SMALL_MIN_ROWS rows while SMALL_PREFILL is on; STEP_TILES for the decoder's gate/up + SwiGLU at a batched
+  decode step's 8 to 64 rows while decode_kernels.MOSAIC_STEP_MLP is on (batch 1's step has 2 rows: XLA's GEMVs);
+  else None (XLA's form)."""
   from endovla_jax.model import decode_kernels
   if rows >= MIN_ROWS:
     return MODEL_TILES
+  if SMALL_PREFILL and rows >= SMALL_MIN_ROWS:
+    return SMALL_PREFILL_TILES
   step = epilogue == "swiglu" and decode_kernels.MOSAIC_STEP_MLP and 8 <= rows <= STEP_TILES.tile_m
   return STEP_TILES if step else None
 
