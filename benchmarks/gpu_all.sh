@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|40  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|41  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -62,6 +62,7 @@
 #               token) at 2B and 7B batch 64, then 2B batch 1
 #           39: batch 1's prefill: each 2B GEMM alone at one frame (784 / 327 rows), the 1 x 6 call profiled by phase
 #           40: batch 1's prefill MLPs through fused_matmul at 64-row tiles (switch smallprefill), 2B 1 x 6 and 1 x 20
+#           41: 38's 7B batch 64 and 40 in one call
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -461,7 +462,16 @@ pallas_q128_k64_w4
     run latency_small_prefill 240 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 5 --cases 1x6,1x20 --prefill-kernels mosaic \
       --decode-kernels auto,auto+smallprefill,auto --tokenizer "$tok" ;;
-  *) echo "part must be 1 to 40"; exit 2 ;;
+  41)
+    # Needs no .whl (~400 s): what one call can answer where starts fail (session 53): the 7B batch-64 target
+    # with the prefill's last layer on the last token only (parts 38's first half), then part 40's batch-1 A/B.
+    run latency_last_only_7b 200 python benchmarks/latency.py --sizes 7b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 3 --cases 64x20 --prefill-kernels mosaic \
+      --decode-kernels auto,auto+prefillall --tokenizer "$tok"
+    run latency_small_prefill 220 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 5 --cases 1x6,1x20 --prefill-kernels mosaic \
+      --decode-kernels auto,auto+smallprefill --tokenizer "$tok" ;;
+  *) echo "part must be 1 to 41"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14
