@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|41  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|42  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -63,6 +63,7 @@
 #           39: batch 1's prefill: each 2B GEMM alone at one frame (784 / 327 rows), the 1 x 6 call profiled by phase
 #           40: batch 1's prefill MLPs through fused_matmul at 64-row tiles (switch smallprefill), 2B 1 x 6 and 1 x 20
 #           41: 38's 7B batch 64 and 40 in one call
+#           42: the decoder's down projection at 64 and 328 rows through fused_matmul with K in splits
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -471,7 +472,13 @@ pallas_q128_k64_w4
     run latency_small_prefill 220 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 5 --cases 1x6,1x20 --prefill-kernels mosaic \
       --decode-kernels auto,auto+smallprefill --tokenizer "$tok" ;;
-  *) echo "part must be 1 to 41"; exit 2 ;;
+  42)
+    # Needs no .whl (~120 s). The decoder's down projection is weight-bound at a batched decode step (64 rows: 2B
+    # 9.4 us, 61% of the HBM peak; 7B 41.0, 69%; H200, session 51) and at batch 1's prefill (~330 rows: 2B 20.9 us)
+    # with 6 / 14 output tiles of 64 x 256: fused_matmul with K in splits (f32 partial products summed by XLA).
+    run down_k_splits 150 python benchmarks/prefill_gemm.py --rows 64,328 --gemms text_down,text_down_7b \
+      --sweep none --own-tiles 64x128x64x4,64x128x64x4k4,64x128x64x4k8,64x128x64x4k10,64x128x64x3k20 ;;
+  *) echo "part must be 1 to 42"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

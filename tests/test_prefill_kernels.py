@@ -47,6 +47,24 @@ def test_plain_gemm_over_many_tiles(operands, grid_minor, chain_tiles):
   assert_close(out, f32(x) @ f32(w))
 
 
+@pytest.mark.parametrize("chain_tiles", [True, False])
+def test_k_splits_write_each_k_range_product(operands, chain_tiles):
+  """k_splits=2 (split-K): a (2, M, N) float32 output whose [s] is x @ w over K range s (each checked on its own,
+  so a range read twice or a split written to the wrong slot fails), over 16 tiles a split on 3 programs."""
+  x, w, _ = operands
+  tiles = PK.GemmTiles(**{**TILES.__dict__, "k_splits": 2, "chain_tiles": chain_tiles})
+  out = PK.fused_matmul(x, w, tiles=tiles, num_programs=3, interpret=PK.interpret_params())
+  assert out.shape == (2, M, N) and out.dtype == jnp.float32
+  half = K // 2
+  for s in range(2):
+    ref = f32(x[:, s * half:(s + 1) * half]) @ f32(w[s * half:(s + 1) * half])
+    np.testing.assert_allclose(f32(out[s]), ref, rtol=1e-4, atol=1e-4 * np.abs(ref).max())
+  with pytest.raises(ValueError, match="k_splits=2 takes a plain GEMM"):
+    PK.fused_matmul(x, w, epilogue="quick_gelu", tiles=tiles)
+  with pytest.raises(ValueError, match="multiple of k_splits x tile_k=96"):
+    PK.fused_matmul(x, w, tiles=PK.GemmTiles(**{**TILES.__dict__, "k_splits": 3}))
+
+
 @pytest.mark.parametrize("bias_via_smem", [True, False])
 def test_bias_and_quick_gelu(operands, bias_via_smem):
   """The bias by TMA into SMEM (tiles one pipeline each) or read from GMEM in the epilogue (tiles chained)."""

@@ -69,6 +69,9 @@ class GemmTiles:
                              # two tiles or more
   bias_via_smem: bool = True  # the bias by TMA into SMEM (timed) or read straight from GMEM in the epilogue (no
                               # barrier, so it chains; untimed, not yet compiled for a GPU: session 44)
+  k_splits: int = 1          # K cut into this many ranges, each its own output tile (split-K: more programs for a
+                             # weight-bound GEMM of few rows and output tiles); the kernel then writes f32 partial
+                             # products (k_splits, M, N) for the caller to sum (plain GEMM only)
 
 
 # Rows from which `applies` hands a GEMM to `fused_linear` (the model's VisionMlp with prefill_kernels="mosaic").
@@ -214,7 +217,8 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
   """(M, N): x @ w + bias ("none"), quick_gelu(x @ w + bias) ("quick_gelu"), or silu(x @ w) * (x @ up) with w the
   gate and `up_kn` the up projection ("swiglu", no bias). M must be a multiple of 8 and at least tile_m (the last
   row tile overlaps the one before it), N and K multiples of 2 tile_n (tile_n for swiglu) and tile_k: pad rows
-  outside otherwise (`fused_linear` does)."""
+  outside otherwise (`fused_linear` does). With tiles.k_splits = S > 1: (S, M, N) float32, the products of x and
+  w over each of S equal K ranges (their sum is x @ w; "none" without a bias only)."""
   if epilogue not in EPILOGUES:
     raise ValueError(f"fused_matmul: epilogue={epilogue!r}, expected one of {EPILOGUES}")
   swiglu = epilogue == "swiglu"
@@ -225,7 +229,10 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
   if k != k2 or x_mk.dtype != w_kn.dtype or (swiglu and (up_kn.shape != w_kn.shape or up_kn.dtype != w_kn.dtype)):
     up = "" if up_kn is None else f", up {up_kn.shape} {up_kn.dtype}"
     raise ValueError(f"fused_matmul: x {x_mk.shape} {x_mk.dtype}, w {w_kn.shape} {w_kn.dtype}{up} do not multiply")
-  tm, tk, epi_m = tiles.tile_m, tiles.tile_k, tiles.epi_m
+  tm, tk, epi_m, splits = tiles.tile_m, tiles.tile_k, tiles.epi_m, tiles.k_splits
+  if splits > 1 and (epilogue != "none" or bias_n is not None or k % (splits * tk)):
+    raise ValueError(f"fused_matmul: k_splits={splits} takes a plain GEMM (no bias, epilogue 'none') with K={k} a "
+                     f"multiple of k_splits x tile_k={splits * tk}")
   # Each compute warpgroup owns wg_n output columns of a tile: tile_n columns of x @ w, or for swiglu tile_n / 2
   # columns of each of gate and up (two accumulators, so its registers hold as much as one tile_n accumulator).
   wg_n = tiles.tile_n // 2 if swiglu else tiles.tile_n
@@ -237,8 +244,10 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
     raise ValueError(f"fused_matmul: bias {bias_n.shape}, expected ({n},)")
   if tiles.grid_minor not in ("m", "n"):
     raise ValueError(f"fused_matmul: grid_minor={tiles.grid_minor!r}, expected 'm' or 'n'")
-  m_iters, n_iters, k_iters = pl.cdiv(m, tm), n // cta_n, k // tk
+  m_iters, n_iters, k_iters = pl.cdiv(m, tm), n // cta_n, k // (tk * splits)  # k_iters: steps of one K range
+  tiles_per_split = m_iters * n_iters
   dtype = x_mk.dtype
+  out_dtype = jnp.float32 if splits > 1 else dtype
   if num_programs is None:
     dev = jax.devices()[0]
     num_programs = dev.core_count if dev.platform == "gpu" else 2
@@ -251,9 +260,9 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
   # Only where there are more tiles than programs: otherwise chaining (two tiles a program or more) halves the
   # programs that stream the weights (a 64-row step's 2B gate/up, 70 tiles: 22.4 us chained, 15.3 not; the 7B's
   # 148 tiles on 132 SMs: 64.6 chained, 76.9 not; H200, session 51).
-  chained = (tiles.chain_tiles and k_iters % tiles.stages == 0 and m_iters * n_iters > num_programs
+  chained = (tiles.chain_tiles and k_iters % tiles.stages == 0 and splits * tiles_per_split > num_programs
              and not smem_bias)
-  num_programs = min(num_programs, m_iters * n_iters // 2 if chained else m_iters * n_iters)
+  num_programs = min(num_programs, splits * tiles_per_split // (2 if chained else 1))
   n_weights = 2 if swiglu else 1
 
   def pipeline(step, compute_context, state=None):
@@ -271,20 +280,22 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
     unused = lambda *_, **__: None  # noqa: E731 - the allocations do not depend on the bodies
 
     @functools.partial(pl.run_scoped, allocations=pipeline(unused, unused).get_allocations(x_gmem, *w_gmems),
-                       out_smem=plgpu.SMEM((2, epi_m, wg_n), dtype, transforms=swizzled(wg_n, dtype)),
+                       out_smem=plgpu.SMEM((2, epi_m, wg_n), out_dtype, transforms=swizzled(wg_n, out_dtype)),
                        bias_smem=plgpu.SMEM((2, wg_n), bias_gmem.dtype) if smem_bias else None,
                        bias_arrived=plgpu.Barrier(num_barriers=2) if smem_bias else None,
                        collective_axes="wg")
     def scope(allocations, out_smem, bias_smem, bias_arrived):
       wg = lax.axis_index("wg")
 
-      @plgpu.nd_loop((m_iters * n_iters,), collective_axes="sm")
+      @plgpu.nd_loop((splits * tiles_per_split,), collective_axes="sm")
       def output_tile(info):
         (linear,) = info.index
+        split, linear = linear // tiles_per_split, linear % tiles_per_split
         # Bands of grid_tile_width tiles along the minor dimension, walked in a snake, so that programs running
         # at once share x rows or w columns in L2.
         mi, ni = plgpu.planar_snake(linear, (m_iters, n_iters), 0 if tiles.grid_minor == "m" else 1,
                                     tiles.grid_tile_width)
+        k_range = pl.ds(pl.multiple_of(split * k_iters * tk, tk), k_iters * tk)
         cols = pl.ds(ni * cta_n + wg * wg_n, wg_n)  # this warpgroup's columns of the output (and of w, bias)
         row0 = pl.multiple_of(lax.min(mi * tm, m - tm), 8)  # the last tile ends at row m (see the module doc)
 
@@ -305,12 +316,13 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
               y = half + half * jnp.tanh(0.851 * y)
             elif swiglu:
               y = swiglu_tanh(y, accs[1][...])
-            y = y.astype(dtype)
+            y = y.astype(out_dtype)
+            out = out_gmem.at[split] if splits > 1 else out_gmem
             for e in range(tm // epi_m):
               plgpu.wait_smem_to_gmem(0, wait_read_only=True)  # this warpgroup's store slot is free again
               out_smem[wg] = y[e * epi_m:(e + 1) * epi_m]
               plgpu.commit_smem()
-              plgpu.copy_smem_to_gmem(out_smem.at[wg], out_gmem.at[pl.ds(row0 + e * epi_m, epi_m), cols])
+              plgpu.copy_smem_to_gmem(out_smem.at[wg], out.at[pl.ds(row0 + e * epi_m, epi_m), cols])
 
         def step(_, x_smem, *rest):
           *w_smems, accs = rest
@@ -324,14 +336,15 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
           phase = plgpu.PipelinePipeline
           state = jnp.where(info.local_index == 0, int(phase.START),
                             jnp.where(info.local_index == info.num_local_steps - 1, int(phase.STOP), int(phase.STEADY)))
-        pipeline(step, compute_context, state)(x_gmem.at[pl.ds(row0, tm), :],
-                                        *(w.at[:, pl.ds(ni * cta_n, cta_n)] for w in w_gmems),
+        pipeline(step, compute_context, state)(x_gmem.at[pl.ds(row0, tm), k_range],
+                                        *(w.at[k_range, pl.ds(ni * cta_n, cta_n)] for w in w_gmems),
                                         allocations=allocations)
 
     plgpu.wait_smem_to_gmem(0, wait_read_only=True)  # every store has left SMEM before the kernel ends
 
   args = (x_mk, w_kn) + (() if up_kn is None else (up_kn,)) + (() if bias_n is None else (bias_n,))
-  kernel = plgpu.kernel(body, out_type=jax.ShapeDtypeStruct((m, n), dtype), grid=(num_programs,),
+  out_shape = (splits, m, n) if splits > 1 else (m, n)
+  kernel = plgpu.kernel(body, out_type=jax.ShapeDtypeStruct(out_shape, out_dtype), grid=(num_programs,),
                         grid_names=("sm",), num_threads=3, thread_name="wg",
                         compiler_params=plgpu.CompilerParams(lowering_semantics=plgpu.LoweringSemantics.Warpgroup,
                                                              approx_math=True),
