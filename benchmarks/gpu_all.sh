@@ -61,7 +61,7 @@
 #           38: the prefill's last decoder layer on the last token only (session 52's default; switch prefillall: every
 #               token) at 2B and 7B batch 64, then 2B batch 1
 #           39: batch 1's prefill: each 2B GEMM alone at one frame (784 / 327 rows), the 1 x 6 call profiled by phase
-#           40: batch 1's prefill MLPs through fused_matmul at 64-row tiles (switch smallprefill), 2B 1 x 6 and 1 x 20
+#           40: batch 1's ViT fc1 through fused_matmul at 64-row tiles (switch smallprefill), 2B 1 x 6 and 1 x 20
 #           41: 38's 7B batch 64 and 40 in one call
 #           42: the decoder's down projection at 64 and 328 rows through fused_matmul with K in splits
 # Results so far: benchmarks/RESULTS.md.
@@ -457,9 +457,9 @@ pallas_q128_k64_w4
     run profile_2b_b1_x6_phases 150 python benchmarks/profile_sampler.py --size 2b --batch 1 --new-tokens 6 \
       --attention cudnn --calls 3 --top 50 --phases --hlo-what --tokenizer "$tok" --out /tmp/trace_2b_b1_x6 ;;
   40)
-    # Needs no .whl (~250 s). Batch 1's fc1 + quick_gelu (784 rows) and gate/up + SwiGLU (~330 rows) through
-    # fused_matmul with 64-row tiles (prefill_kernels.SMALL_PREFILL, switch smallprefill; with prefill_kernels=mosaic
-    # and no switch batch 1 runs XLA's forms, as with xla).
+    # Needs no .whl (~250 s). Batch 1's ViT fc1 + quick_gelu (784 rows) through fused_matmul with 64-row tiles
+    # (prefill_kernels.SMALL_PREFILL, switch smallprefill; with prefill_kernels=mosaic and no switch batch 1 runs
+    # XLA's forms, as with xla). With the decoder's gate/up too it lost (session 53, part 41); now fc1 alone.
     run latency_small_prefill 240 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 5 --cases 1x6,1x20 --prefill-kernels mosaic \
       --decode-kernels auto,auto+smallprefill,auto --tokenizer "$tok" ;;

@@ -178,10 +178,10 @@ def test_vision_mlp_takes_the_fused_kernel_from_min_rows(monkeypatch):
 
 def test_decoder_mlp_takes_the_fused_swiglu_from_min_rows(monkeypatch):
   """The decoder's Mlp with kernels="mosaic": gate, up and SwiGLU in the kernel, then XLA's down projection,
-  equals the XLA form with the same weights."""
+  equals the XLA form with the same weights; below MIN_ROWS it stays on XLA's form, SMALL_PREFILL or not."""
   from flax import nnx
 
-  from endovla_jax.model import text
+  from endovla_jax.model import decode_kernels, text
   from endovla_jax.model.config import TextConfig
 
   cfg = TextConfig(hidden_size=64, intermediate_size=128, num_layers=1, num_heads=4, num_kv_heads=2,
@@ -192,6 +192,10 @@ def test_decoder_mlp_takes_the_fused_swiglu_from_min_rows(monkeypatch):
   x = jax.random.normal(jax.random.key(2), (2, 70, 64), jnp.float32).astype(jnp.bfloat16)  # 140 rows
   _, _, calls = fused_and_xla(monkeypatch, fused, x)
   assert calls == [(140, 64)]
+  monkeypatch.setattr(PK, "SMALL_MIN_ROWS", 64)
+  with decode_kernels.switched("smallprefill"):  # batch 1's small tiles are the ViT fc1's alone (SwiGLU lost)
+    fused(x[:1])
+  assert len(calls) == 1
 
 
 def test_batched_decode_step_mlp_takes_the_fused_swiglu(monkeypatch):

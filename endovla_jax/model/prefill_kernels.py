@@ -71,7 +71,9 @@ class GemmTiles:
                               # barrier, so it chains; untimed, not yet compiled for a GPU: session 44)
   k_splits: int = 1          # K cut into this many ranges, each its own output tile (split-K: more programs for a
                              # weight-bound GEMM of few rows and output tiles); the kernel then writes f32 partial
-                             # products (k_splits, M, N) for the caller to sum (plain GEMM only)
+                             # products (k_splits, M, N) for the caller to sum (plain GEMM only). The decode step's
+                             # down projection at 64 rows, summed by XLA: 2B 9.3 us (20 splits) vs XLA's 9.8, 7B 38.1
+                             # (4) vs 40.5 (H200, session 53): too little for the model to take it
 
 
 # Rows from which `applies` hands a GEMM to `fused_linear` (the model's VisionMlp with prefill_kernels="mosaic").
@@ -83,11 +85,14 @@ MODEL_TILES = GemmTiles()
 # The batched decode step's GEMM (at most tile_m rows, weight-bound) with decode_kernels.MOSAIC_STEP_MLP on: one row
 # tile (wgmma's 64 rows), the weight streamed once.
 STEP_TILES = GemmTiles(tile_m=64, tile_n=128, tile_k=64, stages=4)
-# Batch 1's prefill (the ViT's 784 rows a frame, the decoder's ~330 prompt rows) with SMALL_PREFILL on (switch
-# smallprefill): fewer rows than MIN_ROWS but at least SMALL_MIN_ROWS through the kernel with 64-row tiles. With 128
-# x 256 output tiles fc1 at one frame has 7 x 20 = 140 tiles for 132 SMs (a second wave of 8), the decoder's gate/up
-# 3 x 70; with 64-row tiles 13 x 20 and 6 x 70. Off until timed (gpu_all.sh part 39).
+# Batch 1's prefill with SMALL_PREFILL on (switch smallprefill): an MLP with an epilogue of SMALL_PREFILL_EPILOGUES
+# at fewer rows than MIN_ROWS but at least SMALL_MIN_ROWS through the kernel with 64-row tiles (fc1 at one frame's
+# 784 rows: 13 x 20 tiles instead of 7 x 20 for 132 SMs). H200, session 53, alone: fc1 + quick_gelu 18.4 us vs
+# XLA's 23.4, the decoder's gate/up + SwiGLU 39.3 vs 36.7 (327 rows padded to 328 and sliced back); with both
+# through it the 2B lost end to end (1 x 6 65.2 -> 60.8 frames/s, 1 x 20 28.4 -> 26.7). Now fc1 alone (at most
+# ~0.16 ms a call); off, untimed end to end (gpu_all.sh part 40).
 SMALL_PREFILL = False
+SMALL_PREFILL_EPILOGUES = ("quick_gelu",)
 SMALL_MIN_ROWS = 256
 SMALL_PREFILL_TILES = GemmTiles(tile_m=64, tile_n=128, tile_k=64, stages=4)
 # Mosaic GPU interpret-mode parameters for the model's calls off a GPU (tests set them); None: only on a GPU.
@@ -96,13 +101,13 @@ INTERPRET: Any = None
 
 def tiles_for(rows: int, epilogue: str) -> GemmTiles | None:
   """The tiles `fused_linear` runs an (rows, K) GEMM with: MODEL_TILES from MIN_ROWS rows; SMALL_PREFILL_TILES
-  from SMALL_MIN_ROWS rows while SMALL_PREFILL is on; STEP_TILES for the decoder's gate/up + SwiGLU at a batched
+  from SMALL_MIN_ROWS rows for SMALL_PREFILL_EPILOGUES while SMALL_PREFILL is on; STEP_TILES for the decoder's gate/up + SwiGLU at a batched
   decode step's 8 to 64 rows while decode_kernels.MOSAIC_STEP_MLP is on (batch 1's step has 2 rows: XLA's GEMVs);
   else None (XLA's form)."""
   from endovla_jax.model import decode_kernels
   if rows >= MIN_ROWS:
     return MODEL_TILES
-  if SMALL_PREFILL and rows >= SMALL_MIN_ROWS:
+  if SMALL_PREFILL and rows >= SMALL_MIN_ROWS and epilogue in SMALL_PREFILL_EPILOGUES:
     return SMALL_PREFILL_TILES
   step = epilogue == "swiglu" and decode_kernels.MOSAIC_STEP_MLP and 8 <= rows <= STEP_TILES.tile_m
   return STEP_TILES if step else None
