@@ -63,6 +63,8 @@ def test_k_splits_write_each_k_range_product(operands, chain_tiles):
     PK.fused_matmul(x, w, epilogue="quick_gelu", tiles=tiles)
   with pytest.raises(ValueError, match="multiple of k_splits x tile_k=96"):
     PK.fused_matmul(x, w, tiles=PK.GemmTiles(**{**TILES.__dict__, "k_splits": 3}))
+  with pytest.raises(ValueError, match="k_splits=0, expected 1 or more"):
+    PK.fused_matmul(x, w, tiles=PK.GemmTiles(**{**TILES.__dict__, "k_splits": 0}))
 
 
 @pytest.mark.parametrize("bias_via_smem", [True, False])

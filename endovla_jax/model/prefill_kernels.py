@@ -101,9 +101,9 @@ INTERPRET: Any = None
 
 def tiles_for(rows: int, epilogue: str) -> GemmTiles | None:
   """The tiles `fused_linear` runs an (rows, K) GEMM with: MODEL_TILES from MIN_ROWS rows; SMALL_PREFILL_TILES
-  from SMALL_MIN_ROWS rows for SMALL_PREFILL_EPILOGUES while SMALL_PREFILL is on; STEP_TILES for the decoder's gate/up + SwiGLU at a batched
-  decode step's 8 to 64 rows while decode_kernels.MOSAIC_STEP_MLP is on (batch 1's step has 2 rows: XLA's GEMVs);
-  else None (XLA's form)."""
+  from SMALL_MIN_ROWS rows for SMALL_PREFILL_EPILOGUES while SMALL_PREFILL is on; STEP_TILES for the decoder's
+  gate/up + SwiGLU at a batched decode step's 8 to 64 rows while decode_kernels.MOSAIC_STEP_MLP is on (batch 1's
+  step has 2 rows: XLA's GEMVs); else None (XLA's form)."""
   from endovla_jax.model import decode_kernels
   if rows >= MIN_ROWS:
     return MODEL_TILES
@@ -235,6 +235,8 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
     up = "" if up_kn is None else f", up {up_kn.shape} {up_kn.dtype}"
     raise ValueError(f"fused_matmul: x {x_mk.shape} {x_mk.dtype}, w {w_kn.shape} {w_kn.dtype}{up} do not multiply")
   tm, tk, epi_m, splits = tiles.tile_m, tiles.tile_k, tiles.epi_m, tiles.k_splits
+  if splits < 1:
+    raise ValueError(f"fused_matmul: k_splits={splits}, expected 1 or more K ranges")
   if splits > 1 and (epilogue != "none" or bias_n is not None or k % (splits * tk)):
     raise ValueError(f"fused_matmul: k_splits={splits} takes a plain GEMM (no bias, epilogue 'none') with K={k} a "
                      f"multiple of k_splits x tile_k={splits * tk}")
