@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|42  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|43  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -64,6 +64,7 @@
 #           40: batch 1's ViT fc1 through fused_matmul at 64-row tiles (switch smallprefill), 2B 1 x 6 and 1 x 20
 #           41: 38's 7B batch 64 and 40 in one call
 #           42: the decoder's down projection at 64 and 328 rows through fused_matmul with K in splits
+#           43: the ViT attention in a Mosaic GPU wgmma kernel at head_dim 80 (vision_mosaic) alone and end to end
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -478,7 +479,18 @@ pallas_q128_k64_w4
     # with 6 / 14 output tiles of 64 x 256: fused_matmul with K in splits (f32 partial products summed by XLA).
     run down_k_splits 150 python benchmarks/prefill_gemm.py --rows 64,328 --gemms text_down,text_down_7b \
       --sweep none --own-tiles 64x128x64x4,64x128x64x4k4,64x128x64x4k8,64x128x64x4k10,64x128x64x3k20 ;;
-  *) echo "part must be 1 to 42"; exit 2 ;;
+  43)
+    # Needs no .whl (~300 s). The ViT attention (64 x 784 x 16 x 80) in vision_mosaic.frame_attention_wgmma: a
+    # Mosaic GPU flash attention with wgmma at head_dim 80 (K = 80 for q k^T, N = 80 for p v, keys in blocks of
+    # 112), against cuDNN (262 TFLOP/s, H200, session 53; its kernel computes 128-wide heads). Then 2B 64 x 20 and
+    # 1 x 6 with it (switch vitwgmma). Its wgmma products have only been lowered (the CPU interpreter computes them
+    # from values): the "max abs diff" column says whether they are right.
+    run vit_attention_wgmma 120 python benchmarks/prefill_forms.py --parts attention --images 64,1 \
+      --attention-forms cudnn,wgmma,wgmma_s3
+    run latency_vit_wgmma 240 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 3 --cases 64x20,1x6 --prefill-kernels mosaic \
+      --decode-kernels auto,auto+vitwgmma --tokenizer "$tok" ;;
+  *) echo "part must be 1 to 43"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

@@ -51,10 +51,17 @@ def attention(q, k, v, form: str):
   (`layers.dot_product_attention`), cudnn_pad<N> (head_dim zero-padded to N), cudnn_seq<N> (the patches padded to
   N, the padding masked through cuDNN's query / key lengths: does cuDNN lose at 784 patches on ragged blocks?), and
   pallas (`vision_kernels.frame_attention`; pallas_q<BQ>_k<BK>_w<W> with its query / key blocks and warps, e.g.
-  pallas_q64_k64_w4, otherwise 128 / 64 / 8)."""
+  pallas_q64_k64_w4, otherwise 128 / 64 / 8), wgmma (`vision_mosaic.frame_attention_wgmma`; wgmma_s<N> with N
+  SMEM slots for keys / values, otherwise 2)."""
   hd = q.shape[-1]
   if form in ("xla", "cudnn"):
     return dot_product_attention(q, k, v, None, impl=form)
+  if form == "wgmma" or form.startswith("wgmma_s"):
+    from endovla_jax.model.vision_mosaic import frame_attention_wgmma
+    stages = form[len("wgmma_s"):] or "2"
+    if not stages.isdigit():
+      raise ValueError(f"attention form {form!r}: expected wgmma or wgmma_s<N>")
+    return frame_attention_wgmma(q, k, v, stages=int(stages))
   if form == "pallas" or form.startswith("pallas_"):
     from endovla_jax.model.vision_kernels import frame_attention
     sizes = dict(block_q=128, block_k=64, warps=8)

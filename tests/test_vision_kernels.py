@@ -1,4 +1,5 @@
-"""vision_kernels.frame_attention (Pallas Triton, run in Pallas' interpreter on the CPU) against numpy's attention."""
+"""The ViT attention kernels (vision_kernels.frame_attention: Pallas Triton in Pallas' interpreter; vision_mosaic:
+Mosaic GPU in its interpret mode) on the CPU against numpy's attention."""
 
 import numpy as np
 import pytest
@@ -106,3 +107,70 @@ def test_vision_attention_takes_the_kernel_with_its_switch_values_and_gradients(
   np.testing.assert_allclose(np.asarray(out), np.asarray(plain(x, cos, sin, allowed)), atol=2e-5, rtol=2e-5)
   np.testing.assert_allclose(np.asarray(grad), np.asarray(jax.grad(lambda x: loss(plain, x))(x)), atol=1e-4,
                              rtol=1e-4)
+
+
+def test_wgmma_frame_attention_equals_numpy_with_its_last_query_block_moved_back():
+  """vision_mosaic.frame_attention_wgmma (Mosaic GPU interpret mode: the pipeline over key / value blocks, the
+  online softmax, the output store) at head_dim 80 over 224 patches (2 key blocks of 112; query blocks at 0 and
+  96, overlapping), against numpy; its errors name the shape; off a Hopper GPU `model_attention` declines."""
+  from endovla_jax.model import prefill_kernels as PK
+  from endovla_jax.model import vision_mosaic as VM
+
+  q, k, v = operands((1, 224, 2, 80), jnp.bfloat16, seed=3)
+  out = VM.frame_attention_wgmma(q, k, v, interpret=PK.interpret_params())
+  ref = numpy_attention(q, k, v)
+  np.testing.assert_allclose(np.asarray(out, np.float32), ref, rtol=2e-2, atol=2e-2 * np.abs(ref).max())
+  with pytest.raises(ValueError, match="P=200 must be a multiple of block_kv=112"):
+    VM.frame_attention_wgmma(q[:, :200], k[:, :200], v[:, :200])
+  with pytest.raises(ValueError, match="expected bfloat16 or float16"):
+    VM.frame_attention_wgmma(*(t.astype(jnp.float32) for t in (q, k, v)))
+  assert VM.model_attention(q, k, v) is None  # this CPU is no Hopper GPU
+
+
+def test_wgmma_frame_attention_lowers_to_one_mosaic_kernel_at_the_vits_shape():
+  """With its wgmma products (q k^T with K = 80 from a transposed SMEM tile, p v with N = 80), lowered for CUDA."""
+  from endovla_jax.model import vision_mosaic as VM
+
+  s = jax.ShapeDtypeStruct((64, 784, 16, 80), jnp.bfloat16)
+  text = jax.jit(VM.frame_attention_wgmma).trace(s, s, s).lower(lowering_platforms=("cuda",)).as_text()
+  assert text.count("custom_call @mosaic_gpu") == 1, text[:3000]
+
+
+def test_vision_attention_takes_the_wgmma_kernel_with_its_switch_values_and_gradients(monkeypatch):
+  """A stacked bf16 ViT attention (attention="cudnn", head_dim 80, 224 patches) under switch vitwgmma runs
+  `frame_attention_wgmma` (interpreted) and equals the XLA form's output with the same weights, and its gradient
+  (the kernel's backward is XLA's)."""
+  from flax import nnx
+
+  from endovla_jax.model import decode_kernels, vision
+  from endovla_jax.model import prefill_kernels as PK
+  from endovla_jax.model import vision_mosaic as VM
+  from endovla_jax.model.config import VisionConfig
+  from endovla_jax.model.rope import vision_cos_sin
+
+  cfg = VisionConfig(depth=1, embed_dim=160, num_heads=2, mlp_ratio=4)
+  fused = vision.VisionAttention(cfg, dtype=jnp.bfloat16, param_dtype=jnp.float32, rngs=nnx.Rngs(0),
+                                 attention="cudnn")
+  graphdef, state = nnx.split(fused)
+  plain = nnx.merge(graphdef, state)
+  plain.attention = "xla"
+  x = jax.random.normal(jax.random.key(5), (1, 224, 160), jnp.float32).astype(jnp.bfloat16)
+  pos = np.stack(np.meshgrid(np.arange(14), np.arange(16), indexing="ij"), -1).reshape(1, -1, 2)
+  cos, sin = vision_cos_sin(jnp.asarray(pos), 80, 10000.0)
+  allowed = jnp.ones((1, 224, 224), bool)
+  calls = []
+  real = VM.frame_attention_wgmma
+  monkeypatch.setattr(VM, "INTERPRET", PK.interpret_params())
+  monkeypatch.setattr(VM, "frame_attention_wgmma", lambda *a, **kw: calls.append(a[0].shape) or real(*a, **kw))
+
+  def loss_and_out(module, x):
+    out = module(x, cos, sin, allowed).astype(jnp.float32)
+    return jnp.sum(out ** 2), out
+  with decode_kernels.switched("vitwgmma"):
+    (_, out), grad = jax.value_and_grad(lambda x: loss_and_out(fused, x), has_aux=True)(x)
+  assert calls == [(1, 224, 2, 80)] and not VM.FRAME_ATTENTION  # the kernel ran once; the switch is back off
+  (_, ref), ref_grad = jax.value_and_grad(lambda x: loss_and_out(plain, x), has_aux=True)(x)
+  scale = float(np.abs(np.asarray(ref)).max())
+  np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=3e-2 * scale, rtol=3e-2)
+  np.testing.assert_allclose(np.asarray(grad), np.asarray(ref_grad), atol=5e-2 * float(np.abs(ref_grad).max()),
+                             rtol=5e-2)

@@ -165,7 +165,8 @@ SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows1": ("XLA_MLP_ROWS", "one")
             # (another module's switch: "module.NAME", a module of endovla_jax.model)
             "vitpallas": ("vision_kernels.FRAME_ATTENTION", True), "nocopies": ("sampling.DEVICE_COPIES", False),
             "prefillall": ("sampling.PREFILL_LAST_ONLY", False),
-            "smallprefill": ("prefill_kernels.SMALL_PREFILL", True)}
+            "smallprefill": ("prefill_kernels.SMALL_PREFILL", True),
+            "vitwgmma": ("vision_mosaic.FRAME_ATTENTION", True)}
 # what `switched` sets and `switch_state` reports
 _SWITCHED = tuple(sorted({attr for attr, _ in SWITCHES.values()})) + ("TARGET_PROGRAMS", "BLOCK_PROGRAMS")
 

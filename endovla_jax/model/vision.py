@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from endovla_jax.model import prefill_kernels, vision_kernels
+from endovla_jax.model import prefill_kernels, vision_kernels, vision_mosaic
 from endovla_jax.model.config import VisionConfig
 from endovla_jax.model.layers import LayerNorm, Linear, dot_product_attention, sibling_inputs
 from endovla_jax.model.rope import apply_rotary, vision_cos_sin
@@ -49,6 +49,8 @@ class VisionAttention(nnx.Module):
     if self.attention == "cudnn":
       if lead:  # stacked (I, P, ...): one image per row, every patch sees every other (no mask)
         out_nhk = vision_kernels.model_attention(q_nhk, k_nhk, v_nhk) if vision_kernels.FRAME_ATTENTION else None
+        if out_nhk is None and vision_mosaic.FRAME_ATTENTION:
+          out_nhk = vision_mosaic.model_attention(q_nhk, k_nhk, v_nhk)
         if out_nhk is None:
           out_nhk = dot_product_attention(q_nhk, k_nhk, v_nhk, None, impl="cudnn")
       else:  # packed: one row of all images, block-diagonal mask
