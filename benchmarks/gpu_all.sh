@@ -466,7 +466,8 @@ pallas_q128_k64_w4
       --decode-kernels auto,auto+smallprefill,auto --tokenizer "$tok" ;;
   41)
     # Needs no .whl (~400 s): what one call can answer where starts fail (session 53): the 7B batch-64 target
-    # with the prefill's last layer on the last token only (parts 38's first half), then part 40's batch-1 A/B.
+    # with the prefill's last layer on the last token only (part 38's first half), then part 40's batch-1 A/B (in
+    # session 53 the switch took the decoder's gate/up too; it now takes the ViT's fc1 alone).
     run latency_last_only_7b 200 python benchmarks/latency.py --sizes 7b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 3 --cases 64x20 --prefill-kernels mosaic \
       --decode-kernels auto,auto+prefillall --tokenizer "$tok"
@@ -482,9 +483,9 @@ pallas_q128_k64_w4
   43)
     # Needs no .whl (~300 s). The ViT attention (64 x 784 x 16 x 80) in vision_mosaic.frame_attention_wgmma: a
     # Mosaic GPU flash attention with wgmma at head_dim 80 (K = 80 for q k^T, N = 80 for p v, keys in blocks of
-    # 112), against cuDNN (262 TFLOP/s, H200, session 53; its kernel computes 128-wide heads). Then 2B 64 x 20 and
-    # 1 x 6 with it (switch vitwgmma). Its wgmma products have only been lowered (the CPU interpreter computes them
-    # from values): the "max abs diff" column says whether they are right.
+    # 112), against cuDNN (262 TFLOP/s, H200, session 53; its kernel's name suggests 128-wide heads). Then 2B
+    # 64 x 20 and 1 x 6 with it (switch vitwgmma). Its wgmma products have only been lowered (the CPU interpreter
+    # computes them from values): the "max abs diff" column says whether they are right.
     run vit_attention_wgmma 120 python benchmarks/prefill_forms.py --parts attention --images 64,1 \
       --attention-forms cudnn,wgmma,wgmma_s3
     run latency_vit_wgmma 240 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
