@@ -24,6 +24,22 @@ def operands(shape, dtype, seed=0):
   return [(2.0 * jax.random.normal(key, shape, jnp.float32)).astype(dtype) for key in keys]
 
 
+def cudnn_and_xla_attention(*, embed_dim: int, num_heads: int, dtype):
+  """A one-layer ViT attention with attention="cudnn" (where the kernels' switches apply) and a copy with the same
+  weights on the XLA form (the reference)."""
+  from flax import nnx
+
+  from endovla_jax.model import vision
+  from endovla_jax.model.config import VisionConfig
+
+  cfg = VisionConfig(depth=1, embed_dim=embed_dim, num_heads=num_heads, mlp_ratio=4)
+  fused = vision.VisionAttention(cfg, dtype=dtype, param_dtype=jnp.float32, rngs=nnx.Rngs(0), attention="cudnn")
+  graphdef, state = nnx.split(fused)
+  plain = nnx.merge(graphdef, state)
+  plain.attention = "xla"
+  return fused, plain
+
+
 def test_head_parts_are_powers_of_two_from_16():
   assert VK.head_parts(80) == ((0, 64), (64, 16))
   assert VK.head_parts(128) == ((0, 128),)
@@ -78,18 +94,10 @@ def test_frame_attention_lowers_to_one_triton_kernel_at_the_vits_shape():
 def test_vision_attention_takes_the_kernel_with_its_switch_values_and_gradients():
   """A stacked ViT attention (attention="cudnn") under switch vitpallas equals the XLA form's output with the same
   weights, and its gradient (the kernel's backward is XLA's reference); without the switch it would call cuDNN."""
-  from flax import nnx
-
-  from endovla_jax.model import decode_kernels, vision
-  from endovla_jax.model.config import VisionConfig
+  from endovla_jax.model import decode_kernels
   from endovla_jax.model.rope import vision_cos_sin
 
-  cfg = VisionConfig(depth=1, embed_dim=64, num_heads=4, mlp_ratio=4)
-  fused = vision.VisionAttention(cfg, dtype=jnp.float32, param_dtype=jnp.float32, rngs=nnx.Rngs(0),
-                                 attention="cudnn")
-  graphdef, state = nnx.split(fused)
-  plain = nnx.merge(graphdef, state)
-  plain.attention = "xla"
+  fused, plain = cudnn_and_xla_attention(embed_dim=64, num_heads=4, dtype=jnp.float32)
   frames, patches = 2, 24
   x = jax.random.normal(jax.random.key(4), (frames, patches, 64), jnp.float32)
   pos = np.stack(np.meshgrid(np.arange(4), np.arange(6), indexing="ij"), -1).reshape(-1, 2)
@@ -140,20 +148,12 @@ def test_vision_attention_takes_the_wgmma_kernel_with_its_switch_values_and_grad
   """A stacked bf16 ViT attention (attention="cudnn", head_dim 80, 224 patches) under switch vitwgmma runs
   `frame_attention_wgmma` (interpreted) and equals the XLA form's output with the same weights, and its gradient
   (the kernel's backward is XLA's)."""
-  from flax import nnx
-
-  from endovla_jax.model import decode_kernels, vision
+  from endovla_jax.model import decode_kernels
   from endovla_jax.model import prefill_kernels as PK
   from endovla_jax.model import vision_mosaic as VM
-  from endovla_jax.model.config import VisionConfig
   from endovla_jax.model.rope import vision_cos_sin
 
-  cfg = VisionConfig(depth=1, embed_dim=160, num_heads=2, mlp_ratio=4)
-  fused = vision.VisionAttention(cfg, dtype=jnp.bfloat16, param_dtype=jnp.float32, rngs=nnx.Rngs(0),
-                                 attention="cudnn")
-  graphdef, state = nnx.split(fused)
-  plain = nnx.merge(graphdef, state)
-  plain.attention = "xla"
+  fused, plain = cudnn_and_xla_attention(embed_dim=160, num_heads=2, dtype=jnp.bfloat16)
   x = jax.random.normal(jax.random.key(5), (1, 224, 160), jnp.float32).astype(jnp.bfloat16)
   pos = np.stack(np.meshgrid(np.arange(14), np.arange(16), indexing="ij"), -1).reshape(1, -1, 2)
   cos, sin = vision_cos_sin(jnp.asarray(pos), 80, 10000.0)

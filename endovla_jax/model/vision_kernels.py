@@ -121,10 +121,15 @@ def _frame_attention_fwd(q_iphd, k_iphd, v_iphd, block_q, block_k, warps, stages
   return out, (q_iphd, k_iphd, v_iphd)
 
 
-def _frame_attention_bwd(block_q, block_k, warps, stages, interpret, operands, cotangent):
-  # the model's own XLA attention (layers.dot_product_attention), so gradients are those of the XLA form
+def xla_attention_grads(operands, cotangent):
+  """The gradients of (q, k, v) through the model's own XLA attention (layers.dot_product_attention, no mask): the
+  backward pass of the ViT attention kernels, so their gradients are those of the XLA form."""
   from endovla_jax.model.layers import dot_product_attention
   return jax.vjp(lambda q, k, v: dot_product_attention(q, k, v, None, impl="xla"), *operands)[1](cotangent)
+
+
+def _frame_attention_bwd(block_q, block_k, warps, stages, interpret, operands, cotangent):
+  return xla_attention_grads(operands, cotangent)
 
 
 _frame_attention.defvjp(_frame_attention_fwd, _frame_attention_bwd)

@@ -36,6 +36,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
 
 from endovla_jax.model.prefill_kernels import swizzled
+from endovla_jax.model.vision_kernels import xla_attention_grads
 
 _ROWS = 64  # query rows of one compute warpgroup (wgmma's M)
 # Whether a model with attention="cudnn" runs its ViT's stacked attention through `model_attention` instead of
@@ -69,12 +70,7 @@ def _differentiable_fwd(q_iphd, k_iphd, v_iphd):
   return _differentiable(q_iphd, k_iphd, v_iphd), (q_iphd, k_iphd, v_iphd)
 
 
-def _differentiable_bwd(operands, cotangent):
-  from endovla_jax.model.layers import dot_product_attention  # the model's XLA attention: its gradients
-  return jax.vjp(lambda q, k, v: dot_product_attention(q, k, v, None, impl="xla"), *operands)[1](cotangent)
-
-
-_differentiable.defvjp(_differentiable_fwd, _differentiable_bwd)
+_differentiable.defvjp(_differentiable_fwd, xla_attention_grads)
 
 
 def frame_attention_wgmma(q_iphd: jax.Array, k_iphd: jax.Array, v_iphd: jax.Array, *, block_kv: int = 112,
