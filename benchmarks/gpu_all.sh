@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|43  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|44  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -65,6 +65,8 @@
 #           41: 38's 7B batch 64 and 40 in one call
 #           42: the decoder's down projection at 64 and 328 rows through fused_matmul with K in splits
 #           43: the ViT attention in a Mosaic GPU wgmma kernel at head_dim 80 (vision_mosaic) alone and end to end
+#           44: that kernel's scheduling options (approximate exp2, warpgroups taking turns, p v in place, early
+#               slot release) alone and end to end
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -491,7 +493,19 @@ pallas_q128_k64_w4
     run latency_vit_wgmma 240 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 3 --cases 64x20,1x6 --prefill-kernels mosaic \
       --decode-kernels auto,auto+vitwgmma --tokenizer "$tok" ;;
-  *) echo "part must be 1 to 43"; exit 2 ;;
+  44)
+    # Needs no .whl (~330 s). frame_attention_wgmma's scheduling options alone against cuDNN (4 stages now; 0.639
+    # ms vs cuDNN 0.735 at 64 frames, H100, session 54): exp2 approximated, the two compute warpgroups taking
+    # turns on the tensor cores, p v accumulated in place, key slots released after q k^T. Then 2B 64 x 20 and
+    # 1 x 6 with the kernel, plain and with all four (decode-kernel switches vitapprox, vitpingpong, vitinplace,
+    # vitrelease). A turn-taking bug would hang: each run has its limit.
+    run vit_wgmma_options 150 python benchmarks/prefill_forms.py --parts attention --images 64,1 \
+      --attention-forms cudnn,wgmma,wgmma_approx,wgmma_pingpong,wgmma_inplace,wgmma_release,wgmma_approx_inplace,\
+wgmma_approx_pingpong_inplace,wgmma_approx_pingpong_inplace_release,wgmma_s3_approx_pingpong_inplace_release
+    run latency_vit_wgmma_options 300 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 3 --cases 64x20,1x6 --prefill-kernels mosaic --tokenizer "$tok" \
+      --decode-kernels auto,auto+vitwgmma,auto+vitwgmma+vitapprox+vitpingpong+vitinplace+vitrelease ;;
+  *) echo "part must be 1 to 44"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

@@ -46,22 +46,36 @@ from endovla_jax.model.rope import apply_rotary, vision_cos_sin  # noqa: E402
 from endovla_jax.model.vision import quick_gelu  # noqa: E402
 
 
+def wgmma_options(form: str, model_options: dict) -> dict:
+  """frame_attention_wgmma's keywords for a form wgmma[_s<N>][_<option>...] (see `attention`)."""
+  names = {"approx": "approx_math", "pingpong": "ping_pong", "inplace": "in_place", "release": "early_release"}
+  options = dict(model_options)
+  for spec in form.split("_")[1:]:
+    if spec[:1] == "s" and spec[1:].isdigit():
+      options["stages"] = int(spec[1:])
+    elif spec in names or spec == "exact" or spec[:2] == "no" and spec[2:] in names:
+      key = names.get(spec[2:] if spec[:2] == "no" else spec, "approx_math")
+      options[key] = spec in names
+    else:
+      raise ValueError(f"attention form {form!r}: expected wgmma[_s<N>] and any of _approx/_exact, "
+                       f"_pingpong/_nopingpong, _inplace/_noinplace, _release/_norelease")
+  return options
+
+
 def attention(q, k, v, form: str):
   """(I, P, H, K) self-attention, no mask. Forms: the model's xla (fp32 scores and softmax) and cudnn
   (`layers.dot_product_attention`), cudnn_pad<N> (head_dim zero-padded to N), cudnn_seq<N> (the patches padded to
   N, the padding masked through cuDNN's query / key lengths: does cuDNN lose at 784 patches on ragged blocks?), and
   pallas (`vision_kernels.frame_attention`; pallas_q<BQ>_k<BK>_w<W> with its query / key blocks and warps, e.g.
   pallas_q64_k64_w4, otherwise 128 / 64 / 8), wgmma (`vision_mosaic.frame_attention_wgmma`; wgmma_s<N> with N
-  SMEM slots for keys / values, otherwise 2)."""
+  SMEM slots for keys / values, otherwise the model's; _approx, _pingpong, _inplace, _release turn that option of
+  `frame_attention_wgmma` on, _exact, _nopingpong, _noinplace, _norelease off; otherwise as the model has them)."""
   hd = q.shape[-1]
   if form in ("xla", "cudnn"):
     return dot_product_attention(q, k, v, None, impl=form)
-  if form == "wgmma" or form.startswith("wgmma_s"):
-    from endovla_jax.model.vision_mosaic import frame_attention_wgmma
-    stages = form[len("wgmma_s"):] or "2"
-    if not stages.isdigit():
-      raise ValueError(f"attention form {form!r}: expected wgmma or wgmma_s<N>")
-    return frame_attention_wgmma(q, k, v, stages=int(stages))
+  if form == "wgmma" or form.startswith("wgmma_"):
+    from endovla_jax.model.vision_mosaic import frame_attention_wgmma, model_options
+    return frame_attention_wgmma(q, k, v, **wgmma_options(form, model_options()))
   if form == "pallas" or form.startswith("pallas_"):
     from endovla_jax.model.vision_kernels import frame_attention
     sizes = dict(block_q=128, block_k=64, warps=8)

@@ -1,6 +1,8 @@
 """The ViT attention kernels (vision_kernels.frame_attention: Pallas Triton in Pallas' interpreter; vision_mosaic:
 Mosaic GPU in its interpret mode) on the CPU against numpy's attention."""
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -135,12 +137,16 @@ def test_wgmma_frame_attention_equals_numpy_with_its_last_query_block_moved_back
   assert VM.model_attention(q, k, v) is None  # this CPU is no Hopper GPU
 
 
-def test_wgmma_frame_attention_lowers_to_one_mosaic_kernel_at_the_vits_shape():
-  """With its wgmma products (q k^T with K = 80 from a transposed SMEM tile, p v with N = 80), lowered for CUDA."""
+@pytest.mark.parametrize("options", [{}, dict(stages=3, approx_math=True, ping_pong=True, in_place=True,
+                                              early_release=True)], ids=["plain", "all_options"])
+def test_wgmma_frame_attention_lowers_to_one_mosaic_kernel_at_the_vits_shape(options):
+  """With its wgmma products (q k^T with K = 80 from a transposed SMEM tile, p v with N = 80), lowered for CUDA;
+  also with the GPU path's scheduling options (turn-taking barrier, in-place accumulator, manual slot release)."""
   from endovla_jax.model import vision_mosaic as VM
 
   s = jax.ShapeDtypeStruct((64, 784, 16, 80), jnp.bfloat16)
-  text = jax.jit(VM.frame_attention_wgmma).trace(s, s, s).lower(lowering_platforms=("cuda",)).as_text()
+  attention = functools.partial(VM.frame_attention_wgmma, **options)
+  text = jax.jit(attention).trace(s, s, s).lower(lowering_platforms=("cuda",)).as_text()
   assert text.count("custom_call @mosaic_gpu") == 1, text[:3000]
 
 

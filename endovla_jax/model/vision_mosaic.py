@@ -43,6 +43,20 @@ _ROWS = 64  # query rows of one compute warpgroup (wgmma's M)
 # cuDNN. Read at trace time (decode-kernel switch "vitwgmma"). Off: untimed.
 FRAME_ATTENTION = False
 BLOCK_KV = 112  # keys a pipeline step: 784 patches = 7 x 112
+# The model's `frame_attention_wgmma` options, read at trace time. 4 stages: 0.639 ms at 64 frames against 0.713 at
+# 2 and cuDNN's 0.735 (H100, session 54; 6 exceed SMEM). The others: decode-kernel switches vitapprox, vitpingpong,
+# vitinplace, vitrelease.
+STAGES = 4
+APPROX_MATH = False
+PING_PONG = False
+IN_PLACE = False
+EARLY_RELEASE = False
+
+
+def model_options() -> dict:
+  """`frame_attention_wgmma`'s keywords as the model passes them now."""
+  return dict(stages=STAGES, approx_math=APPROX_MATH, ping_pong=PING_PONG, in_place=IN_PLACE,
+              early_release=EARLY_RELEASE)
 # Mosaic GPU interpret-mode parameters for the model's calls off a GPU (tests set them); None: only on a Hopper GPU.
 INTERPRET: Any = None
 
@@ -63,7 +77,7 @@ def model_attention(q_iphd: jax.Array, k_iphd: jax.Array, v_iphd: jax.Array) -> 
 
 @jax.custom_vjp
 def _differentiable(q_iphd, k_iphd, v_iphd):
-  return frame_attention_wgmma(q_iphd, k_iphd, v_iphd, block_kv=BLOCK_KV, interpret=INTERPRET)
+  return frame_attention_wgmma(q_iphd, k_iphd, v_iphd, block_kv=BLOCK_KV, interpret=INTERPRET, **model_options())
 
 
 def _differentiable_fwd(q_iphd, k_iphd, v_iphd):
@@ -74,9 +88,16 @@ _differentiable.defvjp(_differentiable_fwd, xla_attention_grads)
 
 
 def frame_attention_wgmma(q_iphd: jax.Array, k_iphd: jax.Array, v_iphd: jax.Array, *, block_kv: int = 112,
-                          stages: int = 2, interpret: Any = None) -> jax.Array:
+                          stages: int = 2, approx_math: bool = False, ping_pong: bool = False,
+                          in_place: bool = False, early_release: bool = False, interpret: Any = None) -> jax.Array:
   """softmax(q k^T / sqrt(D)) v over each frame's P patches, per head: (I, P, H, D) bf16/fp16 each -> (I, P, H, D).
-  P a multiple of block_kv (a multiple of 16) and at least 128; D a multiple of 16."""
+  P a multiple of block_kv (a multiple of 16) and at least 128; D a multiple of 16.
+
+  Scheduling options (the GPU path's; the interpreter computes the same values without them): `approx_math`,
+  exp2 as the hardware's approximation; `ping_pong`, the two compute warpgroups take turns on the tensor cores
+  (one's softmax runs while the other's products do); `in_place`, p v accumulates into the rescaled accumulator
+  (no zeroed block and add); `early_release`, a key slot goes back to the memory warpgroup once q k^T has read it
+  rather than at the step's end."""
   frames, patches, heads, head_dim = q_iphd.shape
   if k_iphd.shape != q_iphd.shape or v_iphd.shape != q_iphd.shape or len({q_iphd.dtype, k_iphd.dtype,
                                                                            v_iphd.dtype}) != 1:
@@ -92,6 +113,9 @@ def frame_attention_wgmma(q_iphd: jax.Array, k_iphd: jax.Array, v_iphd: jax.Arra
   q_blocks = pl.cdiv(patches, 2 * _ROWS)
   scale_log2 = head_dim ** -0.5 * math.log2(math.e)  # exp(x) = exp2(x log2 e): the scale and log2 e in one multiply
 
+  gpu = interpret is None
+  ping_pong, early_release = ping_pong and gpu, early_release and gpu
+
   def body(q_gmem, k_gmem, v_gmem, out_gmem):
     frame, head, qb = lax.axis_index("frame"), lax.axis_index("head"), lax.axis_index("q")
     # The last block moves back to end at row P (see the module doc).
@@ -101,64 +125,86 @@ def frame_attention_wgmma(q_iphd: jax.Array, k_iphd: jax.Array, v_iphd: jax.Arra
 
     @functools.partial(pl.run_scoped, q_smem=plgpu.SMEM((2, _ROWS, head_dim), dtype,
                                                         transforms=swizzled(head_dim, dtype)),
-                       q_arrived=plgpu.Barrier(num_barriers=2), collective_axes="wg")
-    def scope(q_smem, q_arrived):
+                       q_arrived=plgpu.Barrier(num_barriers=2), turn=plgpu.Barrier(num_arrivals=2),
+                       collective_axes="wg")
+    def scope(q_smem, q_arrived, turn):
       wg = lax.axis_index("wg")
       rows = pl.ds(base + wg * _ROWS, _ROWS)
       my_q = q_smem.at[wg]
+
+      def take_turns():  # both compute warpgroups arrive, then go on: they alternate phases from here
+        if ping_pong:
+          plgpu.barrier_arrive(turn)
+          plgpu.barrier_wait(turn)
 
       def compute_context(run):
         plgpu.copy_gmem_to_smem(q_gmem.at[frame, rows, head], my_q, q_arrived.at[wg])
         plgpu.barrier_wait(q_arrived.at[wg])
         # The carry in wgmma's accumulator layout (and its rows' reduction) from the start; Mosaic's interpreter
         # has no layouts.
-        cast = (lambda x, _: x) if interpret is not None else plgpu.layout_cast  # noqa: E731
+        cast = (lambda x, _: x) if not gpu else plgpu.layout_cast  # noqa: E731
         row_layout = plgpu.Layout.WGMMA.reduce(1)
         carry = (cast(jnp.zeros((_ROWS, head_dim), jnp.float32), plgpu.Layout.WGMMA),
                  cast(jnp.full((_ROWS,), -jnp.inf, jnp.float32), row_layout),
                  cast(jnp.zeros((_ROWS,), jnp.float32), row_layout))
+        # Warpgroup 1 starts one phase behind warpgroup 0, and warpgroup 0 makes up the phase at the end.
+        pl.when(wg == 1)(take_turns)
         acc, _, row_sum = run(carry)
+        pl.when(wg == 0)(take_turns)
         out = (acc / lax.broadcast_in_dim(row_sum, acc.shape, [0])).astype(dtype)
         my_q[...] = out  # q is no longer read: its slot stages the output
         plgpu.commit_smem()
         plgpu.copy_smem_to_gmem(my_q, out_gmem.at[frame, rows, head])
         plgpu.wait_smem_to_gmem(0)
 
-      def step(_, k_smem, v_smem, carry):
-        acc, row_max, row_sum = carry
+      def step(_, k_smem, v_smem, *barriers_and_carry):
+        *consumed, (acc, row_max, row_sum) = barriers_and_carry
 
         def scores(acc_ref):
           plgpu.wgmma(acc_ref, my_q, plgpu.transpose_ref(k_smem, (1, 0)))
+          take_turns()  # the other warpgroup's p v can issue while this product runs
           plgpu.wgmma_wait(0)
           return acc_ref[...]
-        if interpret is None:
+        if gpu:
           s = pl.run_scoped(scores, plgpu.ACC((_ROWS, block_kv), jnp.float32))
         else:  # Mosaic's interpreter (jax 0.10) takes neither a transposed wgmma operand nor one in registers: the
           # same products from the values
           s = lax.dot_general(my_q[...], k_smem[...], (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32)
+        if early_release:
+          plgpu.barrier_arrive(consumed[0])
         s = s * scale_log2
         new_max = jnp.maximum(row_max, s.max(axis=1))
         correction = jnp.exp2(row_max - new_max)
         p = jnp.exp2(s - lax.broadcast_in_dim(new_max, s.shape, [0]))
-        row_sum = row_sum * correction + p.sum(axis=1)
-
-        def attend(acc_ref):  # this block's p v into a zeroed accumulator (Mosaic's interpreter lacks run_state)
-          plgpu.wgmma(acc_ref, p.astype(dtype), v_smem)
-          plgpu.wgmma_wait(0)
-          return acc_ref[...]
-        block = (pl.run_scoped(attend, plgpu.ACC((_ROWS, head_dim), jnp.float32)) if interpret is None else
-                 jnp.dot(p.astype(dtype), v_smem[...], preferred_element_type=jnp.float32))
-        acc = acc * lax.broadcast_in_dim(correction, acc.shape, [0]) + block
+        row_sum = row_sum * correction
+        take_turns()
+        row_sum = row_sum + p.sum(axis=1)
+        rescaled = acc * lax.broadcast_in_dim(correction, acc.shape, [0])
+        if gpu and in_place:
+          def accumulate(acc_ref):
+            plgpu.wgmma(acc_ref, p.astype(dtype), v_smem)
+          acc = pl.run_state(accumulate)(plgpu.ACC.init(rescaled))
+        else:
+          def attend(acc_ref):  # this block's p v into a zeroed accumulator (Mosaic's interpreter lacks run_state)
+            plgpu.wgmma(acc_ref, p.astype(dtype), v_smem)
+            plgpu.wgmma_wait(0)
+            return acc_ref[...]
+          acc = rescaled + (pl.run_scoped(attend, plgpu.ACC((_ROWS, head_dim), jnp.float32)) if gpu else
+                            jnp.dot(p.astype(dtype), v_smem[...], preferred_element_type=jnp.float32))
+        if early_release:
+          plgpu.barrier_arrive(consumed[1])
         return acc, new_max, row_sum
 
       plgpu.emit_pipeline_warp_specialized(
           step, grid=(kv_steps,), memory_registers=40, wg_axis="wg", num_compute_wgs=2,
           max_concurrent_steps=min(stages, kv_steps), compute_context=compute_context,
+          manual_consumed_barriers=early_release,
           in_specs=[kv_spec, kv_spec])(k_gmem.at[frame, :, head], v_gmem.at[frame, :, head])
 
   kernel = plgpu.kernel(body, out_type=jax.ShapeDtypeStruct(q_iphd.shape, dtype),
                         grid=(frames, heads, q_blocks), grid_names=("frame", "head", "q"), num_threads=3,
                         thread_name="wg",
-                        compiler_params=plgpu.CompilerParams(lowering_semantics=plgpu.LoweringSemantics.Warpgroup),
+                        compiler_params=plgpu.CompilerParams(approx_math=approx_math,
+                                                             lowering_semantics=plgpu.LoweringSemantics.Warpgroup),
                         interpret=interpret)
   return kernel(q_iphd, k_iphd, v_iphd)
