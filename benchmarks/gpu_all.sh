@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|44  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|45  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -67,6 +67,7 @@
 #           43: the ViT attention in a Mosaic GPU wgmma kernel at head_dim 80 (vision_mosaic) alone and end to end
 #           44: that kernel's scheduling options (approximate exp2, warpgroups taking turns, p v in place, early
 #               slot release) alone and end to end
+#           45: the 2B batch-64 call profiled with that kernel, then 2B and 7B 64 x 20 A/Bs with 5 repeats
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -505,7 +506,17 @@ wgmma_approx_pingpong_inplace,wgmma_approx_pingpong_inplace_release,wgmma_s3_app
     run latency_vit_wgmma_options 300 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 3 --cases 64x20,1x6 --prefill-kernels mosaic --tokenizer "$tok" \
       --decode-kernels auto,auto+vitwgmma,auto+vitwgmma+vitapprox+vitpingpong+vitinplace+vitrelease ;;
-  *) echo "part must be 1 to 44"; exit 2 ;;
+  45)
+    # Needs no .whl (~400 s). Session 54's open question: frame_attention_wgmma ran 10-13% under cuDNN alone, but
+    # end to end only +0.2-1.2% (2B 64 x 20) and +0.0% (7B) on a noisy H100. The 2B batch-64 call's ViT profiled
+    # with it (its kernel's time in the call against cuDNN's), then a 2B 64 x 20 A/B with 5 repeats and the
+    # default timed twice (its own spread). PART45_SIZE=7b: the A/B at 7B (~300 s).
+    run profile_vit_wgmma 200 python benchmarks/profile_sampler.py --size 2b --batch 64 --attention cudnn \
+      --prefill-kernels mosaic --decode-kernels auto+vitwgmma --phases --calls 2 --top 30 --tokenizer "$tok"
+    run latency_vit_wgmma_ab 300 python benchmarks/latency.py --sizes "${PART45_SIZE:-2b}" --skip-torch \
+      --attention cudnn --exit-check-interval 0 --repeats 5 --cases 64x20 --prefill-kernels mosaic \
+      --decode-kernels auto,auto+vitwgmma,auto --tokenizer "$tok" ;;
+  *) echo "part must be 1 to 45"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

@@ -17,10 +17,13 @@ block_kv (784 = 7 x 112) and at least 128: the last query block starts 128 rows 
 of the block before it and writes the same values), so nothing is masked and every copy stays in bounds.
 
 With FRAME_ATTENTION on (switch "vitwgmma"), a model with attention="cudnn" runs its ViT's stacked attention through
-it where it applies (`model_attention`); its backward pass is the model's XLA attention. Untimed on a GPU, off
-(`gpu_all.sh` part 43: alone against cuDNN, then 2B 64 x 20 end to end). Tests: tests/test_vision_kernels.py (Mosaic
-GPU's interpret mode on a CPU, where both products are computed from the loaded values, against numpy; lowered for
-CUDA with the wgmma products).
+it where it applies (`model_attention`); its backward pass is the model's XLA attention (so training would run the
+forward twice: the switch is for sampling). Timed on an H100 (session 54, `gpu_all.sh` parts 43-44): alone at 64
+frames 0.639-0.698 ms against cuDNN's 0.729-0.776 (10-13% less; 4 stages, the model's, against 0.713 at 2), right
+to bf16 rounding (max abs diff 2e-3); end to end 2B 64 x 20 +0.2-1.2% (within one A/B's noise), 7B 64 x 20 +0.0%.
+So it stays off. None of the scheduling options (`frame_attention_wgmma`'s keywords) gained alone. Tests:
+tests/test_vision_kernels.py (Mosaic GPU's interpret mode on a CPU, where both products are computed from the
+loaded values, against numpy; lowered for CUDA with the wgmma products and with every option).
 """
 
 from __future__ import annotations
@@ -40,12 +43,13 @@ from endovla_jax.model.vision_kernels import xla_attention_grads
 
 _ROWS = 64  # query rows of one compute warpgroup (wgmma's M)
 # Whether a model with attention="cudnn" runs its ViT's stacked attention through `model_attention` instead of
-# cuDNN. Read at trace time (decode-kernel switch "vitwgmma"). Off: untimed.
+# cuDNN. Read at trace time (decode-kernel switch "vitwgmma"). Off: end to end within the noise (module doc).
 FRAME_ATTENTION = False
 BLOCK_KV = 112  # keys a pipeline step: 784 patches = 7 x 112
 # The model's `frame_attention_wgmma` options, read at trace time. 4 stages: 0.639 ms at 64 frames against 0.713 at
-# 2 and cuDNN's 0.735 (H100, session 54; 6 exceed SMEM). The others: decode-kernel switches vitapprox, vitpingpong,
-# vitinplace, vitrelease.
+# 2 and cuDNN's 0.735 (H100, session 54; 6 exceed SMEM). The others (decode-kernel switches vitapprox, vitpingpong,
+# vitinplace, vitrelease) are off: alone at 64 frames none beat the plain kernel's 0.698 ms in the same process
+# (0.695-0.743; H100, session 54).
 STAGES = 4
 APPROX_MATH = False
 PING_PONG = False
