@@ -48,14 +48,15 @@ from endovla_jax.model.vision import quick_gelu  # noqa: E402
 
 def wgmma_options(form: str, model_options: dict) -> dict:
   """frame_attention_wgmma's keywords for a form wgmma[_s<N>][_<option>...] (see `attention`)."""
-  names = {"approx": "approx_math", "pingpong": "ping_pong", "inplace": "in_place", "release": "early_release"}
+  turned_on = {"approx": "approx_math", "pingpong": "ping_pong", "inplace": "in_place", "release": "early_release"}
+  turned_off = {"exact": "approx_math", "nopingpong": "ping_pong", "noinplace": "in_place",
+                "norelease": "early_release"}
   options = dict(model_options)
   for spec in form.split("_")[1:]:
     if spec[:1] == "s" and spec[1:].isdigit():
       options["stages"] = int(spec[1:])
-    elif spec in names or spec == "exact" or spec[:2] == "no" and spec[2:] in names:
-      key = names.get(spec[2:] if spec[:2] == "no" else spec, "approx_math")
-      options[key] = spec in names
+    elif spec in turned_on or spec in turned_off:
+      options[turned_on.get(spec) or turned_off[spec]] = spec in turned_on
     else:
       raise ValueError(f"attention form {form!r}: expected wgmma[_s<N>] and any of _approx/_exact, "
                        f"_pingpong/_nopingpong, _inplace/_noinplace, _release/_norelease")

@@ -46,6 +46,8 @@ _ROWS = 64  # query rows of one compute warpgroup (wgmma's M)
 # cuDNN. Read at trace time (decode-kernel switch "vitwgmma"). Off: end to end within the noise (module doc).
 FRAME_ATTENTION = False
 BLOCK_KV = 112  # keys a pipeline step: 784 patches = 7 x 112
+# Mosaic GPU interpret-mode parameters for the model's calls off a GPU (tests set them); None: only on a Hopper GPU.
+INTERPRET: Any = None
 # The model's `frame_attention_wgmma` options, read at trace time. 4 stages: 0.639 ms at 64 frames against 0.713 at
 # 2 and cuDNN's 0.735 (H100, session 54; 6 exceed SMEM). The others (decode-kernel switches vitapprox, vitpingpong,
 # vitinplace, vitrelease) are off: alone at 64 frames none beat the plain kernel's 0.698 ms in the same process
@@ -61,8 +63,6 @@ def model_options() -> dict:
   """`frame_attention_wgmma`'s keywords as the model passes them now."""
   return dict(stages=STAGES, approx_math=APPROX_MATH, ping_pong=PING_PONG, in_place=IN_PLACE,
               early_release=EARLY_RELEASE)
-# Mosaic GPU interpret-mode parameters for the model's calls off a GPU (tests set them); None: only on a Hopper GPU.
-INTERPRET: Any = None
 
 
 def model_attention(q_iphd: jax.Array, k_iphd: jax.Array, v_iphd: jax.Array) -> jax.Array | None:
@@ -92,7 +92,7 @@ _differentiable.defvjp(_differentiable_fwd, xla_attention_grads)
 
 
 def frame_attention_wgmma(q_iphd: jax.Array, k_iphd: jax.Array, v_iphd: jax.Array, *, block_kv: int = 112,
-                          stages: int = 2, approx_math: bool = False, ping_pong: bool = False,
+                          stages: int = 4, approx_math: bool = False, ping_pong: bool = False,
                           in_place: bool = False, early_release: bool = False, interpret: Any = None) -> jax.Array:
   """softmax(q k^T / sqrt(D)) v over each frame's P patches, per head: (I, P, H, D) bf16/fp16 each -> (I, P, H, D).
   P a multiple of block_kv (a multiple of 16) and at least 128; D a multiple of 16.
