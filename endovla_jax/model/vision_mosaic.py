@@ -117,8 +117,8 @@ def frame_attention_wgmma(q_iphd: jax.Array, k_iphd: jax.Array, v_iphd: jax.Arra
   q_blocks = pl.cdiv(patches, 2 * _ROWS)
   scale_log2 = head_dim ** -0.5 * math.log2(math.e)  # exp(x) = exp2(x log2 e): the scale and log2 e in one multiply
 
-  gpu = interpret is None
-  ping_pong, early_release = ping_pong and gpu, early_release and gpu
+  gpu = interpret is None  # the scheduling options are the GPU path's (see above)
+  ping_pong, in_place, early_release = (gpu and option for option in (ping_pong, in_place, early_release))
 
   def body(q_gmem, k_gmem, v_gmem, out_gmem):
     frame, head, qb = lax.axis_index("frame"), lax.axis_index("head"), lax.axis_index("q")
@@ -184,12 +184,12 @@ def frame_attention_wgmma(q_iphd: jax.Array, k_iphd: jax.Array, v_iphd: jax.Arra
         take_turns()
         row_sum = row_sum + p.sum(axis=1)
         rescaled = acc * lax.broadcast_in_dim(correction, acc.shape, [0])
-        if gpu and in_place:
+        if in_place:
           def accumulate(acc_ref):
             plgpu.wgmma(acc_ref, p.astype(dtype), v_smem)
           acc = pl.run_state(accumulate)(plgpu.ACC.init(rescaled))
         else:
-          def attend(acc_ref):  # this block's p v into a zeroed accumulator (Mosaic's interpreter lacks run_state)
+          def attend(acc_ref):  # p v into a zeroed accumulator, then added (in place timed no faster)
             plgpu.wgmma(acc_ref, p.astype(dtype), v_smem)
             plgpu.wgmma_wait(0)
             return acc_ref[...]
