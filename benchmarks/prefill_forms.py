@@ -18,7 +18,9 @@ Background (RESULTS.md, session 7 profile, H100, 2B batch 64 x 20, 306 ms of ker
   vit_attention  the ViT's attention sublayer at the sampler's stacked shape, x + proj(attention(rotary(qkv(x)))):
              model (one qkv GEMM; the rotary's fp32 pass writes q and k and v is copied out of qkv for cuDNN),
              v_apart (q|k and v as two GEMMs: v needs no copy), no_rotary (the model's form less the rotary:
-             what a rotary fused into the GEMM's epilogue could save at most; not the same values).
+             what a rotary fused into the GEMM's epilogue could save at most; not the same values), rotary_gemm
+             (q and k through `prefill_kernels.rotary_linear`, the rotary in the GEMM's epilogue, and v as an XLA
+             GEMM of its own: no pass, no copy; the model's with prefill_kernels="mosaic" and switch rotaryqkv).
 Each form is timed as a chain of `--layers` calls per jitted call (output fed back), and compared with the first
 form of its part (max abs difference, bf16).
 
@@ -138,12 +140,19 @@ def vit_attention(x_ipd, w_qkv, b_qkv, w_o, b_o, cos_pk, sin_pk, form: str, impl
     qk = (x_qk @ w_qkv[:, :2 * d] + b_qkv[:2 * d]).reshape(i, p, 2, d // hd, hd)
     q, k = qk[:, :, 0], qk[:, :, 1]
     v = (x_v @ w_qkv[:, 2 * d:] + b_qkv[2 * d:]).reshape(i, p, d // hd, hd)
+  elif form == "rotary_gemm":
+    from endovla_jax.model.prefill_kernels import rotary_linear
+    x2, half = x_ipd.reshape(i * p, d), hd // 2
+    c, s = (jnp.broadcast_to(t[:, :half], (i, p, half)).reshape(i * p, half) for t in (cos_pk, sin_pk))
+    q, k = (rotary_linear(x2, w_qkv[:, j * d:(j + 1) * d], b_qkv[j * d:(j + 1) * d], c, s,
+                          head_dim=hd).reshape(i, p, d // hd, hd) for j in (0, 1))
+    v = (x_ipd @ w_qkv[:, 2 * d:] + b_qkv[2 * d:]).reshape(i, p, d // hd, hd)
   elif form in ("model", "no_rotary"):
     qkv = (x_ipd @ w_qkv + b_qkv).reshape(i, p, 3, d // hd, hd)
     q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
   else:
     raise ValueError(f"unknown vit_attention form {form!r}")
-  if form != "no_rotary":  # as vision.VisionAttention: fp32 rotary, back to the compute dtype
+  if form not in ("no_rotary", "rotary_gemm"):  # as vision.VisionAttention: fp32 rotary, back to the compute dtype
     q, k = (apply_rotary(t.astype(jnp.float32), cos_pk, sin_pk).astype(x_ipd.dtype) for t in (q, k))
   out = dot_product_attention(q, k, v, None, impl=impl).reshape(i, p, d)
   return x_ipd + (out @ w_o + b_o)

@@ -170,19 +170,19 @@ OWN_TILES = [dict(tile_m=128, tile_n=128, tile_k=64, stages=4),
 
 
 def parse_own_tiles(text: str) -> list[dict]:
-  """'64x128x64x4,64x128x64x4u,64x128x64x4k8,...' (tile_m x tile_n x tile_k x stages each; then "u": tiles not
-  chained, "k<S>": K in S splits, the plain GEMM's f32 partial products summed by XLA) -> fused_matmul tile
-  settings."""
+  """'64x128x64x4,64x128x64x4u,64x128x64x4k8,128x80x64x4n,...' (tile_m x tile_n x tile_k x stages each; then "u":
+  tiles not chained, "k<S>": K in S splits, the plain GEMM's f32 partial products summed by XLA, "n": the weight as
+  (N, K), `fused_matmul(weights_nk=True)`, transposed outside the timing) -> fused_matmul tile settings."""
   found = []
   for spec in text.split(","):
-    match = re.fullmatch(r"(\d+)x(\d+)x(\d+)x(\d+)(u?)(?:k(\d+))?(u?)", spec)
+    match = re.fullmatch(r"(\d+)x(\d+)x(\d+)x(\d+)(u?)(?:k(\d+))?(u?)(n?)", spec)
     if match is None:
       raise ValueError(f"--own-tiles {spec!r}: expected tile_m x tile_n x tile_k x stages, e.g. 64x128x64x4 "
-                       "(and 'u' after it for tiles not chained, 'k8' for K in 8 splits)")
-    tm, tn, tk, stages, unchained, splits, unchained_after = match.groups()
+                       "(and 'u' after it for tiles not chained, 'k8' for K in 8 splits, 'n' for (N, K) weights)")
+    tm, tn, tk, stages, unchained, splits, unchained_after, nk = match.groups()
     found.append(dict(tile_m=int(tm), tile_n=int(tn), tile_k=int(tk), stages=int(stages))
                  | ({"chain_tiles": False} if unchained or unchained_after else {})
-                 | ({"k_splits": int(splits)} if splits else {}))
+                 | ({"k_splits": int(splits)} if splits else {}) | ({"weights_nk": True} if nk else {}))
   return found
 
 
@@ -194,11 +194,13 @@ def time_own(g: Gemm, x, w, b, m: int, iterations: int, own_tiles: list[dict]) -
          "own_fused": np.asarray(model_form(g)(x, w, b), np.float32)}
   found = {}
   for kw in own_tiles:
+    kw = dict(kw)
+    nk = kw.pop("weights_nk", False)
     tiles = PK.GemmTiles(**kw)
     xp = jnp.pad(x, ((0, PK.row_padding(m, tiles.tile_m)), (0, 0)))
     # With K splits the f32 partial products are summed (and rounded) by XLA, as the model would: that kernel counts.
-    forms = {"own": (lambda xp, w, b, t=tiles: PK.fused_matmul(xp, w, tiles=t).sum(0).astype(xp.dtype)
-                     if t.k_splits > 1 else PK.fused_matmul(xp, w, tiles=t), (xp, w, b))}
+    forms = {"own": (lambda xp, w, b, t=tiles: PK.fused_matmul(xp, w, tiles=t, weights_nk=nk).sum(0).astype(xp.dtype)
+                     if t.k_splits > 1 else PK.fused_matmul(xp, w, tiles=t, weights_nk=nk), (xp, w.T if nk else w, b))}
     if g.act == "swiglu":  # w is [gate | up]: the two halves as their own arrays, split outside the timing
       halves = (w[:, :g.n // 2], w[:, g.n // 2:])
       forms["own_fused"] = (lambda xp, gate, up, t=tiles: PK.fused_matmul(xp, gate, up_kn=up, epilogue="swiglu",
@@ -209,7 +211,7 @@ def time_own(g: Gemm, x, w, b, m: int, iterations: int, own_tiles: list[dict]) -
     for form, (f, args) in forms.items():
       label = (f"{form} tm{tiles.tile_m} tn{tiles.tile_n} tk{tiles.tile_k} s{tiles.stages}"
                f"{'' if tiles.chain_tiles else ' unchained'}{'' if tiles.bias_via_smem else ' gmem-bias'}"
-               f"{f' k-splits {tiles.k_splits}' if tiles.k_splits > 1 else ''}")
+               f"{f' k-splits {tiles.k_splits}' if tiles.k_splits > 1 else ''}{' (N, K) weights' if nk else ''}")
       try:
         fn = jax.jit(f)
         out = np.asarray(fn(*args)[:m], np.float32)

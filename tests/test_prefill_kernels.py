@@ -296,3 +296,98 @@ def test_every_layer_shares_one_lowered_kernel_per_shape(monkeypatch):
   text = jax.jit(stack).trace(states, x).lower(lowering_platforms=("cuda",)).as_text()
   assert text.count("custom_call @mosaic_gpu") == 1
   assert len(re.findall(r"call @\w*fused_matmul\w*\(", text)) == 3
+
+
+ROTARY_TILES = PK.GemmTiles(tile_m=64, tile_n=32, tile_k=32, stages=2, epi_m=64, grid_tile_width=2)
+
+
+def rotary_operands(rows: int, heads: int = 4, head_dim: int = 32):
+  rng = np.random.default_rng(4)
+  x = jnp.asarray(rng.standard_normal((rows, K)), jnp.bfloat16)
+  w = jnp.asarray(rng.standard_normal((K, heads * head_dim)) * K ** -0.5, jnp.bfloat16)
+  b = jnp.asarray(rng.standard_normal(heads * head_dim) * 0.5, jnp.bfloat16)
+  angles = rng.uniform(-30.0, 30.0, (rows, head_dim // 2))
+  return x, w, b, jnp.asarray(np.cos(angles), jnp.float32), jnp.asarray(np.sin(angles), jnp.float32)
+
+
+def numpy_rotary(x, w, b, cos, sin, head_dim):
+  """rotate_half's rotary (transformers' apply_rotary_pos_emb_vision) of the bf16-rounded x @ w + b, per head."""
+  y = f32(jnp.asarray(f32(x) @ f32(w) + f32(b), jnp.bfloat16))
+  y = y.reshape(y.shape[0], -1, head_dim)
+  lo, hi = y[..., :head_dim // 2], y[..., head_dim // 2:]
+  c, s = f32(cos)[:, None], f32(sin)[:, None]
+  return np.concatenate([lo * c - hi * s, hi * c + lo * s], axis=-1).reshape(y.shape[0], -1)
+
+
+def test_rotary_linear_rotates_each_head_pads_rows_and_differentiates_as_its_reference(monkeypatch):
+  """`rotary_linear`: x @ w + b with each head's two halves rotated by cos/sin in the GEMM's epilogue ((N, K)
+  weights, one head a warpgroup) equals numpy's rotate_half form, for 100 rows (padded to 104 and sliced back);
+  its gradients (custom VJP) are those of `rotary_reference`."""
+  monkeypatch.setattr(PK, "ROTARY_TILES", ROTARY_TILES)
+  monkeypatch.setattr(PK, "INTERPRET", PK.interpret_params())
+  operands = rotary_operands(100)
+  out = PK.rotary_linear(*operands, head_dim=32)
+  assert_close(out, numpy_rotary(*operands, 32))
+  assert_close(PK.rotary_reference(*operands, 32), numpy_rotary(*operands, 32))
+  cot = jnp.asarray(np.random.default_rng(1).standard_normal(out.shape), jnp.bfloat16)
+  loss = lambda f: lambda *a: jnp.sum(f(*a).astype(jnp.float32) * cot)  # noqa: E731
+  grads = jax.grad(loss(lambda *a: PK.rotary_linear(*a, head_dim=32)), argnums=(0, 1, 2))(*operands)
+  ref_grads = jax.grad(loss(lambda *a: PK.rotary_reference(*a, 32)), argnums=(0, 1, 2))(*operands)
+  for g, r in zip(grads, ref_grads):
+    np.testing.assert_array_equal(f32(g), f32(r))
+
+
+def test_rotary_epilogue_lowers_for_cuda_and_bad_tables_are_named(monkeypatch):
+  """The GPU path (transposed wgmma operand, cos/sin read from GMEM in the product's layout, each half stored
+  apart) lowers for CUDA from this CPU at the ViT's head of 80 columns; wrong tables are named."""
+  monkeypatch.setattr(PK, "on_hopper", lambda: True)
+  x, w, b, cos, sin = (jax.ShapeDtypeStruct(s, d) for s, d in (
+      ((1568, 256), jnp.bfloat16), ((256, 1280), jnp.bfloat16), ((1280,), jnp.bfloat16),
+      ((1568, 40), jnp.float32), ((1568, 40), jnp.float32)))
+  fn = lambda *a: PK.rotary_linear(*a, head_dim=80)  # noqa: E731
+  text = jax.jit(fn).trace(x, w, b, cos, sin).lower(lowering_platforms=("cuda",)).as_text()
+  assert text.count("custom_call @mosaic_gpu") == 1
+  xs, ws, bs, cs, ss = rotary_operands(64)
+  with pytest.raises(ValueError, match=r"cos, sin of \(64, 16\) float32"):
+    PK.fused_matmul(xs, ws.T, bs, epilogue="rotary", tiles=ROTARY_TILES, weights_nk=True, rotary=(cs[:, :8], ss))
+  with pytest.raises(ValueError, match="takes rotary="):
+    PK.fused_matmul(xs, ws, bs, epilogue="rotary", tiles=ROTARY_TILES)
+
+
+def test_vision_attention_takes_the_rotary_gemms_with_the_switch(monkeypatch):
+  """With prefill_kernels="mosaic" and ROTARY_QKV on (switch rotaryqkv), the ViT attention's q and k come from
+  `rotary_linear` (two calls over the stacked layout's 160 rows) and v from a GEMM of its own: the sublayer equals
+  XLA's form with the same weights; switched off, or with a LoRA adapter on qkv, XLA's form runs."""
+  from flax import nnx
+
+  from endovla_jax.model import decode_kernels, vision
+  from endovla_jax.model.config import VisionConfig
+  from endovla_jax.model.layers import LoRA
+  from endovla_jax.model.rope import vision_cos_sin
+
+  monkeypatch.setattr(PK, "ROTARY_TILES", ROTARY_TILES)
+  monkeypatch.setattr(PK, "INTERPRET", PK.interpret_params())
+  monkeypatch.setattr(PK, "MIN_ROWS", 100)
+  cfg = VisionConfig(depth=1, embed_dim=64, num_heads=2, mlp_ratio=4)
+  fused = vision.VisionAttention(cfg, dtype=jnp.bfloat16, param_dtype=jnp.float32, rngs=nnx.Rngs(0),
+                                 kernels="mosaic")
+  fused.qkv.bias[...] = 0.5 * jax.random.normal(jax.random.key(1), fused.qkv.bias.shape)
+  plain = nnx.merge(*nnx.split(fused))
+  plain.kernels = "xla"
+  x = jax.random.normal(jax.random.key(2), (2, 80, 64), jnp.float32).astype(jnp.bfloat16)
+  pos = jax.random.randint(jax.random.key(3), (2, 80, 2), 0, 28)
+  cos, sin = vision_cos_sin(pos, 32, cfg.rope_theta)
+  allowed = jnp.ones((2, 80, 80), bool)
+  calls = []
+  real = PK.rotary_linear
+  monkeypatch.setattr(PK, "rotary_linear", lambda *a, **kw: calls.append(a[0].shape) or real(*a, **kw))
+  with decode_kernels.switched("rotaryqkv"):
+    out = fused(x, cos, sin, allowed)
+  ref = plain(x, cos, sin, allowed)
+  assert calls == [(160, 64)] * 2
+  np.testing.assert_allclose(f32(out), f32(ref), rtol=3e-2, atol=3e-2 * float(np.abs(f32(ref)).max()))
+  fused(x, cos, sin, allowed)  # the switch is off again
+  fused.qkv.lora = LoRA(64, 192, rank=2, alpha=4.0, rngs=nnx.Rngs(3))
+  with decode_kernels.switched("rotaryqkv"):
+    fused(x, cos, sin, allowed)
+  assert len(calls) == 2

@@ -168,7 +168,7 @@ SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows1": ("XLA_MLP_ROWS", "one")
             "smallprefill": ("prefill_kernels.SMALL_PREFILL", True),
             "vitwgmma": ("vision_mosaic.FRAME_ATTENTION", True), "vitapprox": ("vision_mosaic.APPROX_MATH", True),
             "vitpingpong": ("vision_mosaic.PING_PONG", True), "vitinplace": ("vision_mosaic.IN_PLACE", True),
-            "vitrelease": ("vision_mosaic.EARLY_RELEASE", True)}
+            "vitrelease": ("vision_mosaic.EARLY_RELEASE", True), "rotaryqkv": ("prefill_kernels.ROTARY_QKV", True)}
 # what `switched` sets and `switch_state` reports
 _SWITCHED = tuple(sorted({attr for attr, _ in SWITCHES.values()})) + ("TARGET_PROGRAMS", "BLOCK_PROGRAMS")
 

@@ -22,6 +22,9 @@ before it; no padded copy of the input or sliced copy of the output (around the 
 slice alone copies a 375 MB output every layer, more than the fused epilogue saves: session 44's first timing).
 SwiGLU reads gate and up as two weights: each warpgroup accumulates tile_n / 2 columns of each (two accumulators,
 the registers of one) and writes silu(gate) * up, so the (rows, 2 x hidden) product never reaches memory.
+The rotary epilogue (`rotary_linear`, off: ROTARY_QKV) gives each warpgroup one head: it rotates the head's two
+halves by cos/sin rows read from GMEM and stores each half through SMEM; its weights come as (N, K)
+(`weights_nk`: the transposed wgmma operand), so that an 80-column head keeps the 128-byte swizzle.
 
 Runs in Mosaic GPU's interpret mode on a CPU (`interpret=interpret_params()`, tests/test_prefill_kernels.py).
 With `Qwen2VLConfig.prefill_kernels="mosaic"` the model runs the ViT's fc1 + quick_gelu and the decoder's gate/up +
@@ -37,6 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Any
 
 import jax
@@ -45,7 +49,7 @@ from jax import lax
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
 
-EPILOGUES = ("none", "quick_gelu", "swiglu")
+EPILOGUES = ("none", "quick_gelu", "swiglu", "rotary")
 
 
 def interpret_params() -> Any:
@@ -95,6 +99,19 @@ SMALL_PREFILL = False
 SMALL_PREFILL_EPILOGUES = ("quick_gelu",)
 SMALL_MIN_ROWS = 256
 SMALL_PREFILL_TILES = GemmTiles(tile_m=64, tile_n=128, tile_k=64, stages=4)
+# Whether a model with prefill_kernels="mosaic" runs the ViT's q and k projections from MIN_ROWS rows as GEMMs with
+# the rotary in their epilogue (`rotary_linear`; v as XLA's GEMM of its own), so that neither the fp32 rotary pass
+# nor the copies of q/k/v out of one qkv product run (at 64 frames ~100 us each a layer in the batch-64 call's
+# profile: each reads and writes a (50176, 1280) bf16 array). Read at trace time (decode-kernel switch "rotaryqkv").
+# Off: H100, session 55, at 64 frames one projection took 285 us against XLA's GEMM + bias 216 (the cos/sin tables
+# are read from GMEM in the epilogue for every column tile, 16 times over), the attention sublayer 2.129 ms against
+# the model's 2.128 (16 frames 0.679 / 0.653, one frame 0.146 / 0.089), 2B 64 x 20 230.3 frames/s against 231.5-231.9.
+ROTARY_QKV = False
+# One warpgroup computes one head (tile_n = head_dim, set per call), with (N, K) weights so that a head of 80
+# columns keeps the 128-byte swizzle (with (K, N) weights it takes 32 bytes: 2.9x slower). H100, session 55, the
+# ViT's (50176, 1280) x (1280, 3840) GEMM without the rotary: 678 us at tile_m 256 and 3 stages, 697 at 128 and 4,
+# cuBLAS 650; with it (1280 columns) 285 / 297 us.
+ROTARY_TILES = GemmTiles(tile_m=256, tile_n=80, tile_k=64, stages=3)
 # Mosaic GPU interpret-mode parameters for the model's calls off a GPU (tests set them); None: only on a GPU.
 INTERPRET: Any = None
 
@@ -122,6 +139,59 @@ def applies(rows: int, k: int, n: int, dtype, *, epilogue: str) -> bool:
   return (t is not None and k % t.tile_k == 0 and n % (t.tile_n if epilogue == "swiglu" else 2 * t.tile_n) == 0
           and jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)) and active_plan() is None
           and (INTERPRET is not None or on_hopper()))
+
+
+def rotary_applies(rows: int, k: int, n: int, head_dim: int, dtype) -> bool:
+  """Whether `rotary_linear` takes an (rows, k) x (k, n) projection of heads of `head_dim` here: ROTARY_QKV on,
+  MIN_ROWS rows or more, widths that fit ROTARY_TILES, a 16-bit dtype, no sharding plan, a Hopper GPU (or
+  interpret mode)."""
+  from endovla_jax.sharding import active_plan
+  return (ROTARY_QKV and rows >= MIN_ROWS and k % ROTARY_TILES.tile_k == 0 and head_dim % 16 == 0
+          and n % (2 * head_dim) == 0 and jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
+          and active_plan() is None and (INTERPRET is not None or on_hopper()))
+
+
+def rotary_linear(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array, cos_mh: jax.Array, sin_mh: jax.Array, *,
+                  head_dim: int) -> jax.Array:
+  """`rope.apply_rotary` of x @ w + b (rounded to x's dtype first, as the model's XLA form) per head of `head_dim`
+  columns, with cos and sin (M, head_dim / 2) float32 (a rotary table's first half), as one `fused_matmul` with
+  ROTARY_TILES; any row count (padded as `fused_linear` pads). Differentiable: the backward pass is that of
+  `rotary_reference`."""
+  return _rotary_linear(x_mk, w_kn, bias_n, cos_mh, sin_mh, head_dim)
+
+
+def rotary_reference(x_mk, w_kn, bias_n, cos_mh, sin_mh, head_dim: int) -> jax.Array:
+  """What `rotary_linear` computes, in XLA's ops."""
+  from endovla_jax.model.rope import apply_rotary
+  m, n = x_mk.shape[0], w_kn.shape[1]
+  y = (jnp.dot(x_mk, w_kn, preferred_element_type=jnp.float32) + bias_n.astype(jnp.float32)).astype(x_mk.dtype)
+  cos, sin = (jnp.concatenate([t, t], axis=-1) for t in (cos_mh, sin_mh))
+  out = apply_rotary(y.reshape(m, n // head_dim, head_dim).astype(jnp.float32), cos, sin)
+  return out.reshape(m, n).astype(x_mk.dtype)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
+def _rotary_linear(x_mk, w_kn, bias_n, cos_mh, sin_mh, head_dim):
+  m = x_mk.shape[0]
+  tiles = dataclasses.replace(ROTARY_TILES, tile_n=head_dim)
+  pad = row_padding(m, tiles.tile_m)
+  padded = (lambda a: jnp.pad(a, ((0, pad), (0, 0)))) if pad else (lambda a: a)  # noqa: E731
+  matmul = fused_matmul if INTERPRET is not None else _fused_matmul_jit  # unwrapped in interpret mode: see above
+  out = matmul(padded(x_mk), w_kn.T, bias_n, epilogue="rotary", tiles=tiles, weights_nk=True,
+               rotary=(padded(cos_mh), padded(sin_mh)), interpret=INTERPRET)
+  return out[:m] if pad else out
+
+
+def _rotary_linear_fwd(x_mk, w_kn, bias_n, cos_mh, sin_mh, head_dim):
+  return _rotary_linear(x_mk, w_kn, bias_n, cos_mh, sin_mh, head_dim), (x_mk, w_kn, bias_n, cos_mh, sin_mh)
+
+
+def _rotary_linear_bwd(head_dim, operands, cotangent):
+  _, vjp = jax.vjp(lambda *args: rotary_reference(*args, head_dim), *operands)
+  return vjp(cotangent)
+
+
+_rotary_linear.defvjp(_rotary_linear_fwd, _rotary_linear_bwd)
 
 
 def on_hopper() -> bool:
@@ -218,19 +288,27 @@ def swiglu_tanh(gate: jax.Array, up: jax.Array) -> jax.Array:
 
 def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = None, *,
                  up_kn: jax.Array | None = None, epilogue: str = "none", tiles: GemmTiles = GemmTiles(),
+                 weights_nk: bool = False, rotary: tuple[jax.Array, jax.Array] | None = None,
                  num_programs: int | None = None, interpret: Any = None) -> jax.Array:
   """(M, N): x @ w + bias ("none"), quick_gelu(x @ w + bias) ("quick_gelu"), or silu(x @ w) * (x @ up) with w the
   gate and `up_kn` the up projection ("swiglu", no bias). M must be a multiple of 8 and at least tile_m (the last
   row tile overlaps the one before it), N and K multiples of 2 tile_n (tile_n for swiglu) and tile_k: pad rows
   outside otherwise (`fused_linear` does). With tiles.k_splits = S > 1: (S, M, N) float32, the products of x and
-  w over each of S equal K ranges (their sum is x @ w; "none" without a bias only)."""
+  w over each of S equal K ranges (their sum is x @ w; "none" without a bias only). `weights_nk`: w (and up) given
+  as (N, K). "rotary": `rope.apply_rotary` of the rounded x @ w + b per head of tile_n columns, with
+  rotary=(cos, sin), each (M, tile_n / 2) float32."""
   if epilogue not in EPILOGUES:
     raise ValueError(f"fused_matmul: epilogue={epilogue!r}, expected one of {EPILOGUES}")
   swiglu = epilogue == "swiglu"
   if swiglu != (up_kn is not None) or (swiglu and bias_n is not None):
     raise ValueError("fused_matmul: epilogue='swiglu' takes the gate as w and the up projection as up_kn, no bias; "
                      "the other epilogues take no up_kn")
-  (m, k), (k2, n) = x_mk.shape, w_kn.shape
+  if (epilogue == "rotary") != (rotary is not None):
+    raise ValueError("fused_matmul: epilogue='rotary' takes rotary=(cos, sin), the other epilogues no rotary")
+  if weights_nk and interpret is not None:  # Mosaic's interpreter (jax 0.10) takes no transposed wgmma operand and
+    # has no swizzles: the same products from the (K, N) weights
+    w_kn, up_kn, weights_nk = w_kn.T, None if up_kn is None else up_kn.T, False
+  (m, k), (k2, n) = x_mk.shape, w_kn.shape[::-1] if weights_nk else w_kn.shape
   if k != k2 or x_mk.dtype != w_kn.dtype or (swiglu and (up_kn.shape != w_kn.shape or up_kn.dtype != w_kn.dtype)):
     up = "" if up_kn is None else f", up {up_kn.shape} {up_kn.dtype}"
     raise ValueError(f"fused_matmul: x {x_mk.shape} {x_mk.dtype}, w {w_kn.shape} {w_kn.dtype}{up} do not multiply")
@@ -251,6 +329,11 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
     raise ValueError(f"fused_matmul: bias {bias_n.shape}, expected ({n},)")
   if tiles.grid_minor not in ("m", "n"):
     raise ValueError(f"fused_matmul: grid_minor={tiles.grid_minor!r}, expected 'm' or 'n'")
+  pair = wg_n // 2  # rotary: a warpgroup's columns are one head, its two halves rotated pairwise
+  if rotary is not None and (wg_n % 16 or any(t.shape != (m, pair) or t.dtype != jnp.float32 for t in rotary)):
+    shapes = [(t.shape, str(t.dtype)) for t in rotary]
+    raise ValueError(f"fused_matmul: epilogue='rotary' takes tile_n={wg_n} (the head width, a multiple of 16) and "
+                     f"cos, sin of ({m}, {pair}) float32; got {shapes}")
   m_iters, n_iters, k_iters = pl.cdiv(m, tm), n // cta_n, k // (tk * splits)  # k_iters: steps of one K range
   tiles_per_split = m_iters * n_iters
   dtype = x_mk.dtype
@@ -271,24 +354,34 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
              and not smem_bias)
   num_programs = min(num_programs, splits * tiles_per_split // (2 if chained else 1))
   n_weights = 2 if swiglu else 1
+  # Each warpgroup's bias slot starts 128 bytes apart (a TMA's SMEM address; 80 columns of bf16 are 160 bytes)
+  bias_slot = wg_n if bias_n is None else wg_n + -wg_n % (128 // jnp.dtype(bias_n.dtype).itemsize)
 
   def pipeline(step, compute_context, state=None):
-    weight_spec = plgpu.BlockSpec((tk, cta_n), lambda kk: (kk, 0), transforms=swizzled(tk, dtype),
-                                  memory_space=plgpu.SMEM)
+    # wgmma takes one swizzle for both operands: the widest whose tile divides tile_k and a warpgroup's columns
+    # (128 bytes at the model's tiles; 32 at a head of 80 columns).
+    transforms = swizzled(tk if weights_nk else math.gcd(tk, wg_n), dtype)
+    if weights_nk:  # (N, K) weights: K is the minor dimension (128-byte swizzle), any warpgroup width of 8 rows
+      weight_spec = plgpu.BlockSpec((cta_n, tk), lambda kk: (0, kk), transforms=swizzled(tk, dtype),
+                                    memory_space=plgpu.SMEM)
+    else:
+      weight_spec = plgpu.BlockSpec((tk, cta_n), lambda kk: (kk, 0), transforms=transforms, memory_space=plgpu.SMEM)
     return plgpu.emit_pipeline_warp_specialized(
         step, grid=(k_iters,), memory_registers=40, wg_axis="wg", num_compute_wgs=2,
         max_concurrent_steps=tiles.stages, compute_context=compute_context, pipeline_state=state,
-        in_specs=[plgpu.BlockSpec((tm, tk), lambda kk: (0, kk), transforms=swizzled(tk, dtype),
+        in_specs=[plgpu.BlockSpec((tm, tk), lambda kk: (0, kk), transforms=transforms,
                                   memory_space=plgpu.SMEM)] + [weight_spec] * n_weights)
 
   def body(x_gmem, *refs):
-    w_gmems = refs[:n_weights]
-    bias_gmem, out_gmem = refs[n_weights:] if bias_n is not None else (None, refs[n_weights])
+    w_gmems, refs = refs[:n_weights], refs[n_weights:]
+    bias_gmem, refs = (refs[0], refs[1:]) if bias_n is not None else (None, refs)
+    (cos_gmem, sin_gmem, out_gmem) = refs if rotary is not None else (None, None) + refs
     unused = lambda *_, **__: None  # noqa: E731 - the allocations do not depend on the bodies
 
     @functools.partial(pl.run_scoped, allocations=pipeline(unused, unused).get_allocations(x_gmem, *w_gmems),
-                       out_smem=plgpu.SMEM((2, epi_m, wg_n), out_dtype, transforms=swizzled(wg_n, out_dtype)),
-                       bias_smem=plgpu.SMEM((2, wg_n), bias_gmem.dtype) if smem_bias else None,
+                       out_smem=(plgpu.SMEM((2, epi_m, wg_n), out_dtype, transforms=swizzled(wg_n, out_dtype))
+                                 if rotary is None else plgpu.SMEM((2, 2, epi_m, pair), out_dtype)),
+                       bias_smem=plgpu.SMEM((2, bias_slot), bias_gmem.dtype) if smem_bias else None,
                        bias_arrived=plgpu.Barrier(num_barriers=2) if smem_bias else None,
                        collective_axes="wg")
     def scope(allocations, out_smem, bias_smem, bias_arrived):
@@ -310,19 +403,37 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
           @functools.partial(pl.run_scoped, accs=[plgpu.ACC((tm, wg_n), jnp.float32) for _ in range(n_weights)])
           def accumulate(accs):
             if smem_bias:  # fetched while the main loop runs
-              plgpu.copy_gmem_to_smem(bias_gmem.at[cols], bias_smem.at[wg], bias_arrived.at[wg])
+              plgpu.copy_gmem_to_smem(bias_gmem.at[cols], bias_smem.at[wg, :wg_n], bias_arrived.at[wg])
             run(accs)
             y = accs[0][...]
             if bias_gmem is not None:
               if smem_bias:
                 plgpu.barrier_wait(bias_arrived.at[wg])
-              bias = bias_smem[wg] if smem_bias else bias_gmem[cols]
+              bias = bias_smem[wg, :wg_n] if smem_bias else bias_gmem[cols]
               y = y + lax.broadcast_in_dim(bias.astype(jnp.float32), (tm, wg_n), [1])
             if epilogue == "quick_gelu":  # y sigmoid(1.702 y) = y/2 + y/2 tanh(0.851 y)
               half = 0.5 * y
               y = half + half * jnp.tanh(0.851 * y)
             elif swiglu:
               y = swiglu_tanh(y, accs[1][...])
+            elif rotary is not None:  # rope.apply_rotary of the rounded product: (lo, hi) -> (lo c - hi s, hi c + lo s)
+              y = y.astype(out_dtype).astype(jnp.float32)
+              lo, hi = y[:, :pair], y[:, pair:]
+              rows = pl.ds(row0, tm)
+              # Straight from GMEM into the product's layout (Mosaic's unoptimized transfer; its interpreter
+              # takes a plain read)
+              c, s = (t[rows, :] if interpret is not None else plgpu.load(t, (rows, slice(None)), optimized=False)
+                      for t in (cos_gmem, sin_gmem))
+              parts = ((lo * c - hi * s).astype(out_dtype), (hi * c + lo * s).astype(out_dtype))
+              for e in range(tm // epi_m):
+                plgpu.wait_smem_to_gmem(0, wait_read_only=True)
+                for i, part in enumerate(parts):
+                  out_smem[wg, i] = part[e * epi_m:(e + 1) * epi_m]
+                plgpu.commit_smem()
+                for i in range(2):
+                  plgpu.copy_smem_to_gmem(out_smem.at[wg, i], out_gmem.at[pl.ds(row0 + e * epi_m, epi_m),
+                                                                           pl.ds(cols.start + i * pair, pair)])
+              return
             y = y.astype(out_dtype)
             out = out_gmem.at[split] if splits > 1 else out_gmem
             for e in range(tm // epi_m):
@@ -334,7 +445,10 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
         def step(_, x_smem, *rest):
           *w_smems, accs = rest
           for w_smem, acc in zip(w_smems, accs):
-            plgpu.wgmma(acc, x_smem, w_smem.at[:, pl.ds(wg * wg_n, wg_n)])
+            if not weights_nk:
+              plgpu.wgmma(acc, x_smem, w_smem.at[:, pl.ds(wg * wg_n, wg_n)])
+            else:
+              plgpu.wgmma(acc, x_smem, plgpu.transpose_ref(w_smem.at[pl.ds(wg * wg_n, wg_n)], (1, 0)))
           plgpu.wgmma_wait(0)
           return accs
 
@@ -344,12 +458,14 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
           state = jnp.where(info.local_index == 0, int(phase.START),
                             jnp.where(info.local_index == info.num_local_steps - 1, int(phase.STOP), int(phase.STEADY)))
         pipeline(step, compute_context, state)(x_gmem.at[pl.ds(row0, tm), k_range],
-                                        *(w.at[k_range, pl.ds(ni * cta_n, cta_n)] for w in w_gmems),
+                                        *(w.at[pl.ds(ni * cta_n, cta_n), k_range] if weights_nk else
+                                          w.at[k_range, pl.ds(ni * cta_n, cta_n)] for w in w_gmems),
                                         allocations=allocations)
 
     plgpu.wait_smem_to_gmem(0, wait_read_only=True)  # every store has left SMEM before the kernel ends
 
-  args = (x_mk, w_kn) + (() if up_kn is None else (up_kn,)) + (() if bias_n is None else (bias_n,))
+  args = ((x_mk, w_kn) + (() if up_kn is None else (up_kn,)) + (() if bias_n is None else (bias_n,))
+          + (() if rotary is None else tuple(rotary)))
   out_shape = (splits, m, n) if splits > 1 else (m, n)
   kernel = plgpu.kernel(body, out_type=jax.ShapeDtypeStruct(out_shape, out_dtype), grid=(num_programs,),
                         grid_names=("sm",), num_threads=3, thread_name="wg",
@@ -363,4 +479,5 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
 # each shape is traced and lowered once (a shared private function in the module) instead of once a layer: on a
 # CPU the 2B's batch-64 prefill traced + lowered in 23.3 s with 60 inlined kernels, 2.0 s this way (session 45).
 # XLA compiles a Mosaic kernel once per kernel hash either way.
-_fused_matmul_jit = jax.jit(fused_matmul, static_argnames=("epilogue", "tiles", "num_programs", "interpret"))
+_fused_matmul_jit = jax.jit(fused_matmul, static_argnames=("epilogue", "tiles", "weights_nk", "num_programs",
+                                                                  "interpret"))

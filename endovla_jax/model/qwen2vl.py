@@ -66,7 +66,7 @@ class Qwen2VL(nnx.Module):
     self.cfg = cfg
     dtype, param_dtype = cfg.compute_dtype, cfg.weight_dtype
     self.visual = VisionTower(cfg.vision, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=cfg.attention,
-                              mlp_kernels=cfg.prefill_kernels, qkv_form=cfg.vision_qkv)
+                              kernels=cfg.prefill_kernels, qkv_form=cfg.vision_qkv)
     self.language_model = TextModel(cfg.text, dtype=dtype, param_dtype=param_dtype, rngs=rngs,
                                    attention=cfg.attention, single_row=cfg.single_row_matmul,
                                    decode_kernels=cfg.decode_kernels, sibling_projections=cfg.sibling_projections,

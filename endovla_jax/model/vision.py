@@ -31,10 +31,11 @@ def quick_gelu(x: Array) -> Array:
 class VisionAttention(nnx.Module):
 
   def __init__(self, cfg: VisionConfig, *, dtype, param_dtype, rngs: nnx.Rngs, attention: str = "xla",
-               qkv_form: str = "one_gemm"):
+               qkv_form: str = "one_gemm", kernels: str = "xla"):
     d = cfg.embed_dim
     self.attention = attention
     self.qkv_form = qkv_form  # Qwen2VLConfig.vision_qkv
+    self.kernels = kernels  # Qwen2VLConfig.prefill_kernels
     self.num_heads = cfg.num_heads
     self.qkv = Linear(d, 3 * d, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
     self.proj = Linear(d, d, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
@@ -42,10 +43,14 @@ class VisionAttention(nnx.Module):
   def __call__(self, x_nd: Array, cos_nk: Array, sin_nk: Array, allowed_nn: Array) -> Array:
     """Leading axes of x (none, or images) are batch axes; allowed_nn masks keys per query."""
     *lead, n, d = x_nd.shape
-    q_nhk, k_nhk, v_nhk = self._qkv(x_nd)
-    # Rotary in fp32 as transformers' apply_rotary_pos_emb_vision, then back to the compute dtype.
-    q_nhk = apply_rotary(q_nhk.astype(jnp.float32), cos_nk, sin_nk).astype(x_nd.dtype)
-    k_nhk = apply_rotary(k_nhk.astype(jnp.float32), cos_nk, sin_nk).astype(x_nd.dtype)
+    fused = self._rotary_qkv(x_nd, cos_nk, sin_nk) if self.kernels == "mosaic" else None
+    if fused is not None:
+      q_nhk, k_nhk, v_nhk = fused
+    else:
+      q_nhk, k_nhk, v_nhk = self._qkv(x_nd)
+      # Rotary in fp32 as transformers' apply_rotary_pos_emb_vision, then back to the compute dtype.
+      q_nhk = apply_rotary(q_nhk.astype(jnp.float32), cos_nk, sin_nk).astype(x_nd.dtype)
+      k_nhk = apply_rotary(k_nhk.astype(jnp.float32), cos_nk, sin_nk).astype(x_nd.dtype)
     if self.attention == "cudnn":
       if lead:  # stacked (I, P, ...): one image per row, every patch sees every other (no mask)
         out_nhk = vision_kernels.model_attention(q_nhk, k_nhk, v_nhk) if vision_kernels.FRAME_ATTENTION else None
@@ -61,6 +66,25 @@ class VisionAttention(nnx.Module):
       probs = jax.nn.softmax(scores, axis=-1).astype(x_nd.dtype)
       out_nhk = jnp.einsum("...hnm,...mhk->...nhk", probs, v_nhk)
     return self.proj(out_nhk.reshape(*lead, n, d))
+
+  def _rotary_qkv(self, x_nd: Array, cos_nk: Array, sin_nk: Array) -> tuple[Array, Array, Array] | None:
+    """q and k with their rotary through `prefill_kernels.rotary_linear` (one GEMM each, the rotary in its
+    epilogue) and v as a GEMM of its own, where `rotary_applies` and no LoRA adapter is on; else None. Each is a
+    dense operand for the attention (no rotary pass, no copy out of one qkv product)."""
+    *lead, n, d = x_nd.shape
+    rows, head_dim = x_nd.size // d, d // self.num_heads
+    if ((self.qkv.lora is not None and self.qkv.lora.enabled)
+        or not prefill_kernels.rotary_applies(rows, d, d, head_dim, self.qkv.dtype)):
+      return None
+    x = x_nd.reshape(rows, d).astype(self.qkv.dtype)
+    w, b = self.qkv.kernel[...].astype(self.qkv.dtype), self.qkv.bias[...].astype(self.qkv.dtype)
+    # The tables' first halves (their second repeats them), one row per patch of every frame
+    cos, sin = (jnp.broadcast_to(t, (*lead, n, head_dim)).reshape(rows, head_dim)[:, :head_dim // 2]
+                for t in (cos_nk, sin_nk))
+    q, k = (prefill_kernels.rotary_linear(x, w[:, i * d:(i + 1) * d], b[i * d:(i + 1) * d], cos, sin,
+                                          head_dim=head_dim) for i in (0, 1))
+    v = x @ w[:, 2 * d:] + b[2 * d:]
+    return tuple(t.reshape(*lead, n, self.num_heads, head_dim) for t in (q, k, v))
 
   def _qkv(self, x_nd: Array) -> tuple[Array, Array, Array]:
     *lead, n, d = x_nd.shape
@@ -95,12 +119,12 @@ class VisionMlp(nnx.Module):
 class VisionBlock(nnx.Module):
 
   def __init__(self, cfg: VisionConfig, *, dtype, param_dtype, rngs: nnx.Rngs, attention: str = "xla",
-               mlp_kernels: str = "xla", qkv_form: str = "one_gemm"):
+               kernels: str = "xla", qkv_form: str = "one_gemm"):
     self.norm1 = LayerNorm(cfg.embed_dim, eps=cfg.layer_norm_eps, param_dtype=param_dtype)
     self.norm2 = LayerNorm(cfg.embed_dim, eps=cfg.layer_norm_eps, param_dtype=param_dtype)
     self.attn = VisionAttention(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=attention,
-                                qkv_form=qkv_form)
-    self.mlp = VisionMlp(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, kernels=mlp_kernels)
+                                qkv_form=qkv_form, kernels=kernels)
+    self.mlp = VisionMlp(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, kernels=kernels)
 
   def __call__(self, x_nd: Array, cos_nk: Array, sin_nk: Array, allowed_nn: Array) -> Array:
     x_nd = x_nd + self.attn(self.norm1(x_nd), cos_nk, sin_nk, allowed_nn)
@@ -127,14 +151,14 @@ class VisionTower(nnx.Module):
   """pixel patches, packed (N, 1176) or stacked (I, P, 1176) -> merged visual tokens (N / 4, out_hidden_size)."""
 
   def __init__(self, cfg: VisionConfig, *, dtype=jnp.float32, param_dtype=jnp.float32, rngs: nnx.Rngs,
-               attention: str = "xla", mlp_kernels: str = "xla", qkv_form: str = "one_gemm"):
+               attention: str = "xla", kernels: str = "xla", qkv_form: str = "one_gemm"):
     self.cfg = cfg
     self.dtype = dtype
     # Conv3d with stride == kernel over one patch is a matmul with the (embed, C*T*P*P) reshaped weight.
     self.patch_embed = Linear(cfg.patch_dim, cfg.embed_dim, use_bias=False, dtype=dtype, param_dtype=param_dtype,
                               rngs=rngs)
     self.blocks = nnx.List([VisionBlock(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs, attention=attention,
-                                        mlp_kernels=mlp_kernels, qkv_form=qkv_form) for _ in range(cfg.depth)])
+                                        kernels=kernels, qkv_form=qkv_form) for _ in range(cfg.depth)])
     self.merger = PatchMerger(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
 
   def features(self, pixel_values_np: Array, pos_hw_n2: Array, segment_n: Array) -> Array:
