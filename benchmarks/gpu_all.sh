@@ -68,6 +68,9 @@
 #           44: that kernel's scheduling options (approximate exp2, warpgroups taking turns, p v in place, early
 #               slot release) alone and end to end
 #           45: the 2B batch-64 call profiled with that kernel, then 2B and 7B 64 x 20 A/Bs with 5 repeats
+#           46: that kernel as the Sampler's default from 16 frames (session 55) against cuDNN (switch vitcudnn) at
+#               2B 64 / 16 x 20 and 7B 64 x 20 (for an H200: the targets), and the ViT's q/k GEMMs with the rotary
+#               in their epilogue (switch rotaryqkv) alone and end to end
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -516,7 +519,19 @@ wgmma_approx_pingpong_inplace,wgmma_approx_pingpong_inplace_release,wgmma_s3_app
     run latency_vit_wgmma_ab 300 python benchmarks/latency.py --sizes "${PART45_SIZE:-2b}" --skip-torch \
       --attention cudnn --exit-check-interval 0 --repeats 5 --cases 64x20 --prefill-kernels mosaic \
       --decode-kernels auto,auto+vitwgmma,auto --tokenizer "$tok" ;;
-  *) echo "part must be 1 to 45"; exit 2 ;;
+  46)
+    # Needs no .whl (~560 s). Session 55 (H100): the default (wgmma from 16 frames in a Sampler) 236.9 / 238.2
+    # frames/s at 2B 64 x 20 against 235.2 with vitcudnn, 16 x 20 165.5 / 164.0, 7B 64 x 20 98.8 / 97.6; the rotary
+    # epilogue lost (a projection 285 us against XLA's 216). Its tables are read from GMEM for every column tile.
+    run latency_wgmma_default_2b 300 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 5 --cases 64x20,16x20 --prefill-kernels mosaic \
+      --decode-kernels auto,auto+vitcudnn,auto,auto+rotaryqkv --tokenizer "$tok"
+    run latency_wgmma_default_7b 200 python benchmarks/latency.py --sizes 7b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 3 --cases 64x20 --prefill-kernels mosaic \
+      --decode-kernels auto,auto+vitcudnn --tokenizer "$tok"
+    run vit_attention_rotary 60 python benchmarks/prefill_forms.py --parts vit_attention --images 64,16,1 \
+      --vit-attention-forms model,rotary_gemm,no_rotary ;;
+  *) echo "part must be 1 to 46"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

@@ -2,6 +2,7 @@
 Mosaic GPU in its interpret mode) on the CPU against numpy's attention."""
 
 import functools
+import re
 
 import numpy as np
 import pytest
@@ -174,9 +175,54 @@ def test_vision_attention_takes_the_wgmma_kernel_with_its_switch_values_and_grad
     return jnp.sum(out ** 2), out
   with decode_kernels.switched("vitwgmma"):
     (_, out), grad = jax.value_and_grad(lambda x: loss_and_out(fused, x), has_aux=True)(x)
-  assert calls == [(1, 224, 2, 80)] and not VM.FRAME_ATTENTION  # the kernel ran once; the switch is back off
+  assert calls == [(1, 224, 2, 80)] and VM.FRAME_ATTENTION == "sampling"  # the kernel ran once; the switch is back
   (_, ref), ref_grad = jax.value_and_grad(lambda x: loss_and_out(plain, x), has_aux=True)(x)
   scale = float(np.abs(np.asarray(ref)).max())
   np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=3e-2 * scale, rtol=3e-2)
   np.testing.assert_allclose(np.asarray(grad), np.asarray(ref_grad), atol=5e-2 * float(np.abs(ref_grad).max()),
                              rtol=5e-2)
+
+
+def test_sampler_traces_take_the_wgmma_kernel_from_min_frames_one_kernel_for_all_layers(monkeypatch):
+  """By default (FRAME_ATTENTION="sampling") the wgmma kernel is for a Sampler's traces of the tower
+  (`sampling.encode_images` marks them) from MIN_FRAMES frames: there a stack of three cudnn-attention layers lowers
+  for CUDA (from this CPU) to one shared Mosaic GPU kernel; training's traces, fewer frames and switch vitcudnn
+  keep cuDNN; switch vitwgmma takes it everywhere."""
+  from flax import nnx
+
+  from endovla_jax.model import decode_kernels, sampling, vision
+  from endovla_jax.model import prefill_kernels as PK
+  from endovla_jax.model import vision_mosaic as VM
+  from endovla_jax.model.config import VisionConfig
+
+  assert VM.FRAME_ATTENTION == "sampling" and not VM.wanted(64)  # outside a Sampler: training, evaluation
+  with VM.sampling_trace():
+    assert VM.wanted(VM.MIN_FRAMES) and not VM.wanted(VM.MIN_FRAMES - 1)
+    with decode_kernels.switched("vitcudnn"):
+      assert not VM.wanted(64)
+  with decode_kernels.switched("vitwgmma"):
+    assert VM.wanted(1)
+  seen = []
+  model = type("Tower", (), {"encode_images": lambda self, *a: seen.append(VM._IN_SAMPLER)})()
+  arrays = {k: np.zeros((32, 2)) for k in ("pixel_values_np", "image_pos_hw_n2", "image_segment_n")}
+  sampling.encode_images(model, arrays, 16)
+  assert seen == [True] and not VM._IN_SAMPLER
+
+  monkeypatch.setattr(PK, "on_hopper", lambda: True)  # INTERPRET stays None: the GPU path
+  cfg = VisionConfig(depth=1, embed_dim=160, num_heads=2, mlp_ratio=4)
+  layers = [vision.VisionAttention(cfg, dtype=jnp.bfloat16, param_dtype=jnp.float32, rngs=nnx.Rngs(i),
+                                   attention="cudnn") for i in range(3)]
+  graphdef, states = nnx.split(nnx.List(layers))
+
+  def stack(states, x, cos, sin):
+    for layer in nnx.merge(graphdef, states):
+      x = layer(x, cos, sin, None)
+    return x
+
+  frames = VM.MIN_FRAMES
+  x = jax.ShapeDtypeStruct((frames, 224, 160), jnp.bfloat16)
+  cs = jax.ShapeDtypeStruct((frames, 224, 80), jnp.float32)
+  with VM.sampling_trace():
+    text = jax.jit(stack).trace(states, x, cs, cs).lower(lowering_platforms=("cuda",)).as_text()
+  assert text.count("custom_call @mosaic_gpu") == 1
+  assert len(re.findall(r"call @\w*frame_attention_wgmma\w*\(", text)) == 3

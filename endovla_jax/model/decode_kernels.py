@@ -166,7 +166,8 @@ SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows1": ("XLA_MLP_ROWS", "one")
             "vitpallas": ("vision_kernels.FRAME_ATTENTION", True), "nocopies": ("sampling.DEVICE_COPIES", False),
             "prefillall": ("sampling.PREFILL_LAST_ONLY", False),
             "smallprefill": ("prefill_kernels.SMALL_PREFILL", True),
-            "vitwgmma": ("vision_mosaic.FRAME_ATTENTION", True), "vitapprox": ("vision_mosaic.APPROX_MATH", True),
+            "vitwgmma": ("vision_mosaic.FRAME_ATTENTION", True), "vitcudnn": ("vision_mosaic.FRAME_ATTENTION", False),
+            "vitapprox": ("vision_mosaic.APPROX_MATH", True),
             "vitpingpong": ("vision_mosaic.PING_PONG", True), "vitinplace": ("vision_mosaic.IN_PLACE", True),
             "vitrelease": ("vision_mosaic.EARLY_RELEASE", True), "rotaryqkv": ("prefill_kernels.ROTARY_QKV", True)}
 # what `switched` sets and `switch_state` reports

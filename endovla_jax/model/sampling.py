@@ -45,7 +45,7 @@ from flax import nnx, struct
 
 from endovla_jax import sharding
 from endovla_jax.data.prompts import PROMPT_TYPES
-from endovla_jax.model import decode_kernels
+from endovla_jax.model import decode_kernels, vision_mosaic
 from endovla_jax.model.rope import text_position_ids
 from endovla_jax.model.text import init_cache
 from endovla_jax.rl import grammar
@@ -509,11 +509,12 @@ def encode_images(model: nnx.Module, arrays: dict[str, Array], n_images: int) ->
   rather than one block-diagonal N^2 attention over the whole batch, which is quadratic in the batch size.
   `n_images`: how many images of one size the patches hold (0: sizes differ, the packed layout)."""
   px_nf, pos_n2, seg_n = arrays["pixel_values_np"], arrays["image_pos_hw_n2"], arrays["image_segment_n"]
-  if not n_images:
-    return model.encode_images(px_nf, pos_n2, seg_n)
-  per = lambda x: x.reshape((n_images, x.shape[0] // n_images) + x.shape[1:])
-  # The stacked layout (I, P, ...): per-image attention with no mask (also what the fused cuDNN kernel needs).
-  return model.encode_images(per(px_nf), per(pos_n2), per(seg_n))
+  with vision_mosaic.sampling_trace():  # a Sampler's tower: vision_mosaic.FRAME_ATTENTION="sampling" applies
+    if not n_images:
+      return model.encode_images(px_nf, pos_n2, seg_n)
+    per = lambda x: x.reshape((n_images, x.shape[0] // n_images) + x.shape[1:])  # noqa: E731
+    # The stacked layout (I, P, ...): per-image attention with no mask (also what the fused cuDNN kernel needs).
+    return model.encode_images(per(px_nf), per(pos_n2), per(seg_n))
 
 
 # `model_logprobs` runs the LM head on blocks of up to LOGPROB_ROWS hidden states (a (512, V) float32 block: 311 MB
@@ -600,7 +601,8 @@ def _merged(graphdef: nnx.GraphDef, treedef: Any, leaves: Sequence[Array], packi
 @functools.cache
 def _vision_fn(graphdef: nnx.GraphDef, treedef: Any, packing: Packing | None, absent: tuple, switches: tuple = ()):
   """The jitted vision tower (`Sampler(vision_call="ahead")`): its weights and the batch's patches -> (M, D).
-  `switches` keys the cache as `_generate_fn`'s does (the ViT's attention reads one: switch vitpallas)."""
+  `switches` keys the cache as `_generate_fn`'s does (the ViT's attention reads some: vitpallas, vitwgmma,
+  vitcudnn)."""
 
   def run(leaves, images, n_images):
     return encode_images(_merged(graphdef, treedef, leaves, packing, absent), images, n_images)

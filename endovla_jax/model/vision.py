@@ -54,7 +54,7 @@ class VisionAttention(nnx.Module):
     if self.attention == "cudnn":
       if lead:  # stacked (I, P, ...): one image per row, every patch sees every other (no mask)
         out_nhk = vision_kernels.model_attention(q_nhk, k_nhk, v_nhk) if vision_kernels.FRAME_ATTENTION else None
-        if out_nhk is None and vision_mosaic.FRAME_ATTENTION:
+        if out_nhk is None and vision_mosaic.wanted(q_nhk.shape[0]):
           out_nhk = vision_mosaic.model_attention(q_nhk, k_nhk, v_nhk)
         if out_nhk is None:
           out_nhk = dot_product_attention(q_nhk, k_nhk, v_nhk, None, impl="cudnn")

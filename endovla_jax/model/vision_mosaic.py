@@ -16,18 +16,19 @@ softmax's row max and sum in registers), a memory warpgroup streams the frame's 
 block_kv (784 = 7 x 112) and at least 128: the last query block starts 128 rows before the end (it recomputes rows
 of the block before it and writes the same values), so nothing is masked and every copy stays in bounds.
 
-With FRAME_ATTENTION on (switch "vitwgmma"), a model with attention="cudnn" runs its ViT's stacked attention through
-it where it applies (`model_attention`); its backward pass is the model's XLA attention (so training would run the
-forward twice: the switch is for sampling). Timed on an H100 (session 54, `gpu_all.sh` parts 43-44): alone at 64
-frames 0.639-0.698 ms against cuDNN's 0.729-0.776 (10-13% less; 4 stages, the model's, against 0.713 at 2), right
-to bf16 rounding (max abs diff 2e-3); end to end 2B 64 x 20 +0.2-1.2% (within one A/B's noise), 7B 64 x 20 +0.0%.
-So it stays off. None of the scheduling options (`frame_attention_wgmma`'s keywords) gained alone. Tests:
+A model with attention="cudnn" runs its ViT's stacked attention through it where FRAME_ATTENTION wants it (by
+default a Sampler's traces from MIN_FRAMES frames) and it applies (`model_attention`); its backward pass is the
+model's XLA attention, so training keeps cuDNN. Timed on an H100 (sessions 54-55, `gpu_all.sh` parts 43-45): alone
+at 64 frames 0.639-0.698 ms against cuDNN's 0.729-0.776 (10-13% less; 4 stages, the model's, against 0.713 at 2),
+right to bf16 rounding (max abs diff 2e-3); end to end 2B 64 x 20 +0.2 to +1.7%, 7B 64 x 20 +0.0 and +1.2%.
+None of the scheduling options (`frame_attention_wgmma`'s keywords) gained alone. Tests:
 tests/test_vision_kernels.py (Mosaic GPU's interpret mode on a CPU, where both products are computed from the
 loaded values, against numpy; lowered for CUDA with the wgmma products and with every option).
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 from typing import Any
@@ -42,9 +43,17 @@ from endovla_jax.model.prefill_kernels import swizzled
 from endovla_jax.model.vision_kernels import xla_attention_grads
 
 _ROWS = 64  # query rows of one compute warpgroup (wgmma's M)
-# Whether a model with attention="cudnn" runs its ViT's stacked attention through `model_attention` instead of
-# cuDNN. Read at trace time (decode-kernel switch "vitwgmma"). Off: end to end within the noise (module doc).
-FRAME_ATTENTION = False
+# Where a model with attention="cudnn" runs its ViT's stacked attention through `model_attention` instead of cuDNN
+# (`wanted`): "sampling", in a Sampler's traces of the tower (`sampling_trace`) from MIN_FRAMES frames; True, every
+# trace (decode-kernel switch "vitwgmma"); False, none (switch "vitcudnn"). Not for training: the kernel's backward
+# is XLA's attention (the (P, P) probabilities of every head in memory), where cuDNN's is a fused flash backward.
+# Read at trace time. H100, sessions 54-55 (latency.py, same tokens): 2B 64 x 20 +0.2 to +1.7% frames/s in six
+# A/Bs (session 55 as the default: 236.9 / 238.2 against 235.2 with vitcudnn), 2B 16 x 20 +0.9% (165.5 / 164.0),
+# 7B 64 x 20 +0.0% (session 54) and +1.2% (98.8 / 97.6); first call +7 s (the kernel traced once a shape). One
+# frame alone is within 0.003 ms of cuDNN, so batch 1 keeps cuDNN.
+FRAME_ATTENTION: bool | str = "sampling"
+MIN_FRAMES = 16  # the fewest frames timed end to end with a gain (2B 16 x 20, above)
+_IN_SAMPLER = False  # set while a Sampler traces its vision tower
 BLOCK_KV = 112  # keys a pipeline step: 784 patches = 7 x 112
 # Mosaic GPU interpret-mode parameters for the model's calls off a GPU (tests set them); None: only on a Hopper GPU.
 INTERPRET: Any = None
@@ -57,6 +66,22 @@ APPROX_MATH = False
 PING_PONG = False
 IN_PLACE = False
 EARLY_RELEASE = False
+
+
+@contextlib.contextmanager
+def sampling_trace():
+  """Marks the traces inside the block as a Sampler's (where FRAME_ATTENTION="sampling" applies)."""
+  global _IN_SAMPLER
+  saved, _IN_SAMPLER = _IN_SAMPLER, True
+  try:
+    yield
+  finally:
+    _IN_SAMPLER = saved
+
+
+def wanted(frames: int) -> bool:
+  """Whether a stacked ViT attention over `frames` frames traced now should take `model_attention` (FRAME_ATTENTION)."""
+  return FRAME_ATTENTION is True or (FRAME_ATTENTION == "sampling" and _IN_SAMPLER and frames >= MIN_FRAMES)
 
 
 def model_options() -> dict:
@@ -81,7 +106,10 @@ def model_attention(q_iphd: jax.Array, k_iphd: jax.Array, v_iphd: jax.Array) -> 
 
 @jax.custom_vjp
 def _differentiable(q_iphd, k_iphd, v_iphd):
-  return frame_attention_wgmma(q_iphd, k_iphd, v_iphd, block_kv=BLOCK_KV, interpret=INTERPRET, **model_options())
+  # One jitted kernel shared by the tower's layers: traced and lowered once a shape, not once a layer (as
+  # prefill_kernels' GEMM); interpret mode (tests) calls it unwrapped, as prefill_kernels does.
+  attention = frame_attention_wgmma if INTERPRET is not None else _frame_attention_jit
+  return attention(q_iphd, k_iphd, v_iphd, block_kv=BLOCK_KV, interpret=INTERPRET, **model_options())
 
 
 def _differentiable_fwd(q_iphd, k_iphd, v_iphd):
@@ -212,3 +240,7 @@ def frame_attention_wgmma(q_iphd: jax.Array, k_iphd: jax.Array, v_iphd: jax.Arra
                                                              lowering_semantics=plgpu.LoweringSemantics.Warpgroup),
                         interpret=interpret)
   return kernel(q_iphd, k_iphd, v_iphd)
+
+
+_frame_attention_jit = jax.jit(frame_attention_wgmma, static_argnames=(
+    "block_kv", "stages", "approx_math", "ping_pong", "in_place", "early_release", "interpret"))
