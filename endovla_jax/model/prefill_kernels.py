@@ -358,14 +358,13 @@ def fused_matmul(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = No
   bias_slot = wg_n if bias_n is None else wg_n + -wg_n % (128 // jnp.dtype(bias_n.dtype).itemsize)
 
   def pipeline(step, compute_context, state=None):
-    # wgmma takes one swizzle for both operands: the widest whose tile divides tile_k and a warpgroup's columns
-    # (128 bytes at the model's tiles; 32 at a head of 80 columns).
+    # One swizzle for both operands (Mosaic's layout inference finds no layouts for a wgmma of mixed swizzles): the
+    # widest whose tile divides tile_k and, for (K, N) weights, a warpgroup's columns (128 bytes at the model's
+    # tiles, 32 at a head of 80 columns); (N, K) weights keep tile_k's at any warpgroup width of 8 rows.
     transforms = swizzled(tk if weights_nk else math.gcd(tk, wg_n), dtype)
-    if weights_nk:  # (N, K) weights: K is the minor dimension (128-byte swizzle), any warpgroup width of 8 rows
-      weight_spec = plgpu.BlockSpec((cta_n, tk), lambda kk: (0, kk), transforms=swizzled(tk, dtype),
-                                    memory_space=plgpu.SMEM)
-    else:
-      weight_spec = plgpu.BlockSpec((tk, cta_n), lambda kk: (kk, 0), transforms=transforms, memory_space=plgpu.SMEM)
+    weight_spec = (plgpu.BlockSpec((cta_n, tk), lambda kk: (0, kk), transforms=transforms, memory_space=plgpu.SMEM)
+                   if weights_nk else
+                   plgpu.BlockSpec((tk, cta_n), lambda kk: (kk, 0), transforms=transforms, memory_space=plgpu.SMEM))
     return plgpu.emit_pipeline_warp_specialized(
         step, grid=(k_iters,), memory_registers=40, wg_axis="wg", num_compute_wgs=2,
         max_concurrent_steps=tiles.stages, compute_context=compute_context, pipeline_state=state,

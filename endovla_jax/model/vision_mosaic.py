@@ -47,10 +47,10 @@ _ROWS = 64  # query rows of one compute warpgroup (wgmma's M)
 # (`wanted`): "sampling", in a Sampler's traces of the tower (`sampling_trace`) from MIN_FRAMES frames; True, every
 # trace (decode-kernel switch "vitwgmma"); False, none (switch "vitcudnn"). Not for training: the kernel's backward
 # is XLA's attention (the (P, P) probabilities of every head in memory), where cuDNN's is a fused flash backward.
-# Read at trace time. H100, sessions 54-55 (latency.py, same tokens): 2B 64 x 20 +0.2 to +1.7% frames/s in six
-# A/Bs (session 55 as the default: 236.9 / 238.2 against 235.2 with vitcudnn), 2B 16 x 20 +0.9% (165.5 / 164.0),
-# 7B 64 x 20 +0.0% (session 54) and +1.2% (98.8 / 97.6); first call +7 s (the kernel traced once a shape). One
-# frame alone is within 0.003 ms of cuDNN, so batch 1 keeps cuDNN.
+# Read at trace time. H100, sessions 54-55 (latency.py, same tokens): 2B 64 x 20 +0.2 to +1.7% frames/s in seven
+# A/Bs (session 55 as the default: 236.9 / 238.2 against 235.2 with vitcudnn; 235.0 / 233.7 against 232.5), 2B
+# 16 x 20 +0.9% (165.5 / 164.0), 7B 64 x 20 +0.0% (session 54) and +1.2% (98.8 / 97.6); first call +7 to +10 s (the
+# kernel traced once a shape). One frame alone is within 0.003 ms of cuDNN, so batch 1 keeps cuDNN.
 FRAME_ATTENTION: bool | str = "sampling"
 MIN_FRAMES = 16  # the fewest frames timed end to end with a gain (2B 16 x 20, above)
 _IN_SAMPLER = False  # set while a Sampler traces its vision tower
