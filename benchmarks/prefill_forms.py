@@ -141,12 +141,8 @@ def vit_attention(x_ipd, w_qkv, b_qkv, w_o, b_o, cos_pk, sin_pk, form: str, impl
     q, k = qk[:, :, 0], qk[:, :, 1]
     v = (x_v @ w_qkv[:, 2 * d:] + b_qkv[2 * d:]).reshape(i, p, d // hd, hd)
   elif form == "rotary_gemm":
-    from endovla_jax.model.prefill_kernels import rotary_linear
-    x2, half = x_ipd.reshape(i * p, d), hd // 2
-    c, s = (jnp.broadcast_to(t[:, :half], (i, p, half)).reshape(i * p, half) for t in (cos_pk, sin_pk))
-    q, k = (rotary_linear(x2, w_qkv[:, j * d:(j + 1) * d], b_qkv[j * d:(j + 1) * d], c, s,
-                          head_dim=hd).reshape(i, p, d // hd, hd) for j in (0, 1))
-    v = (x_ipd @ w_qkv[:, 2 * d:] + b_qkv[2 * d:]).reshape(i, p, d // hd, hd)
+    from endovla_jax.model.prefill_kernels import rotary_qkv
+    q, k, v = rotary_qkv(x_ipd, w_qkv, b_qkv, cos_pk, sin_pk, heads=d // hd)
   elif form in ("model", "no_rotary"):
     qkv = (x_ipd @ w_qkv + b_qkv).reshape(i, p, 3, d // hd, hd)
     q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]

@@ -132,23 +132,41 @@ def tiles_for(rows: int, epilogue: str) -> GemmTiles | None:
 
 def applies(rows: int, k: int, n: int, dtype, *, epilogue: str) -> bool:
   """Whether `fused_linear` takes an (rows, k) x (k, n) GEMM (n: gate columns for swiglu) here: enough rows
-  (`tiles_for`), widths that fit those tiles, a 16-bit dtype, no sharding plan active, and a Hopper GPU (or
-  interpret mode)."""
-  from endovla_jax.sharding import active_plan  # a kernel call is one device's: not under a sharding plan
+  (`tiles_for`), widths that fit those tiles, and `_runs_here(dtype)`."""
   t = tiles_for(rows, epilogue)
   return (t is not None and k % t.tile_k == 0 and n % (t.tile_n if epilogue == "swiglu" else 2 * t.tile_n) == 0
-          and jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)) and active_plan() is None
-          and (INTERPRET is not None or on_hopper()))
+          and _runs_here(dtype))
 
 
 def rotary_applies(rows: int, k: int, n: int, head_dim: int, dtype) -> bool:
   """Whether `rotary_linear` takes an (rows, k) x (k, n) projection of heads of `head_dim` here: ROTARY_QKV on,
-  MIN_ROWS rows or more, widths that fit ROTARY_TILES, a 16-bit dtype, no sharding plan, a Hopper GPU (or
-  interpret mode)."""
-  from endovla_jax.sharding import active_plan
+  MIN_ROWS rows or more, widths that fit ROTARY_TILES, and `_runs_here(dtype)`."""
   return (ROTARY_QKV and rows >= MIN_ROWS and k % ROTARY_TILES.tile_k == 0 and head_dim % 16 == 0
-          and n % (2 * head_dim) == 0 and jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
-          and active_plan() is None and (INTERPRET is not None or on_hopper()))
+          and n % (2 * head_dim) == 0 and _runs_here(dtype))
+
+
+def _runs_here(dtype) -> bool:
+  """A 16-bit dtype, no sharding plan active (a kernel call is one device's), and a Hopper GPU (or interpret mode)."""
+  from endovla_jax.sharding import active_plan
+  return (jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)) and active_plan() is None
+          and (INTERPRET is not None or on_hopper()))
+
+
+def rotary_qkv(x_nd: jax.Array, w_qkv: jax.Array, b_qkv: jax.Array, cos_nk: jax.Array, sin_nk: jax.Array, *,
+               heads: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """A ViT attention's q and k (each rotated, through `rotary_linear`) and v (XLA's GEMM of its own) from x
+  (..., N, D) and its (D, 3 D) qkv projection, with rotary tables broadcastable to (..., N, head_dim): each
+  (..., N, heads, head_dim), a dense operand for the attention."""
+  *lead, n, d = x_nd.shape
+  rows, head_dim = x_nd.size // d, d // heads
+  x = x_nd.reshape(rows, d)
+  # The tables' first halves (their second repeats them), one row per patch of every frame
+  cos, sin = (jnp.broadcast_to(t, (*lead, n, head_dim)).reshape(rows, head_dim)[:, :head_dim // 2]
+              for t in (cos_nk, sin_nk))
+  q, k = (rotary_linear(x, w_qkv[:, i * d:(i + 1) * d], b_qkv[i * d:(i + 1) * d], cos, sin, head_dim=head_dim)
+          for i in (0, 1))
+  v = x @ w_qkv[:, 2 * d:] + b_qkv[2 * d:]
+  return tuple(t.reshape(*lead, n, heads, head_dim) for t in (q, k, v))
 
 
 def rotary_linear(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array, cos_mh: jax.Array, sin_mh: jax.Array, *,

@@ -68,23 +68,16 @@ class VisionAttention(nnx.Module):
     return self.proj(out_nhk.reshape(*lead, n, d))
 
   def _rotary_qkv(self, x_nd: Array, cos_nk: Array, sin_nk: Array) -> tuple[Array, Array, Array] | None:
-    """q and k with their rotary through `prefill_kernels.rotary_linear` (one GEMM each, the rotary in its
-    epilogue) and v as a GEMM of its own, where `rotary_applies` and no LoRA adapter is on; else None. Each is a
-    dense operand for the attention (no rotary pass, no copy out of one qkv product)."""
-    *lead, n, d = x_nd.shape
+    """`prefill_kernels.rotary_qkv` (q and k one GEMM each, the rotary in its epilogue; v a GEMM of its own) where
+    `rotary_applies` and no LoRA adapter is on; else None. Each is a dense operand for the attention (no rotary
+    pass, no copy out of one qkv product)."""
+    d = x_nd.shape[-1]
     rows, head_dim = x_nd.size // d, d // self.num_heads
     if ((self.qkv.lora is not None and self.qkv.lora.enabled)
         or not prefill_kernels.rotary_applies(rows, d, d, head_dim, self.qkv.dtype)):
       return None
-    x = x_nd.reshape(rows, d).astype(self.qkv.dtype)
     w, b = self.qkv.kernel[...].astype(self.qkv.dtype), self.qkv.bias[...].astype(self.qkv.dtype)
-    # The tables' first halves (their second repeats them), one row per patch of every frame
-    cos, sin = (jnp.broadcast_to(t, (*lead, n, head_dim)).reshape(rows, head_dim)[:, :head_dim // 2]
-                for t in (cos_nk, sin_nk))
-    q, k = (prefill_kernels.rotary_linear(x, w[:, i * d:(i + 1) * d], b[i * d:(i + 1) * d], cos, sin,
-                                          head_dim=head_dim) for i in (0, 1))
-    v = x @ w[:, 2 * d:] + b[2 * d:]
-    return tuple(t.reshape(*lead, n, self.num_heads, head_dim) for t in (q, k, v))
+    return prefill_kernels.rotary_qkv(x_nd.astype(self.qkv.dtype), w, b, cos_nk, sin_nk, heads=self.num_heads)
 
   def _qkv(self, x_nd: Array) -> tuple[Array, Array, Array]:
     *lead, n, d = x_nd.shape
