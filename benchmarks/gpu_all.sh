@@ -77,9 +77,6 @@
 #               for the tower's call (switch gemmv2) or both calls (gemmv2all + ropefence): 2B 64 x 20 and batch 1
 #               A/Bs (PART48_BLOCK=1: the ViT block's census and time first; PART48_7B=1: the 7B 64 x 20 A/B);
 #               batch 1 also without the decode loop's in-place rows (switch slicedrows)
-#           49: batch 1's gate/up + SwiGLU as one Mosaic kernel on the post-attention norm's 64-row tile (switch
-#               rowstile; tilestages5: its pipeline 5 deep): 2B 1 x 20 / 1 x 6 and 7B 1 x 20 A/Bs, then the 2B
-#               1 x 6 call profiled with it
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -582,23 +579,7 @@ wgmma_approx_pingpong_inplace,wgmma_approx_pingpong_inplace_release,wgmma_s3_app
         --exit-check-interval 0 --repeats 5 --cases 1x20,1x6 --prefill-kernels mosaic \
         --decode-kernels auto,auto+gemmv2,auto+slicedrows,auto --tokenizer "$tok"
     fi ;;
-  49)
-    # Needs no .whl (~510 s). Session 60's profile of 2B 1 x 6 (H200): per layer and step XLA's gate/up GEMV 15.9
-    # us (55 MB: 72% of the HBM peak) and SwiGLU as a pass of its own 1.4; the batched step's kernel (STEP_TILES,
-    # 64 rows) ran the same GEMM + SwiGLU in 15.3 alone (session 51). XLA_MLP_ROWS="tile" has the norm write its
-    # row into a 64-row tile the kernel takes as it is (no pad, no SwiGLU pass). Session 60 (H200): 16.2 us in the
-    # step, and its row 0 alone into the down GEMM was padded again (1.3 us): 1 x 20 28.1 / 27.9 against 28.7 /
-    # 28.5. Since then two of the tile's rows go into the down GEMM (no pad): untimed, as is tilestages5.
-    run latency_rowstile_2b 300 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
-      --exit-check-interval 0 --repeats 5 --cases 1x20,1x6 --prefill-kernels mosaic \
-      --decode-kernels auto,auto+rowstile,auto+rowstile+tilestages5,auto --tokenizer "$tok"
-    run latency_rowstile_7b 150 python benchmarks/latency.py --sizes 7b --skip-torch --attention cudnn \
-      --exit-check-interval 0 --repeats 3 --cases 1x20 --prefill-kernels mosaic \
-      --decode-kernels auto,auto+rowstile --tokenizer "$tok"
-    run profile_rowstile 100 python benchmarks/profile_sampler.py --size 2b --batch 1 --new-tokens 6 \
-      --attention cudnn --prefill-kernels mosaic --decode-kernels auto+rowstile --hlo-what --calls 3 --top 16 \
-      --tokenizer "$tok" ;;
-  *) echo "part must be 1 to 49"; exit 2 ;;
+  *) echo "part must be 1 to 48"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

@@ -438,42 +438,6 @@ def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, mlp_rows, 
       steps(kernels)
 
 
-def test_decode_step_mlp_on_the_norms_row_tile_equals_the_two_row_form(monkeypatch):
-  """XLA_MLP_ROWS="tile" (switch rowstile), a bf16 model with prefill_kernels="mosaic": the post-attention norm
-  writes its row as row 0 of a STEP_TILES row tile (the other rows unwritten: NaN in the interpreter, so a kernel
-  mixing rows would spread them), gate/up + SwiGLU run on the tile as one `fused_matmul` (interpreted), and two
-  decode steps give the "two_in" form's hidden states and caches within bf16 rounding (SwiGLU rounded once, not
-  after each GEMM). Without the Mosaic kernels or with a LoRA adapter on, the tile form is "two_in"."""
-  from endovla_jax.model import prefill_kernels as PK
-  monkeypatch.setattr(PK, "INTERPRET", PK.interpret_params())
-  cfg = _tiny(dtype="bfloat16", param_dtype="bfloat16", decode_kernels="pallas_attention", prefill_kernels="mosaic")
-  model = random_model(cfg, std=0.2)
-  state = nnx.state(model)
-  tile = PK.STEP_TILES.tile_m
-  assert dk._tile_mlp(model.language_model.layers[0].mlp) == tile
-  assert dk._tile_mlp(random_model(cfg.replace(prefill_kernels="xla")).language_model.layers[0].mlp) == 0
-  t = 5  # fewer prompt rows than the batched step's kernel takes: the prefill is XLA's
-  ids = jax.random.randint(jax.random.key(1), (1, t), 0, 400)
-  cache = init_cache(cfg.text, 1, dk.cache_length(t + 4), dtype=jnp.bfloat16)
-  _, cache = model.decode(model.embed(ids), jnp.ones((1, t), jnp.int32), kv_cache=cache, cache_index=0)
-  calls = []
-  real = PK.fused_linear
-  monkeypatch.setattr(PK, "fused_linear", lambda *a, **kw: calls.append(a[0].shape) or real(*a, **kw))
-
-  def steps(mlp_rows):
-    monkeypatch.setattr(dk, "XLA_MLP_ROWS", mlp_rows)
-    return jax.jit(lambda cache: _two_steps(nnx.merge(graph_def(cfg), state), cache, t))(cache)
-
-  (h_tile, c_tile), (h_two, c_two) = steps("tile"), steps("two_in")
-  assert calls == [(tile, cfg.text.hidden_size)] * (2 * cfg.text.num_layers)  # "two_in" never takes the kernel
-  for a, b in zip(h_tile + [c_tile.keys, c_tile.values], h_two + [c_two.keys, c_two.values]):
-    a, b = _f64(a.astype(jnp.float32)), _f64(b.astype(jnp.float32))
-    assert np.isfinite(a).all()
-    np.testing.assert_allclose(a, b, rtol=3e-2, atol=3e-2 * np.abs(b).max())
-  apply_lora(model, LoRAConfig(rank=2, alpha=4.0), rngs=nnx.Rngs(0))
-  assert dk._tile_mlp(model.language_model.layers[0].mlp) == 0
-
-
 @pytest.mark.parametrize("fuse", ["", "block@3"])
 def test_decode_step_reads_a_packed_samplers_vectors_from_their_stacks(monkeypatch, fuse):
   """With the 1-D weights stacked (`sampling.pack_leaves(max_ndim=1)`, the Sampler's default on one device) and
@@ -568,7 +532,7 @@ def test_supports_one_row_without_active_lora_only():
 
 @pytest.mark.parametrize("kernels", ["pallas", "pallas_attention", "auto", "auto+rows1", "auto+prefetcho",
                                      "auto+block", "pallas+block", "auto+block+stamps",
-                                     "auto+block+noacq", "auto+packed", "auto+rowstile"])
+                                     "auto+block+noacq", "auto+packed"])
 def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   """Lowered for a GPU from this CPU (no compile): every kernel passes Pallas' Triton lowering (power-of-two
   blocks, supported ops) at the real shapes. "auto", traced as if the default backend were a GPU, is
@@ -578,22 +542,18 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   its phases in one program, the waits' polling loops and atomic counts, two programs per SM of an H100 / H200;
   "+stamps" with its phases stamped: `block_stamps`, the GPU timer read by inline PTX; "+noacq" its waits without
   the acquiring atomic, the poll loop kept by a masked store; "+packed" the 1-D weights stacked as the Sampler
-  packs them, the kernels reading their rows from the stacks: `_RowRef`'s one indexer a load; "+rowstile" the
-  post-attention norm writing a 64-row tile that gate/up + SwiGLU take as one Mosaic GPU kernel, XLA_MLP_ROWS
-  "tile", with prefill_kernels="mosaic" on a Hopper GPU)."""
+  packs them, the kernels reading their rows from the stacks: `_RowRef`'s one indexer a load)."""
   monkeypatch.setattr(dk, "INTERPRET", False)
   kernels, *flags = kernels.split("+")
   flag, stamped = (flags or [""])[0], "stamps" in flags
   monkeypatch.setattr(dk, "WAIT_ACQUIRE", "noacq" not in flags)
-  monkeypatch.setattr(dk, "XLA_MLP_ROWS", {"rows1": "one", "rowstile": "tile"}.get(flag, "two_in"))
+  monkeypatch.setattr(dk, "XLA_MLP_ROWS", "one" if flag == "rows1" else "two_in")
   monkeypatch.setattr(dk, "PREFETCH_O_PROJ", flag == "prefetcho")
   monkeypatch.setattr(dk, "FUSE_ATTENTION_BLOCK", flag == "block")
   monkeypatch.setattr(dk, "BLOCK_PROGRAMS", 256)
   if kernels == "auto":
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-  monkeypatch.setattr(dk.prefill_kernels, "on_hopper", lambda: True)  # INTERPRET stays None: the GPU path
-  cfg = model_config.qwen2vl_2b(dtype="bfloat16", param_dtype="bfloat16", decode_kernels=kernels,
-                                prefill_kernels="mosaic" if flag == "rowstile" else "xla")
+  cfg = model_config.qwen2vl_2b(dtype="bfloat16", param_dtype="bfloat16", decode_kernels=kernels)
   cfg = cfg.replace(text=dataclasses.replace(cfg.text, num_layers=2))  # the 2B layer shapes, two of them
   graphdef, abstract = nnx.split(nnx.eval_shape(lambda: Qwen2VL(cfg, rngs=nnx.Rngs(0))))
   cache = jax.eval_shape(lambda: init_cache(cfg.text, 1, dk.cache_length(346), dtype=jnp.bfloat16))
@@ -627,9 +587,6 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   assert text.count("__gpu$xla.gpu.triton") == expected
   assert text.count('name = "decode_attend_prefetch"') == (n_layers if flag == "prefetcho" else 0)
   assert text.count('name = "decode_attention_block"') == (n_layers if flag == "block" else 0)
-  assert text.count("custom_call @mosaic_gpu") == (flag == "rowstile")  # one jitted kernel for every layer
-  tiles = [line for line in text.splitlines() if "-> (tensor<1536xbf16>, tensor<64x1536xbf16>)" in line]
-  assert len(tiles) == (n_layers if flag == "rowstile" else 0)  # the post-attention norms' row tiles
   if packing is not None:  # the stacks of hidden-size vectors (norm scales, q biases) and of k / v biases
     stacked = {tuple(leaves[s].shape) for s, r in zip(packing.stack_i, packing.row_i) if r >= 0}
     (hidden_rows,), (kv_rows,) = ([rows for rows, width in stacked if width == w] for w in (1536, 256))

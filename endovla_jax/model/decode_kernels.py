@@ -70,7 +70,6 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pl_triton
 
 from endovla_jax import sharding
-from endovla_jax.model import prefill_kernels
 
 Array = jax.Array
 F32 = jnp.float32
@@ -110,15 +109,10 @@ FOLD_INPUT_NORM = True
 #   "two_in"  two rows into gate/up (no first pad), row 0 on from there as under "one": the default since session
 #             41 (H100, `decode_step.py`: 1.687 vs 1.726 ms a step, and with the attention block as one kernel 1.669
 #             vs 1.705, 1.736 vs 1.798 on another H100; `latency.py` 1 x 20 24.5 vs 24.1 frames/s, 1 x 6 57.8 vs
-#             56.5);
-#   "tile"    the norm's row as row 0 of a (prefill_kernels.STEP_TILES.tile_m, D) buffer, gate/up + SwiGLU on it
-#             as one `prefill_kernels.fused_matmul` (no pad, no SwiGLU pass: 1.4 us of XLA's 17.3 a layer on an
-#             H200, session 60), two rows on into the down GEMM (row 0 kept). The buffer's other rows are left
-#             unwritten: each row of a GEMM's output depends on its own input row alone, and only row 0 is read.
-#             Where the model's MLP does not take that kernel (`_tile_mlp`), "two_in".
-# Read at trace time (decode_step.py NAME+rows1 / NAME+rows2 / NAME+rows2in / NAME+rowstile).
+#             56.5).
+# Read at trace time (decode_step.py NAME+rows1 / NAME+rows2 / NAME+rows2in).
 XLA_MLP_ROWS = "two_in"
-_XLA_MLP_ROWS = ("one", "two", "two_in", "tile")
+_XLA_MLP_ROWS = ("one", "two", "two_in")
 # Issue each kernel's loads that depend on nothing computed (norm scales, o_proj's weight tiles, attend's cache
 # chunk) before its reductions: a reduction across warps is a barrier that a later load cannot be hoisted over, so
 # in program order the cold HBM load would wait for it (in the decode step the small kernels run 2-3x longer than
@@ -162,9 +156,7 @@ WAIT_ACQUIRE = True
 # instead of ld.volatile for what other programs wrote (both no change).
 # The switches above by the short names benchmarks take (decode_step.py / latency.py "NAME+flag+flag"):
 SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows1": ("XLA_MLP_ROWS", "one"),
-            "rows2": ("XLA_MLP_ROWS", "two"), "rows2in": ("XLA_MLP_ROWS", "two_in"),
-            "rowstile": ("XLA_MLP_ROWS", "tile"), "late": ("EARLY_LOADS", False),
-            "tilestages5": ("prefill_kernels.STEP_TILES", prefill_kernels.GemmTiles(64, 128, 64, stages=5)),
+            "rows2": ("XLA_MLP_ROWS", "two"), "rows2in": ("XLA_MLP_ROWS", "two_in"), "late": ("EARLY_LOADS", False),
             "prefetcho": ("PREFETCH_O_PROJ", True),
             "block": ("FUSE_ATTENTION_BLOCK", True), "noacq": ("WAIT_ACQUIRE", False),
             # attend_rows' default slot splits aimed at fewer / more programs (attend1: never split)
@@ -487,47 +479,40 @@ def _normed(w, v, inv, dtype):
   return w.astype(dtype) * (v.astype(F32) * inv).astype(dtype)
 
 
-def _norm_kernel(*refs, norm: _NormSpec, two_rows: bool, early: bool, tile_rows: int):
+def _norm_kernel(*refs, norm: _NormSpec, two_rows: bool, early: bool):
   if norm.n_parts:
     x_ref, parts_ref, w_ref, x_out_ref, h_out_ref = refs
   else:
     (x_ref, w_ref, x_out_ref, h_out_ref), parts_ref = refs, None
-  _write_norm(x_ref, parts_ref, w_ref, x_out_ref, h_out_ref, norm=norm, two_rows=two_rows, early=early,
-              tile_rows=tile_rows)
+  _write_norm(x_ref, parts_ref, w_ref, x_out_ref, h_out_ref, norm=norm, two_rows=two_rows, early=early)
 
 
 def _write_norm(x_ref, parts_ref, w_ref, x_out_ref, h_out_ref, *, norm: _NormSpec, two_rows: bool, early: bool,
-                uncached: bool = False, tile_rows: int = 0):
-  """x_out = x + the partials' sum, h_out = RMSNorm(x_out) * w (row 0 of two with `two_rows`, row 0 of
-  `tile_rows` with the others unwritten): one program."""
+                uncached: bool = False):
+  """x_out = x + the partials' sum, h_out = RMSNorm(x_out) * w (row 0 of two with `two_rows`): one program."""
   dtype = x_out_ref.dtype
   scales = [w_ref[cols] for cols in _column_blocks(x_ref.shape[0], norm.block)] if early else None
   blocks, values, inv = _residual_blocks(x_ref, parts_ref, norm.block, dtype, norm.eps, uncached)
   for k, (cols, v) in enumerate(zip(blocks, values)):
     x_out_ref[cols] = v
     h = _normed(scales[k] if early else w_ref[cols], v, inv, dtype)
-    if two_rows or tile_rows:
+    if two_rows:
       h_out_ref[0, cols] = h
-      if two_rows:
-        h_out_ref[1, cols] = jnp.zeros_like(h)
+      h_out_ref[1, cols] = jnp.zeros_like(h)
     else:
       h_out_ref[cols] = h
 
 
 def residual_rmsnorm(x_d: Array, parts_sd: Array | None, weight_d: Array, eps: float, *,
-                     two_rows: bool = False, tile_rows: int = 0) -> tuple[Array, Array]:
+                     two_rows: bool = False) -> tuple[Array, Array]:
   """(x + sum_s parts[s] in x's dtype, RMSNorm of it scaled by weight), both (D,) in x's dtype; with `two_rows`
-  the normalised row comes as row 0 of a (2, D) array whose row 1 is zeros (a GEMM operand for XLA), with
-  `tile_rows` as row 0 of a (tile_rows, D) array whose other rows are left unwritten (a row tile for a kernel
-  whose output rows each depend on their own input row alone; see `decode_step`). The partials may be float32 or
-  x's dtype."""
-  if two_rows and tile_rows:
-    raise ValueError("residual_rmsnorm: two_rows and tile_rows are exclusive")
+  the normalised row comes as row 0 of a (2, D) array whose row 1 is zeros (a GEMM operand for XLA, see
+  `decode_step`). The partials may be float32 or x's dtype."""
   norm = _NormSpec.of(x_d, parts_sd, eps)
   args = norm.inputs(x_d, parts_sd, weight_d)
-  rows = (tile_rows,) if tile_rows else (2,) if two_rows else ()
-  out = (jax.ShapeDtypeStruct(x_d.shape, x_d.dtype), jax.ShapeDtypeStruct(rows + x_d.shape, x_d.dtype))
-  kernel = functools.partial(_norm_kernel, norm=norm, two_rows=two_rows, early=EARLY_LOADS, tile_rows=tile_rows)
+  out = (jax.ShapeDtypeStruct(x_d.shape, x_d.dtype),
+         jax.ShapeDtypeStruct(((2,) if two_rows else ()) + x_d.shape, x_d.dtype))
+  kernel = functools.partial(_norm_kernel, norm=norm, two_rows=two_rows, early=EARLY_LOADS)
   return _call(kernel, out, (1,), n_in=len(args), name="decode_norm")(*args)
 
 
@@ -1200,8 +1185,7 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
   for i, layer in enumerate(text_model.layers):
     attn, mlp = layer.self_attn, layer.mlp
     norm, qkv_w = layer.input_layernorm, (w(attn.q_proj), w(attn.k_proj), w(attn.v_proj))
-    tile_rows = _tile_mlp(mlp) if xla_mlp and mlp_rows == "tile" and not FUSE_ATTENTION_BLOCK else 0
-    post, two_rows = layer.post_attention_layernorm, xla_mlp and mlp_rows != "one" and not tile_rows
+    post, two_rows = layer.post_attention_layernorm, xla_mlp and mlp_rows != "one"
     projections = (attn.q_proj, attn.k_proj, attn.v_proj)
     biases = [_reshaped_row(lin.bias[...].astype(dtype), (-1, hd)) for lin in projections]
     o_w = w(attn.o_proj)
@@ -1226,7 +1210,7 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
           qkv.reshape(qkv.shape[0], n + 2 * m, hd), *biases, cos_k, sin_k, valid_s, index, k_cache, v_cache,
           layer=i, n_heads=n, **touch)[:5]
       parts = o_proj_partials(o, top, total, o_w, dtype=dtype)
-      x_d, h_d = residual_rmsnorm(x_d, parts, post.weight[...], post.eps, two_rows=two_rows, tile_rows=tile_rows)
+      x_d, h_d = residual_rmsnorm(x_d, parts, post.weight[...], post.eps, two_rows=two_rows)
     if not xla_mlp:
       parts = gemv_partials(swiglu(h_d, w(mlp.gate_proj), w(mlp.up_proj)), (w(mlp.down_proj),))
     elif mlp_rows == "two":
@@ -1234,12 +1218,7 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
       # plain GEMM (no pad / slice, no strength reduction), and silu(0) * 0 = 0 keeps row 1 zero through both.
       # The (2, D) output in the compute dtype is the next norm's two partials (row 1 adds exactly 0).
       parts = mlp(h_d)
-    elif tile_rows:
-      # gate/up + SwiGLU as one kernel on the norm's row tile (row 0 the token's); two of its rows into the down
-      # GEMM (one row would be padded to two, a pass of its own), row 0 kept
-      h = prefill_kernels.fused_activation(h_d, mlp.gate_proj, epilogue="swiglu", up=mlp.up_proj)
-      parts = mlp.down_proj(h[:2])[:1].astype(F32)
-    elif mlp_rows in ("two_in", "tile"):
+    elif mlp_rows == "two_in":
       # gate and up as two-row GEMMs on the norm's (2, D) output, row 0 kept (the one-row MLP's first pad, done by
       # the norm); SwiGLU and the down projection on that one row as under "one".
       parts = mlp.down_proj(jax.nn.silu(mlp.gate_proj(h_d)[:1]) * mlp.up_proj(h_d)[:1]).astype(F32)
@@ -1247,15 +1226,6 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
       parts = mlp(h_d[None]).astype(F32)
   _, h_d = residual_rmsnorm(x_d, parts, text_model.norm.weight[...], text_model.norm.eps)
   return h_d, k_cache, v_cache
-
-
-def _tile_mlp(mlp) -> int:
-  """The rows of the tile XLA_MLP_ROWS="tile" hands `mlp` (a `text.Mlp`): prefill_kernels.STEP_TILES' where its
-  gate/up + SwiGLU takes `prefill_kernels.fused_activation`'s kernel at that many rows (kernels="mosaic", no LoRA
-  adapter on, widths that fit, a Hopper GPU), else 0 (the "two_in" form)."""
-  rows = prefill_kernels.STEP_TILES.tile_m
-  takes = mlp.kernels == "mosaic" and prefill_kernels.takes(mlp.gate_proj, rows, epilogue="swiglu", up=mlp.up_proj)
-  return rows if takes else 0
 
 
 # --- many rows, one new token each: attention over each row's cache -------------------------------------------

@@ -221,22 +221,16 @@ def on_hopper() -> bool:
 def fused_activation(x: jax.Array, linear: Any, *, epilogue: str, up: Any = None) -> jax.Array | None:
   """quick_gelu(linear(x)), or silu(linear(x)) * up(x) for epilogue="swiglu", through `fused_linear` for a model
   `layers.Linear` (and its sibling `up`) where `applies` and no LoRA adapter is on; None where XLA's form runs."""
+  layers = (linear,) if up is None else (linear, up)
   rows = x.size // x.shape[-1]
-  if not takes(linear, rows, epilogue=epilogue, up=up):
+  if (any(layer.lora is not None and layer.lora.enabled for layer in layers)
+      or not applies(rows, linear.in_features, linear.out_features, linear.dtype, epilogue=epilogue)):
     return None
   weight = lambda layer: layer.kernel[...].astype(layer.dtype)  # noqa: E731
   bias = None if linear.bias is None else linear.bias[...].astype(linear.dtype)
   h = fused_linear(x.reshape(rows, -1).astype(linear.dtype), weight(linear), bias,
                    up_kn=None if up is None else weight(up), epilogue=epilogue)
   return h.reshape(x.shape[:-1] + (linear.out_features,))
-
-
-def takes(linear: Any, rows: int, *, epilogue: str, up: Any = None) -> bool:
-  """Whether `fused_activation` runs a model `layers.Linear` (and its sibling `up`) on `rows` rows through the
-  kernel: no LoRA adapter on and `applies`."""
-  layers = (linear,) if up is None else (linear, up)
-  return (not any(layer.lora is not None and layer.lora.enabled for layer in layers)
-          and applies(rows, linear.in_features, linear.out_features, linear.dtype, epilogue=epilogue))
 
 
 def fused_linear(x_mk: jax.Array, w_kn: jax.Array, bias_n: jax.Array | None = None, *,
