@@ -206,13 +206,13 @@ def hlo_census(text: str) -> list[tuple[str, collections.Counter, list[str]]]:
 HLO_BETA = re.compile(r'"beta":\s*"?([0-9.eE+\-]+)')
 
 
-def _entry_lines(text: str, what: str) -> list[str]:
-  """The ENTRY computation's instruction lines of an optimised HLO module."""
+def _entry_name(text: str, what: str) -> str:
+  """The name of an optimised HLO module's ENTRY computation (a key of `hlo_computations(text)`)."""
   entry = next((m.group(1) for line in text.splitlines() if line.startswith("ENTRY")
                 and (m := HLO_COMPUTATION.match(line))), None)
   if entry is None:
     raise ValueError(f"{what}: no ENTRY computation in the HLO text")
-  return hlo_computations(text)[entry]
+  return entry
 
 
 def _adds_c_operand(line: str) -> bool:
@@ -226,7 +226,7 @@ def entry_census(text: str) -> collections.Counter:
   cuBLAS call with a C operand (beta != 0: the GEMM adds a matrix to its product) counted apart as
   "<target> (C operand)"."""
   counts = collections.Counter()
-  for line in _entry_lines(text, "entry_census"):
+  for line in hlo_computations(text)[_entry_name(text, "entry_census")]:
     opcode = hlo_opcode(line)
     if opcode == "fusion":
       kind = HLO_FUSION_KIND.search(line)
@@ -254,7 +254,7 @@ def gemm_inputs(text: str) -> collections.Counter:
   in, say); a cuBLAS call with a C operand (beta != 0) is "cuBLAS + C matrix"."""
   computations = hlo_computations(text)
   counts = collections.Counter()
-  for line in _entry_lines(text, "gemm_inputs"):
+  for line in computations[_entry_name(text, "gemm_inputs")]:
     opcode = hlo_opcode(line)
     if opcode == "custom-call" and "__cublas" in line:
       counts["cuBLAS" + (" + C matrix" if _adds_c_operand(line) else "")] += 1

@@ -380,6 +380,11 @@ def _tiny(**kw):
                            vision_end_token_id=503, eos_token_ids=(504, 505), pad_token_id=505, **kw)
 
 
+def _row_stack_shapes(stacks, packing) -> set[tuple[int, ...]]:
+  """The shapes of the stacks that `sampling.pack_leaves` put rows (1-D weights) in."""
+  return {tuple(stacks[s].shape) for s, r in zip(packing.stack_i, packing.row_i) if r >= 0}
+
+
 def _two_steps(m, cache, t: int):
   """Decode steps of tokens 7 and 300 at cache slots t and t + 1 through model `m`: (hidden states, cache)."""
   hs = []
@@ -454,7 +459,7 @@ def test_decode_step_reads_a_packed_samplers_vectors_from_their_stacks(monkeypat
   rng = np.random.default_rng(3)
   leaves = [x + jnp.asarray(rng.uniform(0.5, 1.5, x.shape), x.dtype) if x.ndim == 1 else x for x in leaves]
   stacks, packing = sampling.pack_leaves(leaves, max_ndim=1)
-  stacked_shapes = {tuple(stacks[s].shape) for s, r in zip(packing.stack_i, packing.row_i) if r >= 0}
+  stacked_shapes = _row_stack_shapes(stacks, packing)
   assert stacked_shapes  # the hidden-size vectors and the k / v biases
   t = 9
   ids = jax.random.randint(jax.random.key(1), (1, t), 0, 400)
@@ -588,7 +593,7 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   assert text.count('name = "decode_attend_prefetch"') == (n_layers if flag == "prefetcho" else 0)
   assert text.count('name = "decode_attention_block"') == (n_layers if flag == "block" else 0)
   if packing is not None:  # the stacks of hidden-size vectors (norm scales, q biases) and of k / v biases
-    stacked = {tuple(leaves[s].shape) for s, r in zip(packing.stack_i, packing.row_i) if r >= 0}
+    stacked = _row_stack_shapes(leaves, packing)
     (hidden_rows,), (kv_rows,) = ([rows for rows, width in stacked if width == w] for w in (1536, 256))
     calls = [line for line in text.splitlines() if "__gpu$xla.gpu.triton" in line]
     for operand in (f"tensor<{hidden_rows}x1536xbf16>", f"tensor<{kv_rows}x2x128xbf16>"):

@@ -457,9 +457,10 @@ DEVICE_COPIES = True
 # GEMM's prologue (the norm reduced to its row statistics): 326 loop fusions -> 107 (294 -> 171 with the card's own
 # kernels: Mosaic fc1 and frame attention). Which of Triton's fused GEMM or cuBLAS with the prologue split off wins per
 # GEMM, the GPU's autotuner times. Switch "gemmv2all" sets it for both calls (XLA_OPTIONS); the decoder's call then
-# compiles only with its rotary tables fenced (switch "ropefence", text.FENCE_ROPE_TABLES): v2 fails on M-RoPE's section
-# slices otherwise. Compiled so, the decoder's call's 267 loop fusions are 184 and 81 of its GEMMs take their residual
-# (213 and 54 with the card's kernels) at batch 64; at batch 1 that call fails in XLA even fenced ("raw_hash_map<>::at").
+# compiles only with its rotary tables fenced (switch "ropefence", text.FENCE_ROPE_TABLES): v2 fails on M-RoPE's
+# section slices otherwise. Compiled so, the decoder's call's 267 loop fusions are 184 and 81 of its GEMMs take their
+# residual (213 and 54 with the card's kernels) at batch 64; at batch 1 that call fails in XLA even fenced
+# ("raw_hash_map<>::at").
 XLA_OPTIONS: tuple = ()
 VISION_XLA_OPTIONS: tuple = ()
 
