@@ -77,6 +77,8 @@
 #               for the tower's call (switch gemmv2) or both calls (gemmv2all + ropefence): 2B 64 x 20 and batch 1
 #               A/Bs (PART48_BLOCK=1: the ViT block's census and time first; PART48_7B=1: the 7B 64 x 20 A/B);
 #               batch 1 also without the decode loop's in-place rows (switch slicedrows)
+#           49: batch 1's decode MLP on (N, K) weight copies (decode_kernels.gemv_nk): its blocks swept alone
+#               against XLA's MLP, then 2B 1 x 20 / 1 x 6 A/Bs with the best blocks (switch nkmlp)
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -579,7 +581,20 @@ wgmma_approx_pingpong_inplace,wgmma_approx_pingpong_inplace_release,wgmma_s3_app
         --exit-check-interval 0 --repeats 5 --cases 1x20,1x6 --prefill-kernels mosaic \
         --decode-kernels auto,auto+gemmv2,auto+slicedrows,auto --tokenizer "$tok"
     fi ;;
-  *) echo "part must be 1 to 48"; exit 2 ;;
+  49)
+    # The MLP as two kernels on (N, K) copies of its weights (gate/up + SwiGLU, down without split-K) against
+    # XLA's four (28.1 us a layer at 2B on an H200, session 60); the best blocks of the sweep end to end.
+    run gemv_nk 200 python benchmarks/gemv_nk.py --pairs diagonal --best-out "$out/nk_best.json" \
+      --up "${PART49_UP:-2x1024x2,4x1024x4,8x1024x4,8x512x4,8x1024x8,16x512x4,16x1024x8,32x512x8}" \
+      --down "${PART49_DOWN:-1x1024x2,1x2048x4,2x1024x4,2x2048x4,4x1024x4,4x512x4,4x2048x8,8x1024x8}"
+    best=$(python -c "import json; b = json.load(open('$out/nk_best.json')); print(f\"--nk-up {b['up']} --nk-down {b['down']}\")" \
+      2>/dev/null || echo "")
+    echo "blocks: ${best:-defaults}"
+    # shellcheck disable=SC2086  # $best is two flag pairs
+    run latency_nkmlp_2b_b1 330 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 5 --cases 1x20,1x6 --prefill-kernels mosaic $best \
+      --decode-kernels auto,auto+nkmlp,auto,auto+nkmlp --tokenizer "$tok" ;;
+  *) echo "part must be 1 to 49"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

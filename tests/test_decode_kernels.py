@@ -443,6 +443,33 @@ def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, mlp_rows, 
       steps(kernels)
 
 
+@pytest.mark.parametrize("k,n,bn,chunk", [(96, 48, 8, 32), (200, 16, 4, 64), (64, 32, 1, 64)])
+def test_gemv_nk_equals_numpy_for_one_and_two_weights(k, n, bn, chunk):
+  """x @ W^T over (N, K) weights in whole-row programs, K in power-of-two chunks (200 = 128 + 64 + 8), each
+  product rounded to x's dtype; with two weights silu(x @ G^T) * (x @ U^T) rounded after each op (XLA's bf16
+  jax.nn.silu(g) * u)."""
+  assert dk.k_chunks(200, 64) == ((0, 64), (64, 64), (128, 64), (192, 8))
+  assert dk.k_chunks(8960, 1024)[-2:] == ((8192, 512), (8704, 256))
+  rng = np.random.default_rng(k)
+  bf16 = jnp.bfloat16
+  x = jnp.asarray(rng.normal(size=k), bf16)
+  g, u = (jnp.asarray(rng.normal(size=(n, k)) * k ** -0.5, bf16) for _ in range(2))
+  xf, gf, uf = (np.asarray(a, np.float32) for a in (x, g, u))
+  rounded = lambda v: np.asarray(jnp.asarray(v, jnp.float32).astype(bf16), np.float32)  # noqa: E731
+  one = dk.gemv_nk(x, (g,), bn=bn, chunk=chunk, out_dtype=jnp.float32)
+  assert one.shape == (n,) and one.dtype == jnp.float32
+  np.testing.assert_allclose(np.asarray(one), rounded(xf @ gf.T), atol=2e-2, rtol=1e-2)
+  gate, up = rounded(xf @ gf.T), rounded(xf @ uf.T)
+  expected = rounded(rounded(gate * rounded(1 / (1 + np.exp(-gate)))) * up)
+  two = dk.gemv_nk(x, (g, u), bn=bn, chunk=chunk)
+  assert two.dtype == bf16
+  np.testing.assert_allclose(np.asarray(two, np.float32), expected, atol=2e-2, rtol=2e-2)
+  with pytest.raises(ValueError, match="power of two dividing"):
+    dk.gemv_nk(x, (g,), bn=3)
+  with pytest.raises(ValueError, match="expected x"):
+    dk.gemv_nk(x[:-1], (g,))
+
+
 @pytest.mark.parametrize("fuse", ["", "block@3"])
 def test_decode_step_reads_a_packed_samplers_vectors_from_their_stacks(monkeypatch, fuse):
   """With the 1-D weights stacked (`sampling.pack_leaves(max_ndim=1)`, the Sampler's default on one device) and

@@ -126,17 +126,27 @@ def test_greedy_matches_transformers_generate(checkpoint, model, processor, sibl
 
 
 @pytest.mark.parametrize("form,kernels", [(f, "xla") for f in SINGLE_ROW_MATMULS]
-                         + [("rows2", "pallas"), ("rows2", "pallas_attention")])
-def test_batch_one_greedy_matches_transformers_for_each_decode_step_form(checkpoint, model, processor, form, kernels):
+                         + [("rows2", "pallas"), ("rows2", "pallas_attention"), ("rows2", "pallas_attention+nkmlp")])
+def test_batch_one_greedy_matches_transformers_for_each_decode_step_form(checkpoint, model, processor, form, kernels,
+                                                                         monkeypatch):
   """At batch 1 every decode-step projection takes `single_row_matmul` (layers.single_row_matmul), or the whole
-  step runs as the fused Pallas kernels (`decode_kernels="pallas"` or `"pallas_attention"`, interpreted here)."""
+  step runs as the fused Pallas kernels (`decode_kernels="pallas"` or `"pallas_attention"`, interpreted here);
+  "+nkmlp": the Sampler's (N, K) copies of the MLP weights through `decode_kernels.gemv_nk` (counted, so a step
+  that kept XLA's MLP fails)."""
+  from endovla_jax.model import decode_kernels
   _, hf = checkpoint
+  kernels, *switches = kernels.split("+")
   cfg = model.cfg.replace(single_row_matmul=form, decode_kernels=kernels)
   rs = np.random.RandomState(1)
   collated = processor.collate([processor.encode([rs.randint(0, 256, (56, 84, 3), dtype=np.uint8)],
                                                  INSTRUCTIONS[1])], padding_side="left")
-  out = sampling.generate((graph_def(cfg), nnx.state(model)), model_batch(collated, cfg), jax.random.key(0),
-                          sampling.SamplingConfig(max_new_tokens=NEW_TOKENS, temperature=0.0))
+  traced = []
+  gemv_nk = decode_kernels.gemv_nk
+  monkeypatch.setattr(decode_kernels, "gemv_nk", lambda x, ws, **kw: traced.append(len(ws)) or gemv_nk(x, ws, **kw))
+  with decode_kernels.switched(*switches):
+    out = sampling.generate((graph_def(cfg), nnx.state(model)), model_batch(collated, cfg), jax.random.key(0),
+                            sampling.SamplingConfig(max_new_tokens=NEW_TOKENS, temperature=0.0))
+  assert traced == ([2, 1] * cfg.text.num_layers if switches else [])  # gate/up + SwiGLU, then down, a layer
   with torch.no_grad():
     ref = hf.generate(**_torch_inputs(collated, cfg.image_token_id), max_new_tokens=NEW_TOKENS, do_sample=False,
                       eos_token_id=list(cfg.eos_token_ids), pad_token_id=cfg.pad_token_id)

@@ -113,6 +113,15 @@ FOLD_INPUT_NORM = True
 # Read at trace time (decode_step.py NAME+rows1 / NAME+rows2 / NAME+rows2in).
 XLA_MLP_ROWS = "two_in"
 _XLA_MLP_ROWS = ("one", "two", "two_in")
+# Batch 1's MLP under "pallas_attention" as two `gemv_nk` kernels on (N, K) copies of its weights (gate/up + SwiGLU,
+# then down in float32: the next norm's one partial) instead of XLA's four kernels (the gate/up GEMV, SwiGLU
+# padded to two rows, the split-K down GEMM and its sum: 28.1 us a layer on an H200 against 17.2 at the HBM peak,
+# session 60). A `sampling.Sampler` built while it is on makes the copies (the MLP's weights twice in memory) and
+# notes them (`note_transposed`); a step without them keeps XLA's MLP. NK_UP / NK_DOWN: the kernels' blocks.
+# Read when a Sampler is made and at trace time (switch nkmlp).
+NK_MLP = False
+NK_UP = (("bn", 8), ("chunk", 1024), ("warps", 4))
+NK_DOWN = (("bn", 4), ("chunk", 1024), ("warps", 4))
 # Issue each kernel's loads that depend on nothing computed (norm scales, o_proj's weight tiles, attend's cache
 # chunk) before its reductions: a reduction across warps is a barrier that a later load cannot be hoisted over, so
 # in program order the cold HBM load would wait for it (in the decode step the small kernels run 2-3x longer than
@@ -173,10 +182,11 @@ SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows1": ("XLA_MLP_ROWS", "one")
             "vitrelease": ("vision_mosaic.EARLY_RELEASE", True), "rotaryqkv": ("prefill_kernels.ROTARY_QKV", True),
             "gemmv2": ("sampling.VISION_XLA_OPTIONS", (("xla_gpu_experimental_gemm_fusion_v2", True),)),
             "gemmv2all": ("sampling.XLA_OPTIONS", (("xla_gpu_experimental_gemm_fusion_v2", True),)),
-            "ropefence": ("text.FENCE_ROPE_TABLES", True), "slicedrows": ("ROWS_IN_PLACE", False)}
+            "ropefence": ("text.FENCE_ROPE_TABLES", True), "slicedrows": ("ROWS_IN_PLACE", False),
+            "nkmlp": ("NK_MLP", True)}
 # what `switched` sets and `switch_state` reports
 _SWITCHED = (tuple(sorted({attr for attr, _ in SWITCHES.values()} | {"sampling.XLA_OPTIONS"}))
-             + ("TARGET_PROGRAMS", "BLOCK_PROGRAMS"))
+             + ("TARGET_PROGRAMS", "BLOCK_PROGRAMS", "NK_UP", "NK_DOWN"))
 
 
 def _namespace(attr: str) -> tuple[dict, str]:
@@ -358,6 +368,20 @@ def note_row(row: Array, stack: Array, r: int) -> None:
   scopes = _noted_scopes()
   if scopes:
     scopes[-1][id(row)] = (row, stack, r)
+
+
+def note_transposed(kernel_kn: Array, kernel_nk: Array) -> None:
+  """Marks `kernel_nk` as the (N, K) copy of `kernel_kn` for the step traced in the innermost `rows_of_stacks`."""
+  scopes = _noted_scopes()
+  if scopes:
+    scopes[-1][("nk", id(kernel_kn))] = (kernel_kn, kernel_nk)
+
+
+def _transposed(kernel_kn: Array) -> Array | None:
+  """The (N, K) copy noted for `kernel_kn` (that very array), else None."""
+  scopes = _noted_scopes()
+  hit = scopes[-1].get(("nk", id(kernel_kn))) if scopes else None
+  return hit[1] if hit is not None and hit[0] is kernel_kn else None
 
 
 def _in_place(x) -> tuple[Array, int | None]:
@@ -718,6 +742,56 @@ def swiglu(x_k: Array, gate_kn: Array, up_kn: Array, *, bn: int = 64, warps: int
   return _call(kernel, jax.ShapeDtypeStruct((n,), x_k.dtype), (n // bn,), n_in=3, name="decode_swiglu", warps=warps,
                stages=stages)(
       x_k, gate_kn, up_kn)
+
+
+# --- gemv_nk: one row times (N, K) weights, whole rows of K per program ---------------------------------------
+
+def k_chunks(k: int, cap: int) -> tuple[tuple[int, int], ...]:
+  """K as consecutive (start, width) chunks of power-of-two widths of at most `cap` (Triton's blocks are powers
+  of two): 8960 at cap 1024 is eight of 1024, then 512 and 256."""
+  chunks, start = [], 0
+  while start < k:
+    width = min(cap, 1 << ((k - start).bit_length() - 1))
+    chunks.append((start, width))
+    start += width
+  return tuple(chunks)
+
+
+def _gemv_nk_kernel(x_ref, *refs, n_weights: int, bn: int, chunks: tuple, swiglu: bool, dtype):
+  w_refs, out_ref = refs[:n_weights], refs[n_weights]
+  rows = pl.ds(pl.multiple_of(pl.program_id(0) * bn, bn), bn)
+  # Every weight tile's load first (they depend on nothing), then the row's chunks (one small L2 read each).
+  tiles = [[w_ref[rows, pl.ds(start, width)] for start, width in chunks] for w_ref in w_refs]
+  xs = [x_ref[pl.ds(start, width)].astype(F32) for start, width in chunks]
+  # Each projection rounded to the compute dtype, as XLA's GEMM output is
+  outs = [functools.reduce(jnp.add, (jnp.sum(t.astype(F32) * x[None, :], axis=1) for t, x in zip(ts, xs)))
+          .astype(dtype).astype(F32) for ts in tiles]
+  if swiglu:  # rounded after each op, as XLA's jax.nn.silu(gate) * up in the compute dtype
+    rounded = lambda v: v.astype(dtype).astype(F32)  # noqa: E731
+    y = rounded(rounded(outs[0] * rounded(jax.nn.sigmoid(outs[0]))) * outs[1])
+  else:
+    y = outs[0]
+  out_ref[rows] = y.astype(dtype).astype(out_ref.dtype)
+
+
+def gemv_nk(x_k: Array, weights_nk: tuple[Array, ...], *, bn: int = 8, chunk: int = 1024, warps: int = 4,
+            stages: int = 1, out_dtype=None) -> Array:
+  """x (K,) times each (N, K) weight (a Linear's kernel transposed, as PyTorch stores it): (N,) of x @ W^T, or with
+  two weights (gate, up) silu(x @ G^T) * (x @ U^T). A program owns `bn` output rows and reads their whole K,
+  contiguous in memory, in chunks of at most `chunk` columns: no split-K partials to sum afterwards, and many small
+  programs resident per SM. Products rounded to x's dtype (then stored as `out_dtype`, default x's)."""
+  n, k = weights_nk[0].shape
+  if len(weights_nk) not in (1, 2) or any(w.shape != (n, k) for w in weights_nk) or x_k.shape != (k,):
+    raise ValueError(f"gemv_nk: x {x_k.shape} and weights {[w.shape for w in weights_nk]}: expected x (K,) and "
+                     "one or two (N, K) weights")
+  if n % bn or bn & (bn - 1):
+    raise ValueError(f"gemv_nk: bn={bn} must be a power of two dividing N={n}")
+  kernel = functools.partial(_gemv_nk_kernel, n_weights=len(weights_nk), bn=bn, chunks=k_chunks(k, chunk),
+                             swiglu=len(weights_nk) == 2, dtype=x_k.dtype)
+  out = jax.ShapeDtypeStruct((n,), out_dtype or x_k.dtype)
+  name = "decode_gemv_nk_swiglu" if len(weights_nk) == 2 else "decode_gemv_nk"
+  return _call(kernel, out, (n // bn,), n_in=1 + len(weights_nk), name=name, warps=warps,
+               stages=stages)(x_k, *weights_nk)
 
 
 # --- attend: bias, rotary, cache write and one chunk of attention per (KV head, chunk) --------------------------
@@ -1185,7 +1259,9 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
   for i, layer in enumerate(text_model.layers):
     attn, mlp = layer.self_attn, layer.mlp
     norm, qkv_w = layer.input_layernorm, (w(attn.q_proj), w(attn.k_proj), w(attn.v_proj))
-    post, two_rows = layer.post_attention_layernorm, xla_mlp and mlp_rows != "one"
+    mlp_nk = tuple(_transposed(w(lin)) for lin in (mlp.gate_proj, mlp.up_proj, mlp.down_proj))
+    nk = NK_MLP and xla_mlp and all(t is not None for t in mlp_nk)
+    post, two_rows = layer.post_attention_layernorm, xla_mlp and mlp_rows != "one" and not nk
     projections = (attn.q_proj, attn.k_proj, attn.v_proj)
     biases = [_reshaped_row(lin.bias[...].astype(dtype), (-1, hd)) for lin in projections]
     o_w = w(attn.o_proj)
@@ -1213,6 +1289,9 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
       x_d, h_d = residual_rmsnorm(x_d, parts, post.weight[...], post.eps, two_rows=two_rows)
     if not xla_mlp:
       parts = gemv_partials(swiglu(h_d, w(mlp.gate_proj), w(mlp.up_proj)), (w(mlp.down_proj),))
+    elif nk:  # the norm's one row through both kernels; down's float32 output is the next norm's one partial
+      act = gemv_nk(h_d, mlp_nk[:2], **dict(NK_UP))
+      parts = gemv_nk(act, mlp_nk[2:], out_dtype=F32, **dict(NK_DOWN))[None]
     elif mlp_rows == "two":
       # The model's MLP on the norm's (2, D) output (row 1 zeros): two rows are no single row, so each Linear is a
       # plain GEMM (no pad / slice, no strength reduction), and silu(0) * 0 = 0 keeps row 1 zero through both.

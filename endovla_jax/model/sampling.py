@@ -337,7 +337,13 @@ class Sampler:
     leaves, self._treedef = jax.tree.flatten(state)
     switches = decode_kernels.switch_state()  # the fused kernels' trace-time switches: one jit per setting
     self._fn = _generate_fn(graphdef, self._treedef, config, plan, None, switches)
+    # With decode_kernels.NK_MLP on (one device): (N, K) copies of the decoder MLPs' kernels for batch 1's step
+    mlp_nk = mlp_transposed(graphdef, state) if decode_kernels.NK_MLP and plan is None else []
+    nk_layers = len(mlp_nk) // 3
     self._bound = (self._fn, leaves)  # what a call without `state=` runs: the function and its weights
+    if nk_layers:
+      self._bound = (_generate_fn(graphdef, self._treedef, config, plan, None, switches, None, nk_layers),
+                     leaves + mlp_nk)
     self._vision = None  # with vision_call="ahead": the tower's function and weights
     self._copies = DeviceCopies() if plan is None and DEVICE_COPIES else None
     if pack_weights not in PACK_WEIGHTS:
@@ -360,7 +366,8 @@ class Sampler:
 
     if vision_call == "joint":
       stacks, packing = pack(leaves)
-      self._bound = (_generate_fn(graphdef, self._treedef, config, None, packing, switches), stacks)
+      self._bound = (_generate_fn(graphdef, self._treedef, config, None, packing, switches, None, nk_layers),
+                     stacks + mlp_nk)
       return
 
     def abstract(treedef, leaves):  # each call's model: its own part of the state as arrays, the other as shapes
@@ -373,7 +380,7 @@ class Sampler:
                     stacks)
     stacks, packing = pack(rest_leaves)
     self._bound = (_generate_fn(graphdef, rest_treedef, config, None, packing, switches,
-                                abstract(vision_treedef, vision_leaves)), stacks)
+                                abstract(vision_treedef, vision_leaves), nk_layers), stacks + mlp_nk)
 
   @property
   def jitted(self):
@@ -675,6 +682,26 @@ def _merged(graphdef: nnx.GraphDef, treedef: Any, leaves: Sequence[Array], packi
   return model
 
 
+def mlp_transposed(graphdef: nnx.GraphDef, state: nnx.State) -> list[Array]:
+  """Each decoder layer's MLP kernels (gate, up, down) as (N, K) copies, flat (`decode_kernels.NK_MLP`)."""
+  def transposed(kernel):  # of abstract weights (`Sampler.lower`), the copy's shape and dtype
+    if isinstance(kernel, jax.ShapeDtypeStruct):
+      return jax.ShapeDtypeStruct(kernel.shape[::-1], kernel.dtype)
+    return jnp.transpose(kernel)
+
+  layers = nnx.merge(graphdef, state).language_model.layers
+  return [transposed(lin.kernel.value) for layer in layers
+          for lin in (layer.mlp.gate_proj, layer.mlp.up_proj, layer.mlp.down_proj)]
+
+
+def _noting_transposed(model: nnx.Module, mlp_nk: Sequence[Array]) -> None:
+  """Notes each (N, K) copy of `mlp_transposed` against the merged model's own kernel (the decode step reads it)."""
+  kernels = [lin.kernel[...] for layer in model.language_model.layers
+             for lin in (layer.mlp.gate_proj, layer.mlp.up_proj, layer.mlp.down_proj)]
+  for kernel_kn, kernel_nk in zip(kernels, mlp_nk, strict=True):
+    decode_kernels.note_transposed(kernel_kn, kernel_nk)
+
+
 @functools.cache
 def _vision_fn(graphdef: nnx.GraphDef, treedef: Any, packing: Packing | None, absent: tuple, switches: tuple = ()):
   """The jitted vision tower (`Sampler(vision_call="ahead")`): its weights and the batch's patches -> (M, D).
@@ -690,15 +717,19 @@ def _vision_fn(graphdef: nnx.GraphDef, treedef: Any, packing: Packing | None, ab
 @functools.cache
 def _generate_fn(graphdef: nnx.GraphDef, treedef: Any, config: SamplingConfig,
                  plan: sharding.ShardingPlan | None = None, packing: Packing | None = None, switches: tuple = (),
-                 absent: tuple | None = None):
+                 absent: tuple | None = None, nk_layers: int = 0):
   """The jitted prefill + decode for one model graph and sampling config (jit specialises on shapes). With a
   `Packing` the weights come as `pack_leaves`' stacks; with `absent` (the vision tower's abstract state) they
   lack the tower's, whose output then comes as `arrays["image_embeds_md"]`. `switches`
   (`decode_kernels.switch_state()` when the Sampler was made) only keys the cache: a step traced under other
-  switches is another function (one compiled with other `XLA_OPTIONS`, read here, too)."""
+  switches is another function (one compiled with other `XLA_OPTIONS`, read here, too). With `nk_layers` the
+  weights end with that many layers' `mlp_transposed` copies."""
 
   def run(leaves, arrays, key, constraint, n_images, unpadded):
-    model = _merged(graphdef, treedef, leaves, packing, absent)
+    mlp_nk = leaves[len(leaves) - 3 * nk_layers:]
+    model = _merged(graphdef, treedef, leaves[:len(leaves) - 3 * nk_layers], packing, absent)
+    if nk_layers:
+      _noting_transposed(model, mlp_nk)
     cfg = model.cfg
     ids_bt, mask_bt = arrays["input_ids_bt"].astype(jnp.int32), arrays["attention_mask_bt"].astype(jnp.int32)
     b, t = ids_bt.shape
