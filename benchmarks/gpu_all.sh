@@ -78,7 +78,7 @@
 #               A/Bs (PART48_BLOCK=1: the ViT block's census and time first; PART48_7B=1: the 7B 64 x 20 A/B);
 #               batch 1 also without the decode loop's in-place rows (switch slicedrows)
 #           49: batch 1's decode MLP on (N, K) weight copies (decode_kernels.gemv_nk): its blocks swept alone
-#               against XLA's MLP, then 2B 1 x 20 / 1 x 6 A/Bs with the best blocks (switch nkmlp)
+#               against XLA's MLP, then 2B 1 x 20 / 1 x 6 A/Bs with the best blocks (switch xlamlp: XLA's)
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -585,15 +585,15 @@ wgmma_approx_pingpong_inplace,wgmma_approx_pingpong_inplace_release,wgmma_s3_app
     # The MLP as two kernels on (N, K) copies of its weights (gate/up + SwiGLU, down without split-K) against
     # XLA's four (28.1 us a layer at 2B on an H200, session 60); the best blocks of the sweep end to end.
     run gemv_nk 200 python benchmarks/gemv_nk.py --pairs diagonal --best-out "$out/nk_best.json" \
-      --up "${PART49_UP:-2x1024x2,4x1024x4,8x1024x4,8x512x4,8x1024x8,16x512x4,16x1024x8,32x512x8}" \
-      --down "${PART49_DOWN:-1x1024x2,1x2048x4,2x1024x4,2x2048x4,4x1024x4,4x512x4,4x2048x8,8x1024x8}"
+      --up "${PART49_UP:-1x1024x1,1x512x1,1x256x1,2x1024x1,1x1024x2,2x1024x2,8x1024x4}" \
+      --down "${PART49_DOWN:-1x1024x1,1x2048x1,2x2048x1,1x4096x2,2x4096x2,4x4096x8,2x2048x4}"
     best=$(python -c "import json; b = json.load(open('$out/nk_best.json')); print(f\"--nk-up {b['up']} --nk-down {b['down']}\")" \
       2>/dev/null || echo "")
     echo "blocks: ${best:-defaults}"
     # shellcheck disable=SC2086  # $best is two flag pairs
-    run latency_nkmlp_2b_b1 330 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
+    run latency_nk_2b_b1 330 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 5 --cases 1x20,1x6 --prefill-kernels mosaic $best \
-      --decode-kernels auto,auto+nkmlp,auto,auto+nkmlp --tokenizer "$tok" ;;
+      --decode-kernels auto+xlamlp,auto,auto+xlamlp,auto --tokenizer "$tok" ;;
   *) echo "part must be 1 to 49"; exit 2 ;;
 esac
 for name in "${names[@]}"; do

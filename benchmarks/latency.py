@@ -367,7 +367,7 @@ def main(argv: list[str] | None = None) -> None:
   ap.add_argument("--prefill-min-rows", type=int, default=None,
                   help=f"with --prefill-kernels mosaic, for the whole run: prefill_kernels.MIN_ROWS (default "
                        f"{prefill_kernels.MIN_ROWS}; the 2B decoder at batch 16 has 5232 rows)")
-  ap.add_argument("--nk-up", default=None, help="decode_kernels.NK_UP as BNxCHUNKxWARPS (switch nkmlp's blocks)")
+  ap.add_argument("--nk-up", default=None, help="decode_kernels.NK_UP as BNxCHUNKxWARPS (batch 1's MLP kernels' blocks)")
   ap.add_argument("--nk-down", default=None, help="decode_kernels.NK_DOWN as BNxCHUNKxWARPS")
   ap.add_argument("--phases", action="store_true", help="also time the vision tower and the prefill alone")
   ap.add_argument("--tiny", action="store_true", help="tiny fp32 model on CPU (smoke test)")

@@ -126,13 +126,13 @@ def test_greedy_matches_transformers_generate(checkpoint, model, processor, sibl
 
 
 @pytest.mark.parametrize("form,kernels", [(f, "xla") for f in SINGLE_ROW_MATMULS]
-                         + [("rows2", "pallas"), ("rows2", "pallas_attention"), ("rows2", "pallas_attention+nkmlp")])
+                         + [("rows2", "pallas"), ("rows2", "pallas_attention"), ("rows2", "pallas_attention+xlamlp")])
 def test_batch_one_greedy_matches_transformers_for_each_decode_step_form(checkpoint, model, processor, form, kernels,
                                                                          monkeypatch):
   """At batch 1 every decode-step projection takes `single_row_matmul` (layers.single_row_matmul), or the whole
-  step runs as the fused Pallas kernels (`decode_kernels="pallas"` or `"pallas_attention"`, interpreted here);
-  "+nkmlp": the Sampler's (N, K) copies of the MLP weights through `decode_kernels.gemv_nk` (counted, so a step
-  that kept XLA's MLP fails)."""
+  step runs as the fused Pallas kernels (`decode_kernels="pallas"` or `"pallas_attention"`, interpreted here).
+  "pallas_attention" takes the Sampler's (N, K) copies of the MLP weights through `decode_kernels.gemv_nk` by
+  default (counted, so a step that kept XLA's MLP fails); "+xlamlp" keeps XLA's MLP and makes no copies."""
   from endovla_jax.model import decode_kernels
   _, hf = checkpoint
   kernels, *switches = kernels.split("+")
@@ -146,7 +146,8 @@ def test_batch_one_greedy_matches_transformers_for_each_decode_step_form(checkpo
   with decode_kernels.switched(*switches):
     out = sampling.generate((graph_def(cfg), nnx.state(model)), model_batch(collated, cfg), jax.random.key(0),
                             sampling.SamplingConfig(max_new_tokens=NEW_TOKENS, temperature=0.0))
-  assert traced == ([2, 1] * cfg.text.num_layers if switches else [])  # gate/up + SwiGLU, then down, a layer
+  # gate/up + SwiGLU, then down, a layer
+  assert traced == ([2, 1] * cfg.text.num_layers if kernels == "pallas_attention" and not switches else [])
   with torch.no_grad():
     ref = hf.generate(**_torch_inputs(collated, cfg.image_token_id), max_new_tokens=NEW_TOKENS, do_sample=False,
                       eos_token_id=list(cfg.eos_token_ids), pad_token_id=cfg.pad_token_id)

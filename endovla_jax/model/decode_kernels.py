@@ -116,12 +116,18 @@ _XLA_MLP_ROWS = ("one", "two", "two_in")
 # Batch 1's MLP under "pallas_attention" as two `gemv_nk` kernels on (N, K) copies of its weights (gate/up + SwiGLU,
 # then down in float32: the next norm's one partial) instead of XLA's four kernels (the gate/up GEMV, SwiGLU
 # padded to two rows, the split-K down GEMM and its sum: 28.1 us a layer on an H200 against 17.2 at the HBM peak,
-# session 60). A `sampling.Sampler` built while it is on makes the copies (the MLP's weights twice in memory) and
-# notes them (`note_transposed`); a step without them keeps XLA's MLP. NK_UP / NK_DOWN: the kernels' blocks.
-# Read when a Sampler is made and at trace time (switch nkmlp).
-NK_MLP = False
-NK_UP = (("bn", 8), ("chunk", 1024), ("warps", 4))
-NK_DOWN = (("bn", 4), ("chunk", 1024), ("warps", 4))
+# session 60). A `sampling.Sampler` built while it is on makes the copies (`Sampler(mlp_copies="auto")`: the MLP's
+# weights twice in memory) and notes them (`note_transposed`); a step without them keeps XLA's MLP. H200, session
+# 61 (benchmarks/gemv_nk.py, 8 layers' weights a call, CUPTI): 2B 24.96 us a layer against XLA's 28.87 (gate/up +
+# SwiGLU 14.3-14.6 us, 79-80% of the HBM peak; down 9.0, 64%), 7B 97.4 against 103.7; end to end (latency.py, in
+# process, same tokens) 2B 1 x 20 28.5 -> 30.0 / 30.1 frames/s, 1 x 6 65.5 / 65.3 -> 67.3 / 67.3, 7B 1 x 20 10.2
+# -> 10.6; 2B 64 x 20 (which never takes it) 240.2 / 242.6 vs 237.3 / 241.4. Read when a Sampler is made and at
+# trace time (switch xlamlp: XLA's MLP). NK_UP / NK_DOWN: the kernels' blocks (bn, chunk, warps), the best of the
+# sweep on both sizes: one output row and one warp a program (8960 or 1536 programs at 2B; wider rows or more
+# warps a program streamed slower: 2 x 1024 x 2 15.8 us, 8 x 1024 x 4 17.0).
+NK_MLP = True
+NK_UP = (("bn", 1), ("chunk", 1024), ("warps", 1))
+NK_DOWN = (("bn", 1), ("chunk", 1024), ("warps", 1))
 # Issue each kernel's loads that depend on nothing computed (norm scales, o_proj's weight tiles, attend's cache
 # chunk) before its reductions: a reduction across warps is a barrier that a later load cannot be hoisted over, so
 # in program order the cold HBM load would wait for it (in the decode step the small kernels run 2-3x longer than
@@ -183,7 +189,7 @@ SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows1": ("XLA_MLP_ROWS", "one")
             "gemmv2": ("sampling.VISION_XLA_OPTIONS", (("xla_gpu_experimental_gemm_fusion_v2", True),)),
             "gemmv2all": ("sampling.XLA_OPTIONS", (("xla_gpu_experimental_gemm_fusion_v2", True),)),
             "ropefence": ("text.FENCE_ROPE_TABLES", True), "slicedrows": ("ROWS_IN_PLACE", False),
-            "nkmlp": ("NK_MLP", True)}
+            "xlamlp": ("NK_MLP", False)}
 # what `switched` sets and `switch_state` reports
 _SWITCHED = (tuple(sorted({attr for attr, _ in SWITCHES.values()} | {"sampling.XLA_OPTIONS"}))
              + ("TARGET_PROGRAMS", "BLOCK_PROGRAMS", "NK_UP", "NK_DOWN"))

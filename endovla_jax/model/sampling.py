@@ -323,13 +323,21 @@ class Sampler:
   `"auto"` is `"ahead"` on one device and `"joint"` with a plan: on an H200, 2B batch 1 went from 27.0 to 28.3
   frames/s at 20 tokens and from 59.4 to 64.7 at 6 (benchmarks/RESULTS.md, session 48).
 
+  `mlp_copies`: `"transposed"` (one device) keeps an (N, K) copy of every decoder MLP kernel, which batch 1's fused
+  decode step streams with `decode_kernels.gemv_nk` (two kernels a layer instead of XLA's four; the MLP's weights
+  twice in memory: +2.3 GB for the 2B, +11.4 GB for the 7B). The default `"auto"` takes it where that step runs
+  with XLA's MLP (`takes_transposed_mlp`: a 16-bit model on a GPU, decode_kernels.NK_MLP on): on an H200, 2B batch 1
+  went from 28.5 to 30.0-30.1 frames/s at 20 tokens and from 65.3-65.5 to 67.3 at 6, 7B from 10.2 to 10.6 at 20
+  (benchmarks/RESULTS.md, session 61). Calls with `state=` run without the copies (new weights have none).
+
   On one device the batch's small host (numpy) arrays are placed through `DeviceCopies`: an array whose contents
   the sampler placed lately is not copied to the device again (a closed loop sends the same prompt, mask and
   image layout every step; only the pixels change, and they are large, so they are always copied).
   """
 
   def __init__(self, model: nnx.Module | tuple[nnx.GraphDef, nnx.State], config: SamplingConfig,
-               plan: sharding.ShardingPlan | None = None, *, pack_weights: str = "auto", vision_call: str = "auto"):
+               plan: sharding.ShardingPlan | None = None, *, pack_weights: str = "auto", vision_call: str = "auto",
+               mlp_copies: str = "auto"):
     graphdef, state = model if isinstance(model, tuple) else nnx.split(model)
     self.graphdef, self.config, self.plan = graphdef, config, plan
     if plan is not None:
@@ -337,8 +345,14 @@ class Sampler:
     leaves, self._treedef = jax.tree.flatten(state)
     switches = decode_kernels.switch_state()  # the fused kernels' trace-time switches: one jit per setting
     self._fn = _generate_fn(graphdef, self._treedef, config, plan, None, switches)
-    # With decode_kernels.NK_MLP on (one device): (N, K) copies of the decoder MLPs' kernels for batch 1's step
-    mlp_nk = mlp_transposed(graphdef, state) if decode_kernels.NK_MLP and plan is None else []
+    if mlp_copies not in MLP_COPIES:
+      raise ValueError(f"Sampler: mlp_copies={mlp_copies!r}, expected one of {MLP_COPIES}")
+    if mlp_copies == "auto":
+      mlp_copies = "transposed" if plan is None and takes_transposed_mlp(graphdef, state) else "none"
+    if plan is not None and mlp_copies != "none":
+      raise ValueError("Sampler: mlp_copies='transposed' is for one device (batch 1's fused decode step)")
+    self.mlp_copies = mlp_copies
+    mlp_nk = mlp_transposed(graphdef, state) if mlp_copies == "transposed" else []
     nk_layers = len(mlp_nk) // 3
     self._bound = (self._fn, leaves)  # what a call without `state=` runs: the function and its weights
     if nk_layers:
@@ -611,6 +625,7 @@ def model_logprobs(model, hidden_bnd: Array, tokens_bn: Array, steps_used: Array
 
 
 PACK_WEIGHTS = ("auto", "none", "vectors", "all")  # Sampler(pack_weights=...)
+MLP_COPIES = ("auto", "none", "transposed")  # Sampler(mlp_copies=...)
 CACHE_LAYOUTS = ("per_layer", "stacked")  # SamplingConfig.cache_layout
 VISION_CALLS = ("auto", "joint", "ahead")  # Sampler(vision_call=...)
 _VISION_KEYS = ("pixel_values_np", "image_pos_hw_n2", "image_segment_n")
@@ -680,6 +695,15 @@ def _merged(graphdef: nnx.GraphDef, treedef: Any, leaves: Sequence[Array], packi
   model = nnx.merge(graphdef, *states)
   model.eval()  # LoRA dropout off: sampling is inference (the merged copy is local to this trace)
   return model
+
+
+def takes_transposed_mlp(graphdef: nnx.GraphDef, state: nnx.State) -> bool:
+  """Whether batch 1's decode step of this model would read `mlp_transposed` copies: decode_kernels.NK_MLP on and
+  the model's one-row step the fused Pallas kernels with XLA's MLP ("pallas_attention": "auto" on a GPU for a
+  16-bit model)."""
+  if not decode_kernels.NK_MLP:
+    return False
+  return nnx.merge(graphdef, state).language_model.decode_kernels_in_use() == "pallas_attention"
 
 
 def mlp_transposed(graphdef: nnx.GraphDef, state: nnx.State) -> list[Array]:
