@@ -564,7 +564,7 @@ def test_supports_one_row_without_active_lora_only():
 
 @pytest.mark.parametrize("kernels", ["pallas", "pallas_attention", "auto", "auto+rows1", "auto+prefetcho",
                                      "auto+block", "pallas+block", "auto+block+stamps",
-                                     "auto+block+noacq", "auto+packed"])
+                                     "auto+block+noacq", "auto+packed", "auto+nk"])
 def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   """Lowered for a GPU from this CPU (no compile): every kernel passes Pallas' Triton lowering (power-of-two
   blocks, supported ops) at the real shapes. "auto", traced as if the default backend were a GPU, is
@@ -574,7 +574,8 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   its phases in one program, the waits' polling loops and atomic counts, two programs per SM of an H100 / H200;
   "+stamps" with its phases stamped: `block_stamps`, the GPU timer read by inline PTX; "+noacq" its waits without
   the acquiring atomic, the poll loop kept by a masked store; "+packed" the 1-D weights stacked as the Sampler
-  packs them, the kernels reading their rows from the stacks: `_RowRef`'s one indexer a load)."""
+  packs them, the kernels reading their rows from the stacks: `_RowRef`'s one indexer a load; "+nk" the MLP as
+  `gemv_nk` on the Sampler's (N, K) copies of its weights: two kernels a layer, no XLA GEMM)."""
   monkeypatch.setattr(dk, "INTERPRET", False)
   kernels, *flags = kernels.split("+")
   flag, stamped = (flags or [""])[0], "stamps" in flags
@@ -596,17 +597,24 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
     from endovla_jax.model import sampling
     leaves, packing = sampling.pack_leaves(leaves, max_ndim=1)
 
-  def step(leaves, cache, tok, index):
+  mlp_nk = []
+  if flag == "nk":
+    from endovla_jax.model import sampling
+    mlp_nk = sampling.mlp_transposed(graphdef, abstract)
+
+  def step(leaves, mlp_nk, cache, tok, index):
     with dk.rows_of_stacks():
       if packing is not None:
         leaves = sampling.unpack_leaves(leaves, packing)
       m = nnx.merge(graphdef, jax.tree.unflatten(treedef, leaves))
+      if mlp_nk:
+        sampling._noting_transposed(m, mlp_nk)
       h, cache = m.decode(m.embed(tok), jnp.ones((1, 1), jnp.int32), kv_cache=cache, cache_index=index)
       return m.logits(h[:, 0]), cache
 
   stamping = dk.block_stamps() if stamped else contextlib.nullcontext([])
   with stamping as stamps:
-    lowered = jax.jit(step).trace(leaves, cache, jax.ShapeDtypeStruct((1, 1), jnp.int32),
+    lowered = jax.jit(step).trace(leaves, mlp_nk, cache, jax.ShapeDtypeStruct((1, 1), jnp.int32),
                                   jax.ShapeDtypeStruct((), jnp.int32)).lower(lowering_platforms=("cuda",))
   assert len(stamps) == (cfg.text.num_layers if stamped else 0)
   # The input norm is folded into the q/k/v GEMV where it sums <= 2 partials: always with XLA's MLP, in the first
@@ -615,7 +623,14 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   expected = 7 * n_layers if kernels == "pallas" else 4 * n_layers + 1
   if flag == "block":  # per layer the block (+ swiglu and the down GEMV for "pallas"), then the final norm
     expected = (3 if kernels == "pallas" else 1) * n_layers + 1
+  if flag == "nk":  # the four attention-side kernels and the two MLP kernels a layer, then the final norm
+    expected = 6 * n_layers + 1
   text = lowered.as_text()
+  assert text.count('name = "decode_gemv_nk_swiglu"') == text.count('name = "decode_gemv_nk"') == (
+      n_layers if flag == "nk" else 0)
+  if flag == "nk":  # the copies' (N, K) shapes reach the kernels; no XLA GEMM is left in the step but the LM head
+    assert "tensor<8960x1536xbf16>" in text and "tensor<1536x8960xbf16>" in text
+    assert text.count("stablehlo.dot_general") == 1
   assert text.count("__gpu$xla.gpu.triton") == expected
   assert text.count('name = "decode_attend_prefetch"') == (n_layers if flag == "prefetcho" else 0)
   assert text.count('name = "decode_attention_block"') == (n_layers if flag == "block" else 0)

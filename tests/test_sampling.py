@@ -155,6 +155,34 @@ def test_batch_one_greedy_matches_transformers_for_each_decode_step_form(checkpo
   np.testing.assert_array_equal(np.asarray(out.tokens_bn)[:, :ref.shape[1]], ref)
 
 
+def test_mlp_copies_are_made_where_batch_ones_fused_step_reads_them(model, monkeypatch):
+  """`Sampler(mlp_copies="auto")` keeps (N, K) copies of the decoder MLPs' kernels (the kernels transposed, after
+  the other weights) only for a model whose one-row step is "pallas_attention" with no active LoRA adapter and
+  decode_kernels.NK_MLP on; "none" / "transposed" say so; a sharding plan takes none."""
+  from endovla_jax.model import decode_kernels
+  from endovla_jax.model.lora import LoRAConfig, apply_lora
+  config = sampling.SamplingConfig(max_new_tokens=2, temperature=0.0)
+  fused = (graph_def(model.cfg.replace(decode_kernels="pallas_attention")), nnx.state(model))
+  sampler = sampling.Sampler(fused, config)
+  assert sampler.mlp_copies == "transposed"
+  layers = model.language_model.layers
+  copies = sampler._bound[1][-3 * len(layers):]
+  kernels = [lin.kernel[...] for layer in layers for lin in (layer.mlp.gate_proj, layer.mlp.up_proj,
+                                                             layer.mlp.down_proj)]
+  for copy, kernel in zip(copies, kernels, strict=True):
+    np.testing.assert_array_equal(np.asarray(copy), np.asarray(kernel).T)
+  assert sampling.Sampler(fused, config, mlp_copies="none").mlp_copies == "none"
+  assert sampling.Sampler(model, config).mlp_copies == "none"  # the tiny model's step is XLA's here (CPU, f32)
+  assert sampling.Sampler(model, config, mlp_copies="transposed").mlp_copies == "transposed"
+  with decode_kernels.switched("xlamlp"):
+    assert sampling.Sampler(fused, config).mlp_copies == "none"
+  adapted = nnx.merge(*fused)
+  apply_lora(adapted, LoRAConfig(rank=2, alpha=4.0), rngs=nnx.Rngs(0))
+  assert sampling.Sampler(adapted, config).mlp_copies == "none"
+  with pytest.raises(ValueError, match="mlp_copies='both'"):
+    sampling.Sampler(fused, config, mlp_copies="both")
+
+
 def test_pack_leaves_round_trip():
   rng = np.random.default_rng(0)
   leaves = [jnp.asarray(rng.standard_normal(shape), dtype) for shape, dtype in

@@ -17,6 +17,10 @@ Here one layer is 7 kernels, each either a weight-streaming GEMV or a small late
   swiglu   silu(h @ Wg) * (h @ Wu)                                                             cols
   gemv     act @ Wd as split-K partials, summed by the next layer's (or the final) norm       cols x splits
 
+Under "pallas_attention" (the GPU default) the MLP is `gemv_nk` twice where the Sampler holds (N, K) copies of its
+weights (NK_MLP, `Sampler(mlp_copies="auto")`): gate/up + SwiGLU, then down into the next norm's one float32
+partial, one output row and one warp a program; else XLA's GEMMs.
+
 When the first norm sums at most two partials (XLA's MLP output with "pallas_attention", or before the first layer)
 it is folded into the q/k/v GEMV (`rmsnorm_gemv_partials`: every program recomputes the RMS from the residual,
 one launch less per layer; `FOLD_INPUT_NORM`).

@@ -700,10 +700,11 @@ def _merged(graphdef: nnx.GraphDef, treedef: Any, leaves: Sequence[Array], packi
 def takes_transposed_mlp(graphdef: nnx.GraphDef, state: nnx.State) -> bool:
   """Whether batch 1's decode step of this model would read `mlp_transposed` copies: decode_kernels.NK_MLP on and
   the model's one-row step the fused Pallas kernels with XLA's MLP ("pallas_attention": "auto" on a GPU for a
-  16-bit model)."""
+  16-bit model; no active LoRA adapter, no sharding plan: `decode_kernels.supports`)."""
   if not decode_kernels.NK_MLP:
     return False
-  return nnx.merge(graphdef, state).language_model.decode_kernels_in_use() == "pallas_attention"
+  text_model = nnx.merge(graphdef, state).language_model
+  return text_model.decode_kernels_in_use() == "pallas_attention" and decode_kernels.supports(text_model, 1, 1)
 
 
 def mlp_transposed(graphdef: nnx.GraphDef, state: nnx.State) -> list[Array]:

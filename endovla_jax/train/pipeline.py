@@ -576,7 +576,8 @@ def run_rft(ctx: Context, model) -> Any:
                             top_p=rl.top_p)
   answer_grammar = build_grammar(ctx.processor.tokenizer, vocab_size=model.cfg.text.vocab_size,
                                  stop_ids=model.cfg.eos_token_ids) if rl.constrained else None
-  sampler = Sampler((graphdef, nnx.merge_state(trainable, rng, frozen)), sampling, plan=ctx.plan)
+  # (every rollout samples the current weights as `state=`, which runs without batch 1's MLP copies: none made)
+  sampler = Sampler((graphdef, nnx.merge_state(trainable, rng, frozen)), sampling, plan=ctx.plan, mlp_copies="none")
   loss_fn = lambda m, b: S.grpo_loss(m, b, beta=rl.beta, eps_low=rl.eps_low, eps_high=rl.eps_high,
                                      aggregation=rl.aggregation, max_completion_length=rl.max_new_tokens)
   update = S.make_update_step(graphdef, tx, loss_fn, ctx.plan)
@@ -671,8 +672,9 @@ def evaluate_split(ctx: Context, model, *, max_new_tokens: int = 24) -> dict[str
   tables = build_parser_tables(ctx.processor.tokenizer, vocab_size=model.cfg.text.vocab_size,
                                stop_ids=model.cfg.eos_token_ids)
   parse = jax.jit(lambda t, m, p: parse_tokens(t, m, p, tables))
-  sampler = Sampler(model, SamplingConfig(max_new_tokens=max_new_tokens, temperature=0.0), plan=ctx.plan)
   bs = min(cfg.eval_batch_size, len(examples))
+  sampler = Sampler(model, SamplingConfig(max_new_tokens=max_new_tokens, temperature=0.0), plan=ctx.plan,
+                    mlp_copies="auto" if bs == 1 else "none")  # the copies serve batch 1's decode step only
   preds, records = [], []
   progress = Progress(-(-len(examples) // bs), 0, "eval", cfg.progress)
   for start in range(0, len(examples), bs):
