@@ -48,19 +48,21 @@ class Policy:
 
   def __init__(self, model: Qwen2VL, processor: proc.Processor, *, sampling: SamplingConfig = DEFAULT_SAMPLING,
                constrained: bool = True, pad_to_multiple: int = 64, seed: int = 0,
-               plan: ShardingPlan | None = None, vision_call: str = "auto"):
+               plan: ShardingPlan | None = None, vision_call: str = "auto", mlp_copies: str = "auto"):
     """`pad_to_multiple`: prompts are left-padded to a multiple of this many tokens, so the three prompt
     types (and target names) share compiled samplers; 1 = no padding, so the prefill takes the sampler's
     causal-only form (one compile per prompt; +2-3% frames/s at batch 64 on an H100, nothing measurable at batch 1:
     benchmarks/RESULTS.md, session 43). `plan`: a device mesh over which the
     frames' rows are split (`endovla_jax.sharding`; the weights are placed by its rules). `vision_call`:
     `Sampler(vision_call=...)`; its default "auto" is "ahead" on one device: the vision tower dispatched as a call
-    of its own, so the decoder's call is dispatched while it runs (same actions)."""
+    of its own, so the decoder's call is dispatched while it runs (same actions). `mlp_copies`:
+    `Sampler(mlp_copies=...)`; "auto" keeps (N, K) copies of the decoder MLPs' weights for one frame's decode step
+    on a GPU (+2.3 GB for the 2B); "none" saves that memory for a policy that always acts on many frames a call."""
     self.cfg = model.cfg
     self.model = model
     self.pad_to_multiple = pad_to_multiple
     self.processor = processor
-    self.sampler = Sampler(model, sampling, plan=plan, vision_call=vision_call)
+    self.sampler = Sampler(model, sampling, plan=plan, vision_call=vision_call, mlp_copies=mlp_copies)
     self.grammar = (grammar.build_grammar(processor.tokenizer, vocab_size=self.cfg.text.vocab_size,
                                           stop_ids=self.cfg.eos_token_ids) if constrained else None)
     self._key = jax.random.key(seed)
