@@ -708,15 +708,16 @@ def takes_transposed_mlp(graphdef: nnx.GraphDef, state: nnx.State) -> bool:
 
 
 def mlp_transposed(graphdef: nnx.GraphDef, state: nnx.State) -> list[Array]:
-  """Each decoder layer's MLP kernels (gate, up, down) as (N, K) copies, flat (`decode_kernels.NK_MLP`)."""
-  def transposed(kernel):  # of abstract weights (`Sampler.lower`), the copy's shape and dtype
+  """Each decoder layer's MLP kernels (gate, up, down) as (N, K) copies in the compute dtype, flat
+  (`decode_kernels.NK_MLP`)."""
+  def transposed(lin):  # in the layer's compute dtype, as its XLA GEMM reads it; of abstract weights
+    kernel = lin.kernel.value  # (`Sampler.lower`) the copy's shape and dtype
     if isinstance(kernel, jax.ShapeDtypeStruct):
-      return jax.ShapeDtypeStruct(kernel.shape[::-1], kernel.dtype)
-    return jnp.transpose(kernel)
+      return jax.ShapeDtypeStruct(kernel.shape[::-1], lin.dtype)
+    return jnp.transpose(kernel).astype(lin.dtype)
 
   layers = nnx.merge(graphdef, state).language_model.layers
-  return [transposed(lin.kernel.value) for layer in layers
-          for lin in (layer.mlp.gate_proj, layer.mlp.up_proj, layer.mlp.down_proj)]
+  return [transposed(lin) for layer in layers for lin in (layer.mlp.gate_proj, layer.mlp.up_proj, layer.mlp.down_proj)]
 
 
 def _noting_transposed(model: nnx.Module, mlp_nk: Sequence[Array]) -> None:
