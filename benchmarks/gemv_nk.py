@@ -52,7 +52,8 @@ def xla_mlp(h_d, gate_kn, up_kn, down_kn):
 
 def nk_mlp(h_d, gate_nk, up_nk, down_nk, *, up_cfg, down_cfg):
   act = decode_kernels.gemv_nk(h_d, (gate_nk, up_nk), **up_cfg)
-  return decode_kernels.gemv_nk(act, (down_nk,), out_dtype=F32, **down_cfg)
+  out = decode_kernels.gemv_nk(act, (down_nk,), out_dtype=F32, **down_cfg)
+  return out if out.ndim == 1 else jnp.sum(out, axis=0)  # split K: the step's norm sums the partials
 
 
 def chain(mlp, h_d, layers):
@@ -78,12 +79,16 @@ def per_layer(times: list[tuple[str, float]], layers: int) -> dict[str, float]:
 
 
 def configs(text: str) -> list[dict]:
-  """"BNxCHUNKxWARPS,..." -> gemv_nk keyword sets."""
+  """"BNxCHUNKxWARPS[xSPLITS],..." -> gemv_nk keyword sets (SPLITS: down's K ranges, default 1)."""
   out = []
   for item in text.split(","):
-    bn, chunk, warps = (int(v) for v in item.split("x"))
-    out.append(dict(bn=bn, chunk=chunk, warps=warps))
+    values = [int(v) for v in item.split("x")]
+    out.append(dict(zip(("bn", "chunk", "warps", "splits"), values)))
   return out
+
+
+def config_label(cfg: dict) -> str:
+  return "x".join(str(cfg[key]) for key in ("bn", "chunk", "warps", "splits") if key in cfg)
 
 
 def main(argv=None) -> None:
@@ -115,7 +120,7 @@ def main(argv=None) -> None:
   ups, downs = configs(args.up), configs(args.down)
   pairs = zip(ups, downs) if args.pairs == "diagonal" else itertools.product(ups, downs)
   for up_cfg, down_cfg in pairs:
-    label = "nk up {bn}x{chunk}x{warps}".format(**up_cfg) + " down {bn}x{chunk}x{warps}".format(**down_cfg)
+    label = f"nk up {config_label(up_cfg)} down {config_label(down_cfg)}"
     forms.append((label, functools.partial(nk_mlp, up_cfg=up_cfg, down_cfg=down_cfg), layers_nk))
   rows = []
   for label, mlp, layers in forms:

@@ -368,7 +368,7 @@ def main(argv: list[str] | None = None) -> None:
                   help=f"with --prefill-kernels mosaic, for the whole run: prefill_kernels.MIN_ROWS (default "
                        f"{prefill_kernels.MIN_ROWS}; the 2B decoder at batch 16 has 5232 rows)")
   ap.add_argument("--nk-up", default=None, help="decode_kernels.NK_UP as BNxCHUNKxWARPS (batch 1's MLP kernels' blocks)")
-  ap.add_argument("--nk-down", default=None, help="decode_kernels.NK_DOWN as BNxCHUNKxWARPS")
+  ap.add_argument("--nk-down", default=None, help="decode_kernels.NK_DOWN as BNxCHUNKxWARPS[xSPLITS]")
   ap.add_argument("--phases", action="store_true", help="also time the vision tower and the prefill alone")
   ap.add_argument("--tiny", action="store_true", help="tiny fp32 model on CPU (smoke test)")
   ap.add_argument("--repeats", type=int, default=5)
@@ -381,7 +381,7 @@ def main(argv: list[str] | None = None) -> None:
     prefill_kernels.MIN_ROWS = args.prefill_min_rows
   for attr, text in (("NK_UP", args.nk_up), ("NK_DOWN", args.nk_down)):
     if text:
-      setattr(decode_kernels, attr, tuple(zip(("bn", "chunk", "warps"), map(int, text.split("x")))))
+      setattr(decode_kernels, attr, tuple(zip(("bn", "chunk", "warps", "splits"), map(int, text.split("x")))))
 
   dev = jax.devices()[0]
   name = getattr(dev, "device_kind", str(dev))

@@ -385,6 +385,18 @@ def _row_stack_shapes(stacks, packing) -> set[tuple[int, ...]]:
   return {tuple(stacks[s].shape) for s, r in zip(packing.stack_i, packing.row_i) if r >= 0}
 
 
+def _prefilled_mlp192(t: int, seed: int):
+  """The tiny model with an MLP width of 192 (= 3 x 64), its state and a batch-1 cache prefilled with t random
+  tokens (room for 4 more)."""
+  cfg = _tiny()
+  cfg = cfg.replace(text=dataclasses.replace(cfg.text, intermediate_size=192))
+  model = random_model(cfg, std=0.2)
+  ids = jax.random.randint(jax.random.key(seed), (1, t), 0, 400)
+  cache = init_cache(cfg.text, 1, dk.cache_length(t + 4))
+  _, cache = model.decode(model.embed(ids), jnp.ones((1, t), jnp.int32), kv_cache=cache, cache_index=0)
+  return cfg, nnx.state(model), cache
+
+
 def _two_steps(m, cache, t: int):
   """Decode steps of tokens 7 and 300 at cache slots t and t + 1 through model `m`: (hidden states, cache)."""
   hs = []
@@ -417,15 +429,9 @@ def test_decode_step_equals_the_xla_decode_step(monkeypatch, kernels, mlp_rows, 
   monkeypatch.setattr(dk, "PREFETCH_PROGRAMS", 8)
   monkeypatch.setattr(dk, "XLA_MLP_ROWS", mlp_rows)
   monkeypatch.setattr(dk, "EARLY_LOADS", early)
-  cfg = _tiny()
-  cfg = cfg.replace(text=dataclasses.replace(cfg.text, intermediate_size=192))
-  assert dk.gemv_plan(192, cfg.text.hidden_size).splits == 12
-  model = random_model(cfg, std=0.2)
-  state = nnx.state(model)
   t = 21
-  ids = jax.random.randint(jax.random.key(1), (1, t), 0, 400)
-  cache = init_cache(cfg.text, 1, dk.cache_length(t + 4))
-  _, cache = model.decode(model.embed(ids), jnp.ones((1, t), jnp.int32), kv_cache=cache, cache_index=0)
+  cfg, state, cache = _prefilled_mlp192(t, 1)
+  assert dk.gemv_plan(192, cfg.text.hidden_size).splits == 12
 
   def steps(kernels):
     return jax.jit(lambda cache: _two_steps(nnx.merge(graph_def(cfg.replace(decode_kernels=kernels)), state),
@@ -464,10 +470,49 @@ def test_gemv_nk_equals_numpy_for_one_and_two_weights(k, n, bn, chunk):
   two = dk.gemv_nk(x, (g, u), bn=bn, chunk=chunk)
   assert two.dtype == bf16
   np.testing.assert_allclose(np.asarray(two, np.float32), expected, atol=2e-2, rtol=2e-2)
+  halves = dk.gemv_nk(x, (g,), bn=bn, chunk=chunk, splits=2)  # two K ranges: float32 partials, unrounded
+  assert halves.shape == (2, n) and halves.dtype == jnp.float32
+  for s, part in enumerate(np.asarray(halves)):
+    cols = slice(s * k // 2, (s + 1) * k // 2)
+    np.testing.assert_allclose(part, xf[cols] @ gf[:, cols].T, rtol=1e-5, atol=1e-5)
   with pytest.raises(ValueError, match="power of two dividing"):
     dk.gemv_nk(x, (g,), bn=3)
+  with pytest.raises(ValueError, match="with one weight"):
+    dk.gemv_nk(x, (g, u), splits=2)
   with pytest.raises(ValueError, match="expected x"):
     dk.gemv_nk(x[:-1], (g,))
+
+
+@pytest.mark.parametrize("down_splits", [1, 2])
+def test_decode_step_on_transposed_mlp_copies_equals_the_xla_decode_step(monkeypatch, down_splits):
+  """Two decode steps of "pallas_attention" whose MLP reads the Sampler's (N, K) copies (`sampling.mlp_transposed`
+  noted against the merged model: gate/up + SwiGLU and down as `gemv_nk`, down in one K range or two, whose
+  partials the next norm sums) give the XLA path's hidden states and caches (float32); the kernels are counted."""
+  from endovla_jax.model import sampling
+  split = (("splits", down_splits),) if down_splits > 1 else ()
+  monkeypatch.setattr(dk, "NK_UP", (("bn", 4), ("chunk", 32), ("warps", 1)))
+  monkeypatch.setattr(dk, "NK_DOWN", (("bn", 2), ("chunk", 64), ("warps", 1)) + split)
+  traced = []
+  gemv_nk = dk.gemv_nk
+  monkeypatch.setattr(dk, "gemv_nk", lambda x, ws, **kw: traced.append(kw.get("splits", 1)) or gemv_nk(x, ws, **kw))
+  t = 13
+  cfg, state, cache = _prefilled_mlp192(t, 2)
+  fused = graph_def(cfg.replace(decode_kernels="pallas_attention"))
+  copies = sampling.mlp_transposed(fused, state)
+
+  def steps(graph, copies):
+    def run(cache, copies):
+      with dk.rows_of_stacks():
+        m = nnx.merge(graph, state)
+        if copies:
+          sampling._noting_transposed(m, copies)
+        return _two_steps(m, cache, t)
+    return jax.jit(run)(cache, copies)
+
+  (hx, cx), (hp, cp) = steps(graph_def(cfg.replace(decode_kernels="xla")), []), steps(fused, copies)
+  assert traced == [1, down_splits] * cfg.text.num_layers * 2  # each layer's two kernels, in each of two steps
+  for a, b in zip(hp + [cp.keys, cp.values], hx + [cx.keys, cx.values]):
+    np.testing.assert_allclose(_f64(a), _f64(b), rtol=1e-5, atol=2e-6)
 
 
 @pytest.mark.parametrize("fuse", ["", "block@3"])

@@ -128,7 +128,9 @@ _XLA_MLP_ROWS = ("one", "two", "two_in")
 # -> 10.6; 2B 64 x 20 (which never takes it) 240.2 / 242.6 vs 237.3 / 241.4. Read when a Sampler is made and at
 # trace time (switch xlamlp: XLA's MLP). NK_UP / NK_DOWN: the kernels' blocks (bn, chunk, warps), the best of the
 # sweep on both sizes: one output row and one warp a program (8960 or 1536 programs at 2B; wider rows or more
-# warps a program streamed slower: 2 x 1024 x 2 15.8 us, 8 x 1024 x 4 17.0).
+# warps a program streamed slower: 2 x 1024 x 2 15.8 us, 8 x 1024 x 4 17.0). NK_DOWN may add ("splits", 2): down
+# as two K halves (3072 programs at 2B instead of 1536; the next norm, still folded, sums the two float32 partials
+# unrounded): untimed (benchmarks/gemv_nk.py BNxCHUNKxWARPSxSPLITS).
 NK_MLP = True
 NK_UP = (("bn", 1), ("chunk", 1024), ("warps", 1))
 NK_DOWN = (("bn", 1), ("chunk", 1024), ("warps", 1))
@@ -767,40 +769,50 @@ def k_chunks(k: int, cap: int) -> tuple[tuple[int, int], ...]:
   return tuple(chunks)
 
 
-def _gemv_nk_kernel(x_ref, *refs, n_weights: int, bn: int, chunks: tuple, swiglu: bool, dtype):
+def _gemv_nk_kernel(x_ref, *refs, n_weights: int, bn: int, chunks: tuple, split_k: int, swiglu: bool, dtype):
   w_refs, out_ref = refs[:n_weights], refs[n_weights]
   rows = pl.ds(pl.multiple_of(pl.program_id(0) * bn, bn), bn)
+  k0 = pl.program_id(1) * split_k  # this program's K range (one range unless split)
+  cols = [pl.ds(k0 + start, width) for start, width in chunks]
   # Every weight tile's load first (they depend on nothing), then the row's chunks (one small L2 read each).
-  tiles = [[w_ref[rows, pl.ds(start, width)] for start, width in chunks] for w_ref in w_refs]
-  xs = [x_ref[pl.ds(start, width)].astype(F32) for start, width in chunks]
-  # Each projection rounded to the compute dtype, as XLA's GEMM output is
+  tiles = [[w_ref[rows, c] for c in cols] for w_ref in w_refs]
+  xs = [x_ref[c].astype(F32) for c in cols]
   outs = [functools.reduce(jnp.add, (jnp.sum(t.astype(F32) * x[None, :], axis=1) for t, x in zip(ts, xs)))
-          .astype(dtype).astype(F32) for ts in tiles]
+          for ts in tiles]
+  if len(out_ref.shape) == 2:  # split K: this range's float32 partial, summed by the consumer
+    out_ref[pl.program_id(1), rows] = outs[0]
+    return
+  rounded = lambda v: v.astype(dtype).astype(F32)  # noqa: E731 - each projection as XLA's GEMM output is
   if swiglu:  # rounded after each op, as XLA's jax.nn.silu(gate) * up in the compute dtype
-    rounded = lambda v: v.astype(dtype).astype(F32)  # noqa: E731
-    y = rounded(rounded(outs[0] * rounded(jax.nn.sigmoid(outs[0]))) * outs[1])
+    gate, up = map(rounded, outs)
+    y = rounded(rounded(gate * rounded(jax.nn.sigmoid(gate))) * up)
   else:
-    y = outs[0]
-  out_ref[rows] = y.astype(dtype).astype(out_ref.dtype)
+    y = rounded(outs[0])
+  out_ref[rows] = y.astype(out_ref.dtype)
 
 
 def gemv_nk(x_k: Array, weights_nk: tuple[Array, ...], *, bn: int = 8, chunk: int = 1024, warps: int = 4,
-            stages: int = 1, out_dtype=None) -> Array:
+            splits: int = 1, stages: int = 1, out_dtype=None) -> Array:
   """x (K,) times each (N, K) weight (a Linear's kernel transposed, as PyTorch stores it): (N,) of x @ W^T, or with
   two weights (gate, up) silu(x @ G^T) * (x @ U^T). A program owns `bn` output rows and reads their whole K,
   contiguous in memory, in chunks of at most `chunk` columns: no split-K partials to sum afterwards, and many small
-  programs resident per SM. Products rounded to x's dtype (then stored as `out_dtype`, default x's)."""
+  programs resident per SM. Products rounded to x's dtype (then stored as `out_dtype`, default x's). With
+  `splits` > 1 (one weight; K a multiple of it) each program reads one of that many equal K ranges of its rows:
+  (splits, N) float32 partials, unrounded, whose sum is x @ W^T (twice the programs, for a narrow N)."""
   n, k = weights_nk[0].shape
   if len(weights_nk) not in (1, 2) or any(w.shape != (n, k) for w in weights_nk) or x_k.shape != (k,):
     raise ValueError(f"gemv_nk: x {x_k.shape} and weights {[w.shape for w in weights_nk]}: expected x (K,) and "
                      "one or two (N, K) weights")
   if n % bn or bn & (bn - 1):
     raise ValueError(f"gemv_nk: bn={bn} must be a power of two dividing N={n}")
-  kernel = functools.partial(_gemv_nk_kernel, n_weights=len(weights_nk), bn=bn, chunks=k_chunks(k, chunk),
-                             swiglu=len(weights_nk) == 2, dtype=x_k.dtype)
-  out = jax.ShapeDtypeStruct((n,), out_dtype or x_k.dtype)
+  if splits < 1 or k % splits or (splits > 1 and len(weights_nk) == 2):
+    raise ValueError(f"gemv_nk: splits={splits} must divide K={k}, with one weight when above 1")
+  kernel = functools.partial(_gemv_nk_kernel, n_weights=len(weights_nk), bn=bn, chunks=k_chunks(k // splits, chunk),
+                             split_k=k // splits, swiglu=len(weights_nk) == 2, dtype=x_k.dtype)
+  out = (jax.ShapeDtypeStruct((splits, n), F32) if splits > 1 else
+         jax.ShapeDtypeStruct((n,), out_dtype or x_k.dtype))
   name = "decode_gemv_nk_swiglu" if len(weights_nk) == 2 else "decode_gemv_nk"
-  return _call(kernel, out, (n // bn,), n_in=1 + len(weights_nk), name=name, warps=warps,
+  return _call(kernel, out, (n // bn, splits), n_in=1 + len(weights_nk), name=name, warps=warps,
                stages=stages)(x_k, *weights_nk)
 
 
@@ -1299,9 +1311,10 @@ def decode_step(text_model, x_d: Array, cos_k: Array, sin_k: Array, k_cache: Arr
       x_d, h_d = residual_rmsnorm(x_d, parts, post.weight[...], post.eps, two_rows=two_rows)
     if not xla_mlp:
       parts = gemv_partials(swiglu(h_d, w(mlp.gate_proj), w(mlp.up_proj)), (w(mlp.down_proj),))
-    elif nk:  # the norm's one row through both kernels; down's float32 output is the next norm's one partial
+    elif nk:  # the norm's one row through both kernels; down's float32 output is the next norm's partial(s)
       act = gemv_nk(h_d, mlp_nk[:2], **dict(NK_UP))
-      parts = gemv_nk(act, mlp_nk[2:], out_dtype=F32, **dict(NK_DOWN))[None]
+      parts = gemv_nk(act, mlp_nk[2:], out_dtype=F32, **dict(NK_DOWN))
+      parts = parts[None] if parts.ndim == 1 else parts
     elif mlp_rows == "two":
       # The model's MLP on the norm's (2, D) output (row 1 zeros): two rows are no single row, so each Linear is a
       # plain GEMM (no pad / slice, no strength reduction), and silu(0) * 0 = 0 keeps row 1 zero through both.
