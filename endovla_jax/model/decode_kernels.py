@@ -130,7 +130,8 @@ _XLA_MLP_ROWS = ("one", "two", "two_in")
 # sweep on both sizes: one output row and one warp a program (8960 or 1536 programs at 2B; wider rows or more
 # warps a program streamed slower: 2 x 1024 x 2 15.8 us, 8 x 1024 x 4 17.0). NK_DOWN may add ("splits", 2): down
 # as two K halves (3072 programs at 2B instead of 1536; the next norm, still folded, sums the two float32 partials
-# unrounded): untimed (benchmarks/gemv_nk.py BNxCHUNKxWARPSxSPLITS).
+# unrounded; switch nkdown2). Alone (H200, session 61, gemv_nk.py): 8.52-8.56 us against 9.00 unsplit (4 ranges
+# 8.48, but more than two partials unfold the next norm); untimed end to end.
 NK_MLP = True
 NK_UP = (("bn", 1), ("chunk", 1024), ("warps", 1))
 NK_DOWN = (("bn", 1), ("chunk", 1024), ("warps", 1))
@@ -195,7 +196,7 @@ SWITCHES = {"norm": ("FOLD_INPUT_NORM", False), "rows1": ("XLA_MLP_ROWS", "one")
             "gemmv2": ("sampling.VISION_XLA_OPTIONS", (("xla_gpu_experimental_gemm_fusion_v2", True),)),
             "gemmv2all": ("sampling.XLA_OPTIONS", (("xla_gpu_experimental_gemm_fusion_v2", True),)),
             "ropefence": ("text.FENCE_ROPE_TABLES", True), "slicedrows": ("ROWS_IN_PLACE", False),
-            "xlamlp": ("NK_MLP", False)}
+            "xlamlp": ("NK_MLP", False), "nkdown2": ("NK_DOWN", NK_DOWN + (("splits", 2),))}
 # what `switched` sets and `switch_state` reports
 _SWITCHED = (tuple(sorted({attr for attr, _ in SWITCHES.values()} | {"sampling.XLA_OPTIONS"}))
              + ("TARGET_PROGRAMS", "BLOCK_PROGRAMS", "NK_UP", "NK_DOWN"))
