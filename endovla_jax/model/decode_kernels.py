@@ -796,10 +796,10 @@ def gemv_nk(x_k: Array, weights_nk: tuple[Array, ...], *, bn: int = 8, chunk: in
             splits: int = 1, stages: int = 1, out_dtype=None) -> Array:
   """x (K,) times each (N, K) weight (a Linear's kernel transposed, as PyTorch stores it): (N,) of x @ W^T, or with
   two weights (gate, up) silu(x @ G^T) * (x @ U^T). A program owns `bn` output rows and reads their whole K,
-  contiguous in memory, in chunks of at most `chunk` columns: no split-K partials to sum afterwards, and many small
-  programs resident per SM. Products rounded to x's dtype (then stored as `out_dtype`, default x's). With
+  contiguous in memory, in chunks of at most `chunk` columns, so no partials are left to sum and many small
+  programs are resident per SM. Products rounded to x's dtype (then stored as `out_dtype`, default x's). With
   `splits` > 1 (one weight; K a multiple of it) each program reads one of that many equal K ranges of its rows:
-  (splits, N) float32 partials, unrounded, whose sum is x @ W^T (twice the programs, for a narrow N)."""
+  (splits, N) float32 partials, unrounded, whose sum is x @ W^T (more programs, for a narrow N)."""
   n, k = weights_nk[0].shape
   if len(weights_nk) not in (1, 2) or any(w.shape != (n, k) for w in weights_nk) or x_k.shape != (k,):
     raise ValueError(f"gemv_nk: x {x_k.shape} and weights {[w.shape for w in weights_nk]}: expected x (K,) and "

@@ -710,9 +710,9 @@ def takes_transposed_mlp(graphdef: nnx.GraphDef, state: nnx.State) -> bool:
 def mlp_transposed(graphdef: nnx.GraphDef, state: nnx.State) -> list[Array]:
   """Each decoder layer's MLP kernels (gate, up, down) as (N, K) copies in the compute dtype, flat
   (`decode_kernels.NK_MLP`)."""
-  def transposed(lin):  # in the layer's compute dtype, as its XLA GEMM reads it; of abstract weights
-    kernel = lin.kernel.value  # (`Sampler.lower`) the copy's shape and dtype
-    if isinstance(kernel, jax.ShapeDtypeStruct):
+  def transposed(lin):  # in the layer's compute dtype, as its XLA GEMM reads it
+    kernel = lin.kernel.value
+    if isinstance(kernel, jax.ShapeDtypeStruct):  # abstract weights (`Sampler.lower`): the copy's shape and dtype
       return jax.ShapeDtypeStruct(kernel.shape[::-1], lin.dtype)
     return jnp.transpose(kernel).astype(lin.dtype)
 
