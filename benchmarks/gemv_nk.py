@@ -80,23 +80,21 @@ def per_layer(times: list[tuple[str, float]], layers: int) -> dict[str, float]:
 
 def configs(text: str) -> list[dict]:
   """"BNxCHUNKxWARPS[xSPLITS],..." -> gemv_nk keyword sets (SPLITS: down's K ranges, default 1)."""
-  out = []
-  for item in text.split(","):
-    values = [int(v) for v in item.split("x")]
-    out.append(dict(zip(("bn", "chunk", "warps", "splits"), values)))
-  return out
+  return [dict(decode_kernels.nk_blocks(item)) for item in text.split(",")]
 
 
 def config_label(cfg: dict) -> str:
-  return "x".join(str(cfg[key]) for key in ("bn", "chunk", "warps", "splits") if key in cfg)
+  return "x".join(map(str, cfg.values()))
 
 
 def main(argv=None) -> None:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--hidden", type=int, default=1536)
   p.add_argument("--intermediate", type=int, default=8960)
-  p.add_argument("--up", default="4x1024x4,8x1024x4,8x512x4,16x512x8,16x1024x8", help="gate/up configs BNxCHUNKxWARPS")
-  p.add_argument("--down", default="2x1024x4,4x1024x4,4x2048x8,8x1024x8,8x512x4", help="down configs BNxCHUNKxWARPS")
+  p.add_argument("--up", default="1x1024x1,1x512x1,1x256x1,2x1024x1,1x1024x2,2x1024x2,4x1024x2",
+                  help="gate/up configs BNxCHUNKxWARPS")
+  p.add_argument("--down", default="1x1024x1,1x1024x1x2,1x2048x1x2,2x1024x1x2,1x2048x1,2x2048x1,1x512x1x4",
+                 help="down configs BNxCHUNKxWARPS[xSPLITS]")
   p.add_argument("--pairs", default="all", help="'all' (every up x down) or 'diagonal' (the i-th with the i-th)")
   p.add_argument("--layers", type=int, default=8, help="distinct layers' weights per timed call (> L2 in all)")
   p.add_argument("--iterations", type=int, default=10)

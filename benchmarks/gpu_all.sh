@@ -584,9 +584,9 @@ wgmma_approx_pingpong_inplace,wgmma_approx_pingpong_inplace_release,wgmma_s3_app
   49)
     # The MLP as two kernels on (N, K) copies of its weights (gate/up + SwiGLU, down without split-K) against
     # XLA's four (28.1 us a layer at 2B on an H200, session 60); the best blocks of the sweep end to end.
+    # (gemv_nk.py's default block sets, or PART49_UP / PART49_DOWN)
     run gemv_nk 200 python benchmarks/gemv_nk.py --pairs diagonal --best-out "$out/nk_best.json" \
-      --up "${PART49_UP:-1x1024x1,1x512x1,1x256x1,2x1024x1,1x1024x2,2x1024x2,4x1024x2}" \
-      --down "${PART49_DOWN:-1x1024x1,1x1024x1x2,1x2048x1x2,2x1024x1x2,1x2048x1,2x2048x1,1x512x1x4}"
+      ${PART49_UP:+--up "$PART49_UP"} ${PART49_DOWN:+--down "$PART49_DOWN"}
     best=$(python -c "import json; b = json.load(open('$out/nk_best.json')); print(f\"--nk-up {b['up']} --nk-down {b['down']}\")" \
       2>/dev/null || echo "")
     echo "blocks: ${best:-defaults}"

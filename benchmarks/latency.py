@@ -381,7 +381,7 @@ def main(argv: list[str] | None = None) -> None:
     prefill_kernels.MIN_ROWS = args.prefill_min_rows
   for attr, text in (("NK_UP", args.nk_up), ("NK_DOWN", args.nk_down)):
     if text:
-      setattr(decode_kernels, attr, tuple(zip(("bn", "chunk", "warps", "splits"), map(int, text.split("x")))))
+      setattr(decode_kernels, attr, decode_kernels.nk_blocks(text))
 
   dev = jax.devices()[0]
   name = getattr(dev, "device_kind", str(dev))

@@ -498,7 +498,7 @@ def test_decode_step_on_transposed_mlp_copies_equals_the_xla_decode_step(monkeyp
   t = 13
   cfg, state, cache = _prefilled_mlp192(t, 2)
   fused = graph_def(cfg.replace(decode_kernels="pallas_attention"))
-  copies = sampling.mlp_transposed(fused, state)
+  copies = sampling.mlp_transposed(nnx.merge(fused, state).language_model)
 
   def steps(graph, copies):
     def run(cache, copies):
@@ -645,7 +645,7 @@ def test_decode_step_lowers_to_triton_at_the_2b_shapes(monkeypatch, kernels):
   mlp_nk = []
   if flag == "nk":
     from endovla_jax.model import sampling
-    mlp_nk = sampling.mlp_transposed(graphdef, abstract)
+    mlp_nk = sampling.mlp_transposed(nnx.merge(graphdef, abstract).language_model)
 
   def step(leaves, mlp_nk, cache, tok, index):
     with dk.rows_of_stacks():

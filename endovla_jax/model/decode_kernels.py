@@ -135,6 +135,13 @@ _XLA_MLP_ROWS = ("one", "two", "two_in")
 NK_MLP = True
 NK_UP = (("bn", 1), ("chunk", 1024), ("warps", 1))
 NK_DOWN = (("bn", 1), ("chunk", 1024), ("warps", 1))
+
+
+def nk_blocks(text: str) -> tuple[tuple[str, int], ...]:
+  """"BNxCHUNKxWARPS[xSPLITS]" (the benchmarks' flags) as NK_UP / NK_DOWN's (keyword, value) pairs."""
+  return tuple(zip(("bn", "chunk", "warps", "splits"), map(int, text.split("x"))))
+
+
 # Issue each kernel's loads that depend on nothing computed (norm scales, o_proj's weight tiles, attend's cache
 # chunk) before its reductions: a reduction across warps is a barrier that a later load cannot be hoisted over, so
 # in program order the cold HBM load would wait for it (in the decode step the small kernels run 2-3x longer than

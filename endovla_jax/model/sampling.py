@@ -347,12 +347,13 @@ class Sampler:
     self._fn = _generate_fn(graphdef, self._treedef, config, plan, None, switches)
     if mlp_copies not in MLP_COPIES:
       raise ValueError(f"Sampler: mlp_copies={mlp_copies!r}, expected one of {MLP_COPIES}")
-    if mlp_copies == "auto":
-      mlp_copies = "transposed" if plan is None and takes_transposed_mlp(graphdef, state) else "none"
-    if plan is not None and mlp_copies != "none":
+    if plan is not None and mlp_copies == "transposed":
       raise ValueError("Sampler: mlp_copies='transposed' is for one device (batch 1's fused decode step)")
+    text_model = nnx.merge(graphdef, state).language_model if plan is None and mlp_copies != "none" else None
+    if mlp_copies == "auto":
+      mlp_copies = "transposed" if text_model is not None and takes_transposed_mlp(text_model) else "none"
     self.mlp_copies = mlp_copies
-    mlp_nk = mlp_transposed(graphdef, state) if mlp_copies == "transposed" else []
+    mlp_nk = mlp_transposed(text_model) if mlp_copies == "transposed" else []
     nk_layers = len(mlp_nk) // 3
     self._bound = (self._fn, leaves)  # what a call without `state=` runs: the function and its weights
     if nk_layers:
@@ -697,35 +698,34 @@ def _merged(graphdef: nnx.GraphDef, treedef: Any, leaves: Sequence[Array], packi
   return model
 
 
-def takes_transposed_mlp(graphdef: nnx.GraphDef, state: nnx.State) -> bool:
-  """Whether batch 1's decode step of this model would read `mlp_transposed` copies: decode_kernels.NK_MLP on and
+def _mlp_linears(text_model: nnx.Module) -> list:
+  """Each decoder layer's MLP Linears (gate, up, down), flat: the order of `mlp_transposed`'s copies."""
+  return [lin for layer in text_model.layers for lin in (layer.mlp.gate_proj, layer.mlp.up_proj, layer.mlp.down_proj)]
+
+
+def takes_transposed_mlp(text_model: nnx.Module) -> bool:
+  """Whether batch 1's decode step of this decoder would read `mlp_transposed` copies: decode_kernels.NK_MLP on and
   the model's one-row step the fused Pallas kernels with XLA's MLP ("pallas_attention": "auto" on a GPU for a
   16-bit model; no active LoRA adapter, no sharding plan: `decode_kernels.supports`)."""
-  if not decode_kernels.NK_MLP:
-    return False
-  text_model = nnx.merge(graphdef, state).language_model
-  return text_model.decode_kernels_in_use() == "pallas_attention" and decode_kernels.supports(text_model, 1, 1)
+  return (decode_kernels.NK_MLP and text_model.decode_kernels_in_use() == "pallas_attention"
+          and decode_kernels.supports(text_model, 1, 1))
 
 
-def mlp_transposed(graphdef: nnx.GraphDef, state: nnx.State) -> list[Array]:
-  """Each decoder layer's MLP kernels (gate, up, down) as (N, K) copies in the compute dtype, flat
-  (`decode_kernels.NK_MLP`)."""
+def mlp_transposed(text_model: nnx.Module) -> list[Array]:
+  """The decoder's MLP kernels (`_mlp_linears`) as (N, K) copies in the compute dtype (`decode_kernels.NK_MLP`)."""
   def transposed(lin):  # in the layer's compute dtype, as its XLA GEMM reads it
     kernel = lin.kernel.value
     if isinstance(kernel, jax.ShapeDtypeStruct):  # abstract weights (`Sampler.lower`): the copy's shape and dtype
       return jax.ShapeDtypeStruct(kernel.shape[::-1], lin.dtype)
     return jnp.transpose(kernel).astype(lin.dtype)
 
-  layers = nnx.merge(graphdef, state).language_model.layers
-  return [transposed(lin) for layer in layers for lin in (layer.mlp.gate_proj, layer.mlp.up_proj, layer.mlp.down_proj)]
+  return [transposed(lin) for lin in _mlp_linears(text_model)]
 
 
 def _noting_transposed(model: nnx.Module, mlp_nk: Sequence[Array]) -> None:
   """Notes each (N, K) copy of `mlp_transposed` against the merged model's own kernel (the decode step reads it)."""
-  kernels = [lin.kernel[...] for layer in model.language_model.layers
-             for lin in (layer.mlp.gate_proj, layer.mlp.up_proj, layer.mlp.down_proj)]
-  for kernel_kn, kernel_nk in zip(kernels, mlp_nk, strict=True):
-    decode_kernels.note_transposed(kernel_kn, kernel_nk)
+  for lin, kernel_nk in zip(_mlp_linears(model.language_model), mlp_nk, strict=True):
+    decode_kernels.note_transposed(lin.kernel[...], kernel_nk)
 
 
 @functools.cache
