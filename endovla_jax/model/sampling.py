@@ -482,7 +482,10 @@ DEVICE_COPIES = True
 # compiles only with its rotary tables fenced (switch "ropefence", text.FENCE_ROPE_TABLES): v2 fails on M-RoPE's
 # section slices otherwise. Compiled so, the decoder's call's 267 loop fusions are 184 and 81 of its GEMMs take their
 # residual (213 and 54 with the card's kernels) at batch 64; at batch 1 that call fails in XLA even fenced
-# ("raw_hash_map<>::at").
+# ("raw_hash_map<>::at"). Timed and dropped at 2B batch 1 on an H200 (session 62, benchmarks/RESULTS.md): the tower's
+# call without command buffers (xla_gpu_enable_command_buffer "", its ~420 kernels launched one by one) made prefill +
+# first token 8.51 -> 12.40 ms; xla_gpu_exhaustive_tiling_search for both calls did not compile the 1 x 6 call within
+# 330 s.
 XLA_OPTIONS: tuple = ()
 VISION_XLA_OPTIONS: tuple = ()
 
