@@ -4,7 +4,7 @@
 # builds and XLA compiles take most of it). Logs go to $OUT, each part prints its tables last.
 #   here:    ../shared/tools/device_wheels.sh config sim     # hydra + MuJoCo wheels into .whl/ (the image has the rest)
 #            a Qwen2 tokenizer directory (tokenizer.json ...) in an ignored folder, e.g. .bench_tok/
-#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|51  # run with carry [".whl", ".bench_tok"]
+#   there:   bash benchmarks/gpu_all.sh .bench_tok 1|2|...|52  # run with carry [".whl", ".bench_tok"]
 #            1: latency 2B (+ transformers) and 7B   2: train step, JAX then PyTorch   3: simulator + closed loop
 #            4: batch-1 projection forms (alone, then in the 2B sampler), profile of the 2B batch-1 call and phases
 #            5: XLA's GEMM choice (cuBLAS or Triton) at 2B batch 64 and 1 (PART5_VARIANTS picks some)
@@ -80,8 +80,9 @@
 #           49: batch 1's decode MLP on (N, K) weight copies (decode_kernels.gemv_nk): its blocks swept alone
 #               against XLA's MLP, then 2B 1 x 20 / 1 x 6 A/Bs with the best blocks (switch xlamlp: XLA's)
 #           50: each decode kernel triggering programmatic dependent launch as it starts (decode_kernels.PDL_TRIGGER,
-#               switch pdl): 2B 1 x 6 / 1 x 20 A/Bs, then the decode step's kernels profiled with it
-#           51: the same switch on the other targets: 2B 64 x 20, 7B 1 x 20
+#               switch pdl): 2B 1 x 6 / 1 x 20 A/Bs, then both under XLA's own early trigger in its Triton GEMMs
+#               (--xla_gpu_enable_pdl_launch, where this XLA has it)
+#           51: the 2B 1 x 6 call profiled with the trigger, then 2B 64 x 20 A/Bs     52: 7B 1 x 20 A/Bs
 # Results so far: benchmarks/RESULTS.md.
 set -u
 tok=${1:-.bench_tok}
@@ -598,21 +599,30 @@ wgmma_approx_pingpong_inplace,wgmma_approx_pingpong_inplace_release,wgmma_s3_app
       --exit-check-interval 0 --repeats 5 --cases 1x20,1x6 --prefill-kernels mosaic $best \
       --decode-kernels auto+xlamlp,auto,auto+xlamlp,auto --tokenizer "$tok" ;;
   50)
-    # ~480 s. Needs no .whl. The tokens column must read 100% (the trigger changes no value: XLA's griddepcontrol.wait
-    # at each kernel's entry still waits for the kernel ahead to finish).
+    # ~530 s. Needs no .whl. The tokens column must read 100% (the trigger changes no value: XLA's
+    # griddepcontrol.wait at each kernel's entry still waits for the kernel ahead to finish).
     run latency_pdl_2b_b1 330 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 5 --cases 1x6,1x20 --prefill-kernels mosaic \
       --decode-kernels auto,auto+pdl,auto,auto+pdl --tokenizer "$tok"
-    run profile_pdl_2b_1x6 150 python benchmarks/profile_sampler.py --size 2b --batch 1 --new-tokens 6 \
-      --attention cudnn --prefill-kernels mosaic --decode-kernels auto+pdl --calls 3 --top 12 --tokenizer "$tok" ;;
+    # Newer XLA also triggers in its own Triton GEMMs after their main loop (xla_gpu_enable_pdl_launch; absent from
+    # jax 0.10.2's XLA: if this one lacks it too, the run fails at once on the unknown flag).
+    XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_pdl_launch=true" \
+      run latency_pdl_launch_2b_b1 200 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
+      --exit-check-interval 0 --repeats 5 --cases 1x6,1x20 --prefill-kernels mosaic --decode-kernels auto,auto+pdl \
+      --tokenizer "$tok" ;;
   51)
+    # ~450 s: the 1 x 6 call profiled with the trigger (PART51_KERNELS picks the form), then 2B 64 x 20 A/Bs
+    run profile_pdl_2b_1x6 150 python benchmarks/profile_sampler.py --size 2b --batch 1 --new-tokens 6 \
+      --attention cudnn --prefill-kernels mosaic --decode-kernels "${PART51_KERNELS:-auto+pdl}" --calls 3 --top 12 \
+      --tokenizer "$tok"
     run latency_pdl_2b_b64 300 python benchmarks/latency.py --sizes 2b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 3 --cases 64x20 --prefill-kernels mosaic \
-      --decode-kernels auto,auto+pdl,auto,auto+pdl --tokenizer "$tok"
+      --decode-kernels auto,auto+pdl,auto,auto+pdl --tokenizer "$tok" ;;
+  52)
     run latency_pdl_7b_b1 280 python benchmarks/latency.py --sizes 7b --skip-torch --attention cudnn \
       --exit-check-interval 0 --repeats 3 --cases 1x20 --prefill-kernels mosaic \
-      --decode-kernels auto,auto+pdl --tokenizer "$tok" ;;
-  *) echo "part must be 1 to 51"; exit 2 ;;
+      --decode-kernels auto,auto+pdl,auto,auto+pdl --tokenizer "$tok" ;;
+  *) echo "part must be 1 to 52"; exit 2 ;;
 esac
 for name in "${names[@]}"; do
   echo "== $name"; grep -v "^Using\|warp" "$out/$name.txt" | tail -14

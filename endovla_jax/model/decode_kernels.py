@@ -158,11 +158,12 @@ EARLY_LOADS = True
 # PTX) as its programs start, so the kernel after it in the stream can be launched while it runs: XLA launches its
 # kernels with PDL on (session 38: --xla_gpu_enable_pdl=false made the batch-1 step 1.507 -> 1.565 ms on an H200)
 # and puts `griddepcontrol.wait` at each one's entry, which holds the early kernel until this one has finished and
-# its stores are visible, but none of its kernels triggers before its end (session 61, XLA's PTX). The trigger
-# takes effect once every program of the grid has issued it (or exited), i.e. in a grid's last wave, so a
-# dependent's programs do not take the SMs from this grid's own. What it can save is the launch latency of each
-# kernel boundary in the batch-1 step (the small kernels take 2-3x their time alone there). Untimed on a GPU; off
-# until measured (switch pdl). Read at trace time.
+# its stores are visible, but none of its kernels triggers before its end (session 61, XLA's PTX). In a command
+# buffer the kernels are joined by programmatic edges from the predecessor's programmatic port, which fires once
+# every program of the grid has issued the trigger (or exited), i.e. in a grid's last wave, so a dependent's
+# programs do not take the SMs from this grid's own. What it can save is the launch latency of each kernel boundary
+# in the batch-1 step (the small kernels take 2-3x their time alone there). Untimed on a GPU; off until measured
+# (switch pdl). Read at trace time.
 PDL_TRIGGER = False
 _MIN_TILE_ROWS = 32  # rows a split-K program streams per tile (fewer: too little in flight per load)
 # attend is latency-bound in the step (~7 us a layer, HBM mostly idle). With PREFETCH_O_PROJ it gets
