@@ -305,11 +305,12 @@ def test_attend_rows_update_writes_the_new_token_and_combines_in_the_kernel():
 
 
 @pytest.mark.parametrize("size,per_layer,switches", [("2b", True, ()), ("2b", False, ("rowswrite",)),
-                                                     ("7b", True, ("rowswrite", "rowscombine"))])
+                                                     ("7b", True, ("rowswrite", "rowscombine", "pdl"))])
 def test_batched_decode_attention_lowers_to_triton(monkeypatch, size, per_layer, switches):
   """Qwen2VLConfig(batched_decode_attention="pallas"): a batch-64 decode step, lowered for a GPU from this CPU,
   attends with one attend_rows kernel a layer (the real head shapes, two layers; either cache layout; with the
-  kernel writing the cache, no XLA update of it is left); "xla" with none."""
+  kernel writing the cache, no XLA update of it is left; with "pdl" each triggering dependent launch first); "xla"
+  with none."""
   monkeypatch.setattr(dk, "INTERPRET", False)
   make = model_config.qwen2vl_2b if size == "2b" else model_config.qwen2vl_7b
   for rows_attention, expected in (("pallas", 2), ("xla", 0)):
@@ -328,6 +329,7 @@ def test_batched_decode_attention_lowers_to_triton(monkeypatch, size, per_layer,
       text = jax.jit(step).trace(abstract, cache, jax.ShapeDtypeStruct((64, 1), jnp.int32),
                                  jax.ShapeDtypeStruct((), jnp.int32)).lower(lowering_platforms=("cuda",)).as_text()
     assert text.count('name = "decode_attend_rows"') == expected
+    assert text.count("griddepcontrol.launch_dependents") == (expected if "pdl" in switches else 0)
     slot_shape = f"x{dk.cache_length(346)}x{cfg.text.num_kv_heads}x{cfg.text.head_dim}xbf16>"
     cache_updates = [line for line in text.splitlines() if "stablehlo.dynamic_update_slice" in line
                      and slot_shape in line]
